@@ -1,0 +1,115 @@
+"""Motion and measurement models (paper section 2).
+
+Glossary:
+
+* ``x = [vx, vy, vz, rx, ry, rz]`` - the state: target velocity, then target position
+  *relative to the observer* (target minus observer). The paper's order, velocities first.
+* ``Phi`` - transition matrix of eq. 2 (positions += dt * velocity).
+* ``b`` - known observer input ``[0, 0, 0, -dxo, -dyo, -dzo]`` (eqs. 23-24): the observer's own
+  displacement over the interval, subtracted from the relative position.
+* ``Gamma = [dt I3 ; dt^2/2 I3]`` - white-acceleration noise gain (velocity rows first).
+* ``Q = sigma_w^2 Gamma Gamma^T`` - process-noise covariance; ``sigma_w`` in m/s^2.
+* ``h(x) = [R, B, E]`` - range, bearing and elevation of the relative position.
+* ``H`` - Jacobian of ``h`` (eq. 7), in radians, for the EKF baseline and the CRLB.
+* ``R`` - measurement-noise covariance ``diag(sigma_R^2, sigma_B^2, sigma_E^2)``.
+
+Everything is written for one step and one trajectory; shapes are given without batch axes.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from jaxtma import geometry
+
+__all__ = [
+    "STATE_DIM",
+    "MEAS_DIM",
+    "transition_matrix",
+    "noise_gain",
+    "process_noise",
+    "observer_input",
+    "predict_state",
+    "measure",
+    "measurement_jacobian",
+    "measurement_noise",
+]
+
+STATE_DIM = 6
+MEAS_DIM = 3
+
+
+def transition_matrix(dt):
+    """Transition ``Phi`` of eq. 2 for an interval ``dt`` (scalar) -> ``(6, 6)``."""
+    dt = jnp.asarray(dt)
+    eye3 = jnp.eye(3, dtype=dt.dtype)
+    zero3 = jnp.zeros((3, 3), dtype=dt.dtype)
+    return jnp.block([[eye3, zero3], [dt * eye3, eye3]])
+
+
+def noise_gain(dt):
+    """White-acceleration noise gain ``Gamma = [dt I3; dt^2/2 I3]`` -> ``(6, 3)``."""
+    dt = jnp.asarray(dt)
+    eye3 = jnp.eye(3, dtype=dt.dtype)
+    return jnp.concatenate([dt * eye3, 0.5 * dt**2 * eye3], axis=0)
+
+
+def process_noise(dt, sigma_w):
+    """Process-noise covariance ``Q = sigma_w^2 Gamma Gamma^T`` -> ``(6, 6)``.
+
+    Args:
+        dt: scalar interval (s).
+        sigma_w: scalar white-acceleration standard deviation (m/s^2).
+    """
+    gamma = noise_gain(dt)
+    return sigma_w**2 * (gamma @ gamma.T)
+
+
+def observer_input(observer_displacement):
+    """Own-ship input ``b = [0, 0, 0, -d_obs]`` -> ``(6,)`` from a ``(3,)`` displacement."""
+    d = jnp.asarray(observer_displacement)
+    return jnp.concatenate([jnp.zeros_like(d), -d])
+
+
+def predict_state(x, dt, observer_displacement):
+    """Deterministic part of eq. 1: ``Phi x + b``.
+
+    Args:
+        x: ``(6,)`` state.
+        dt: scalar interval.
+        observer_displacement: ``(3,)`` observer displacement over the interval.
+
+    Returns:
+        ``(6,)`` predicted state.
+    """
+    v, r = x[:3], x[3:]
+    return jnp.concatenate([v, r + dt * v - observer_displacement])
+
+
+def measure(x):
+    """Measurement function ``h(x) = [R, B, E]`` (eqs. 3-5, 40-42) of a ``(6,)`` state."""
+    range_, bearing_, elevation_ = geometry.cartesian_to_polar(x[..., 3:6])
+    return jnp.stack([range_, bearing_, elevation_], axis=-1)
+
+
+def measurement_jacobian(x):
+    """Jacobian of :func:`measure` (paper eq. 7, in radians) -> ``(3, 6)``.
+
+    Singular where the horizontal range is zero (bearing undefined) and at zero range.
+    """
+    range_, b, e = geometry.cartesian_to_polar(x[3:6])
+    horizontal = jnp.hypot(x[3], x[4])
+    sb, cb, se, ce = jnp.sin(b), jnp.cos(b), jnp.sin(e), jnp.cos(e)
+    zero = jnp.zeros_like(range_)
+    return jnp.stack(
+        [
+            jnp.stack([zero, zero, zero, se * sb, se * cb, ce]),
+            jnp.stack([zero, zero, zero, cb / horizontal, -sb / horizontal, zero]),
+            jnp.stack([zero, zero, zero, ce * sb / range_, ce * cb / range_, -se / range_]),
+        ]
+    )
+
+
+def measurement_noise(sigma_range, sigma_bearing, sigma_elevation):
+    """Measurement-noise covariance ``R = diag(sR^2, sB^2, sE^2)`` -> ``(3, 3)`` (radians)."""
+    return jnp.diag(jnp.stack([sigma_range, sigma_bearing, sigma_elevation]) ** 2)
