@@ -1,0 +1,151 @@
+"""Per-trajectory summaries: the contract between the Monte Carlo engine and the filter kernels.
+
+:func:`summarise` is the readable reference, computed from full histories of one trajectory.
+The batch-last fast kernels (``jaxtma.fast``) compute the same :class:`TrajectorySummary`
+online, inside their scan, and are tested against this function.
+
+Definitions (``shared/spec.md``):
+
+* Convergence per quantity and total, counted from ``k0`` (3, or the manoeuvre onset); censored
+  runs have ``converged`` False and ``convergence_sample = K + 1`` (never report that number).
+* Soft convergence sample with violation temperatures ``temperatures`` (course rad, speed m/s,
+  elevation rad): see :func:`jaxtma.metrics.soft_convergence`.
+* RMSE of position and velocity over initialised samples ``k >= 3``.
+* Mean NIS over fused samples.
+* Gate fraction over all samples.
+* Detection delay: samples from the manoeuvre onset to the first sample at or after it with the
+  gate on; ``detected`` False (censored) if the gate never comes on, or if there is no
+  manoeuvre (then ``detection_delay`` is 0 and meaningless).
+* False alarms: gate-on samples among the straight-motion samples that are at least 20 samples
+  past the start (sample >= 21) and either before the onset or at least 50 samples after the
+  end of the turn. Counts, so that rates aggregate exactly: rate = sum(alarms) / sum(samples).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxtma import metrics, scenario as scenario_lib
+
+__all__ = [
+    "TrajectorySummary",
+    "FALSE_ALARM_START",
+    "FALSE_ALARM_SETTLE",
+    "DEFAULT_TEMPERATURES",
+    "first_counted_sample",
+    "false_alarm_mask",
+    "summarise",
+]
+
+FIRST_UPDATE_SAMPLE = 3
+FALSE_ALARM_START = 21
+FALSE_ALARM_SETTLE = 50
+#: Soft-violation temperatures (course rad, speed m/s, elevation rad): a tenth of each bound.
+DEFAULT_TEMPERATURES = tuple(b / 10.0 for b in metrics.BOUNDS)
+
+
+class TrajectorySummary(NamedTuple):
+    """Summary of one trajectory through one filter setting (all scalars unless noted).
+
+    Attributes:
+        convergence_sample: ``(4,)`` int32, course, speed, elevation, total (``K+1`` censored).
+        converged: ``(4,)`` bool.
+        k0: int32 first counted sample.
+        soft_convergence: ``(4,)`` float soft convergence samples.
+        position_rmse: m. velocity_rmse: m/s.
+        mean_nis: mean NIS over fused samples.
+        gate_fraction: fraction of samples with the gate on.
+        detection_delay: int32 samples from onset to first gate-on (0 if not detected).
+        detected: bool.
+        false_alarms: int32 gate-on samples in the false-alarm region.
+        false_alarm_samples: int32 samples in the false-alarm region.
+        repairs: int32 covariance repairs.
+        nonfinite: int32 count of non-finite values in the estimates (x and P).
+    """
+
+    convergence_sample: jax.Array
+    converged: jax.Array
+    k0: jax.Array
+    soft_convergence: jax.Array
+    position_rmse: jax.Array
+    velocity_rmse: jax.Array
+    mean_nis: jax.Array
+    gate_fraction: jax.Array
+    detection_delay: jax.Array
+    detected: jax.Array
+    false_alarms: jax.Array
+    false_alarm_samples: jax.Array
+    repairs: jax.Array
+    nonfinite: jax.Array
+
+
+def first_counted_sample(scen: scenario_lib.Scenario):
+    """``k0``: the manoeuvre onset for a manoeuvring run, else 3 (the first update)."""
+    return jnp.where(scenario_lib.has_maneuver(scen), scen.maneuver_onset,
+                     FIRST_UPDATE_SAMPLE).astype(jnp.int32)
+
+
+def false_alarm_mask(scen: scenario_lib.Scenario, num_samples: int):
+    """``(T,)`` bool: samples counted for the false-alarm rate."""
+    onset, end = scenario_lib.maneuver_window(scen)
+    samples = jnp.arange(1, num_samples + 1, dtype=jnp.int32)
+    straight = (samples < onset) | (samples >= end + FALSE_ALARM_SETTLE)
+    return straight & (samples >= FALSE_ALARM_START)
+
+
+def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES):
+    """Reference summary of one trajectory from its full histories.
+
+    Args:
+        truth: :class:`jaxtma.scenario.Truth` ``(T, ...)``.
+        estimates: :class:`jaxtma.ukf.Estimates` ``(T, ...)``.
+        info: :class:`jaxtma.ukf.StepInfo` ``(T, ...)``.
+        scen: the trajectory's :class:`jaxtma.scenario.Scenario`.
+        temperatures: 3 soft-violation temperatures.
+
+    Returns:
+        :class:`TrajectorySummary`.
+    """
+    T = truth.state.shape[0]
+    dtype = estimates.x.dtype
+    samples = jnp.arange(1, T + 1, dtype=jnp.int32)
+    err = metrics.errors(truth.state, estimates.x)
+    k0 = first_counted_sample(scen)
+    conv = metrics.convergence(err, k0)
+    temps = jnp.asarray(temperatures, dtype)
+    soft = metrics.soft_convergence(err, k0, temps)
+
+    counted = info.initialised & (samples >= FIRST_UPDATE_SAMPLE)
+    pos_rmse, vel_rmse = metrics.rmse(truth.state, estimates.x, counted)
+    n_fused = jnp.sum(info.fused.astype(jnp.int32))
+    mean_nis = jnp.sum(jnp.where(info.fused, info.nis, 0.0)) / jnp.maximum(n_fused, 1)
+
+    gate_on = info.gate > 0.5
+    onset, _ = scenario_lib.maneuver_window(scen)
+    after = gate_on & (samples >= onset)
+    first = jnp.min(jnp.where(after, samples, T + 1))
+    detected = scenario_lib.has_maneuver(scen) & (first <= T)
+    delay = jnp.where(detected, first - onset, 0).astype(jnp.int32)
+
+    fa_mask = false_alarm_mask(scen, T)
+    nonfinite = jnp.sum(~jnp.isfinite(estimates.x)) + jnp.sum(~jnp.isfinite(estimates.P))
+    return TrajectorySummary(
+        convergence_sample=conv.sample,
+        converged=conv.converged,
+        k0=k0,
+        soft_convergence=soft.astype(dtype),
+        position_rmse=pos_rmse,
+        velocity_rmse=vel_rmse,
+        mean_nis=mean_nis.astype(dtype),
+        gate_fraction=jnp.mean(info.gate).astype(dtype),
+        detection_delay=delay,
+        detected=detected,
+        false_alarms=jnp.sum((gate_on & fa_mask).astype(jnp.int32)),
+        false_alarm_samples=jnp.sum(fa_mask.astype(jnp.int32)),
+        repairs=jnp.sum(info.repaired.astype(jnp.int32)),
+        nonfinite=nonfinite.astype(jnp.int32),
+    )
+
