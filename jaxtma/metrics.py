@@ -124,14 +124,22 @@ def violation_logits(err: Errors, temperatures, bounds=BOUNDS):
     )
 
 
-def soft_convergence_sample(log_survival, k0):
+def soft_convergence_sample(log_survival, k0, horizon=None):
     """Soft convergence sample from per-sample ``log(1 - p_k)`` ``(T,)``.
 
     ``T_soft = k0 + sum_{k >= k0} (1 - exp(sum_{j >= k} log(1 - p_j)))``.
+
+    Args:
+        log_survival: ``(T,)`` ``log(1 - p_k)``.
+        k0: first counted sample.
+        horizon: optional number of samples counted from ``k0`` (samples ``k0 .. k0+horizon-1``);
+            bounding it limits the upward bias from residual violation probability in the tail.
     """
     T = log_survival.shape[-1]
     samples = jnp.arange(1, T + 1)
     counted = samples >= k0
+    if horizon is not None:
+        counted = counted & (samples < k0 + horizon)
     log_surv = jnp.where(counted, log_survival, 0.0)
     tail = jnp.flip(jnp.cumsum(jnp.flip(log_surv, -1), axis=-1), -1)
     # -expm1 keeps precision where the tail survival is close to one.
@@ -139,7 +147,7 @@ def soft_convergence_sample(log_survival, k0):
     return k0 + jnp.sum(contrib, axis=-1)
 
 
-def soft_convergence(err: Errors, k0, temperatures, bounds=BOUNDS):
+def soft_convergence(err: Errors, k0, temperatures, bounds=BOUNDS, horizon=None):
     """Soft convergence samples ``(4,)`` (course, speed, elevation, total).
 
     Each per-quantity violation probability is ``sigmoid(logit)``; the total's survival is the
@@ -148,7 +156,9 @@ def soft_convergence(err: Errors, k0, temperatures, bounds=BOUNDS):
     logits = violation_logits(err, temperatures, bounds)
     log_surv = jax.nn.log_sigmoid(-logits)  # log(1 - sigmoid(logit)), stable
     log_surv = jnp.concatenate([log_surv, jnp.sum(log_surv, axis=-1, keepdims=True)], axis=-1)
-    return jax.vmap(soft_convergence_sample, in_axes=(-1, None), out_axes=-1)(log_surv, k0)
+    return jax.vmap(soft_convergence_sample, in_axes=(-1, None, None), out_axes=-1)(
+        log_surv, k0, horizon
+    )
 
 
 def rmse(true_state, estimated_state, mask=None, axis=0):

@@ -16,7 +16,8 @@ __all__ = ["run_one", "trajectory_keys", "run_batch"]
 
 
 def run_one(key, scen, params: FilterParams, config: FilterConfig, num_samples: int,
-            temperatures=summary.DEFAULT_TEMPERATURES, return_history: bool = False):
+            temperatures=summary.DEFAULT_TEMPERATURES, return_history: bool = False,
+            horizon=None):
     """Simulate and filter one trajectory with the reference UKF.
 
     Returns:
@@ -25,7 +26,7 @@ def run_one(key, scen, params: FilterParams, config: FilterConfig, num_samples: 
     """
     truth, meas = scenario_lib.simulate(key, scen, num_samples)
     est, info = ukf.run_filter(params, meas, config)
-    result = summary.summarise(truth, est, info, scen, temperatures)
+    result = summary.summarise(truth, est, info, scen, temperatures, horizon)
     if return_history:
         return result, (truth, meas, est, info)
     return result

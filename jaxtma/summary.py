@@ -96,7 +96,7 @@ def false_alarm_mask(scen: scenario_lib.Scenario, num_samples: int):
     return straight & (samples >= FALSE_ALARM_START)
 
 
-def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES):
+def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES, horizon=None):
     """Reference summary of one trajectory from its full histories.
 
     Args:
@@ -104,7 +104,8 @@ def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES):
         estimates: :class:`jaxtma.ukf.Estimates` ``(T, ...)``.
         info: :class:`jaxtma.ukf.StepInfo` ``(T, ...)``.
         scen: the trajectory's :class:`jaxtma.scenario.Scenario`.
-        temperatures: 3 soft-violation temperatures.
+        temperatures: 3 soft-violation temperatures (traced array is fine).
+        horizon: optional bound on the samples counted by the soft convergence (from k0).
 
     Returns:
         :class:`TrajectorySummary`.
@@ -116,7 +117,7 @@ def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES):
     k0 = first_counted_sample(scen)
     conv = metrics.convergence(err, k0)
     temps = jnp.asarray(temperatures, dtype)
-    soft = metrics.soft_convergence(err, k0, temps)
+    soft = metrics.soft_convergence(err, k0, temps, horizon=horizon)
 
     counted = info.initialised & (samples >= FIRST_UPDATE_SAMPLE)
     pos_rmse, vel_rmse = metrics.rmse(truth.state, estimates.x, counted)
