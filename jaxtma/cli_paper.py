@@ -1,0 +1,174 @@
+"""``jaxtma paper``: reproduce the paper's Tables 3 and 5 and Figures 5-12.
+
+Prints a table beside the paper's (paper value, this single run, Monte Carlo median, 10th and
+90th percentiles, fraction converged), writes PNG figures into ``--out`` and, with ``--json``,
+the numbers as JSON. float64 unless ``--dtype float32``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+FIGURES = {
+    1: {"paths": 5, "speed": 6, "course": 7, "elevation": 8},
+    2: {"paths": 9, "speed": 10, "course": 11, "elevation": 12},
+}
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--runs", type=int, default=1000,
+                        help="Monte Carlo runs per scenario (default 1000)")
+    parser.add_argument("--samples", type=int, default=600, help="run length (default 600)")
+    parser.add_argument("--out", default="paper_out", help="output folder for figures")
+    parser.add_argument("--json", dest="json_path", default=None, help="write results as JSON")
+    parser.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    parser.add_argument("--params", default=None,
+                        help="filter settings JSON (as written by `jaxtma tune`)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+
+def _progress(scenario_id, done, total):
+    print(f"\r  scenario {scenario_id}: Monte Carlo {done}/{total} runs", end="", file=sys.stderr,
+          flush=True)
+    if done == total:
+        print(file=sys.stderr)
+
+
+def _fmt(value):
+    if value is None:
+        return "n/c"
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return str(value)
+
+
+def format_table(record) -> str:
+    mc = record["monte_carlo"]
+    title = ("Table 3 - scenario 1, non-manoeuvring" if record["id"] == 1
+             else "Table 5 - scenario 2, manoeuvring (turn at sample 300)")
+    lines = [f"{title}: convergence sample", "",
+             f"{'quantity':<10} {'paper':>6} {'single':>7} {'MC median':>10} {'MC p10':>7} "
+             f"{'MC p90':>7} {'converged':>10}"]
+    for key in ("course", "speed", "elevation", "total"):
+        lines.append(
+            f"{key:<10} {record['paper'][key]:>6} {_fmt(record['single_run'][key]):>7} "
+            f"{_fmt(mc['median'][key]):>10} {_fmt(mc['p10'][key]):>7} {_fmt(mc['p90'][key]):>7} "
+            f"{mc['fraction_converged'][key]:>10.3f}")
+    lines.append(f"({mc['runs']} Monte Carlo runs; n/c = not converged by the last sample; "
+                 f"gate on {100 * mc['gate_fraction']:.2f} % of samples; "
+                 f"{mc['covariance_repairs']} covariance repairs; "
+                 f"{mc['nonfinite_values']} non-finite values)")
+    return "\n".join(lines)
+
+
+def _figures(result, out_dir, runs):
+    from jaxtma import plots
+
+    sid = result.scenario_id
+    numbers = FIGURES[sid]
+    truth = result.single_truth
+    est_target = result.single_estimate[:, 3:] + truth.observer_position
+    est_target = np.where(result.single_initialised[:, None], est_target, np.nan)
+    onset = result.onset
+    written = []
+    label = f"scenario {sid}"
+    fig = plots.paths_figure(truth.target_position, est_target, truth.observer_position,
+                             f"Fig. {numbers['paths']}: true and estimated target paths, {label}",
+                             onset_index=None if onset is None else onset - 1)
+    written.append(plots.save(fig, os.path.join(out_dir, f"fig{numbers['paths']:02d}_paths_"
+                                                         f"scenario{sid}.png")))
+    k0 = 3 if onset is None else onset
+    specs = (("speed", 1, 1.0, "speed error (m/s)"), ("course", 0, 3.0, "course error (deg)"),
+             ("elevation", 2, 1.0, "elevation error (deg)"))
+    for name, col, bound, ylabel in specs:
+        p5, p50, p95 = (result.mc_error_percentiles[i, :, col] for i in range(3))
+        fig = plots.error_figure(
+            result.single_errors[:, col], p50, p5, p95, bound, ylabel,
+            f"Fig. {numbers[name]}: {name} error, {label}", k0=k0, onset=onset, runs=runs)
+        written.append(plots.save(fig, os.path.join(
+            out_dir, f"fig{numbers[name]:02d}_{name}_error_scenario{sid}.png")))
+    return written
+
+
+def main(args) -> int:
+    if args.runs < 1 or args.runs > 10_000_000:
+        print(f"jaxtma paper: --runs = {args.runs} is out of range: allowed [1, 10000000]",
+              file=sys.stderr)
+        return 2
+    if args.samples < 320 or args.samples > 100_000:
+        print(f"jaxtma paper: --samples = {args.samples} is out of range: allowed [320, 100000] "
+              "(scenario 2 turns at sample 300-312)", file=sys.stderr)
+        return 2
+    import jax
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from jaxtma import paper
+    from jaxtma.params import FilterConfig, make_params
+
+    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    if args.params:
+        from jaxtma import io
+
+        try:
+            params, config = io.load_params(args.params)
+        except (OSError, ValueError) as exc:
+            print(f"jaxtma paper: {exc}", file=sys.stderr)
+            return 2
+    else:
+        params, config = make_params(dtype=dtype), FilterConfig()
+    start = time.perf_counter()
+    print(f"jaxtma paper: scenarios 1 and 2, single run + {args.runs} Monte Carlo runs each, "
+          f"{args.samples} samples, {args.dtype}", file=sys.stderr)
+    results = paper.reproduce(params, config, seed=args.seed, runs=args.runs,
+                              num_samples=args.samples, dtype=dtype, progress=_progress)
+    records = [paper.table_row(r) for r in results]
+    for record in records:
+        print()
+        print(format_table(record))
+    written = []
+    if not args.no_figures:
+        os.makedirs(args.out, exist_ok=True)
+        for r in results:
+            written += _figures(r, args.out, args.runs)
+        print(f"\nfigures: {len(written)} PNG files in {args.out}/")
+    if args.json_path:
+        config_record = {
+            "seed": args.seed, "runs": args.runs, "samples": args.samples, "dtype": args.dtype,
+            "filter": {k: float(v) for k, v in params._asdict().items()},
+            "filter_units": "SI and radians (sigma_bearing, sigma_elevation in rad)",
+            "filter_config": config._asdict(),
+            "scenarios": {
+                str(r.scenario_id): _scenario_record(r.scenario_id) for r in results
+            },
+            "acceptance": {"course_deg": 3.0, "speed_mps": 1.0, "elevation_deg": 1.0},
+            "wall_time_s": round(time.perf_counter() - start, 2),
+        }
+        payload = {"scenarios": records, "config": config_record}
+        with open(args.json_path, "w") as fh:
+            json.dump(payload, fh, indent=2)
+        print(f"results: {args.json_path}")
+    print(f"done in {time.perf_counter() - start:.1f} s", file=sys.stderr)
+    return 0
+
+
+def _scenario_record(sid):
+    from jaxtma import scenario as scenario_lib
+
+    scen = (scenario_lib.scenario1 if sid == 1 else scenario_lib.scenario2)()
+    out = {}
+    for name, value in scen._asdict().items():
+        arr = np.asarray(value)
+        out[name] = arr.tolist() if arr.ndim else (int(arr) if arr.dtype.kind == "i"
+                                                   else float(arr))
+    out["units"] = "SI and radians; onsets are sample numbers (2**30 = none)"
+    return out

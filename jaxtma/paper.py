@@ -1,0 +1,185 @@
+"""The paper's experiment: scenarios 1 and 2 as a single run and as a Monte Carlo.
+
+:func:`reproduce` returns, per scenario, the single run's convergence samples and error
+histories, and the Monte Carlo distribution of convergence samples and per-sample error
+percentiles. The CLI (``jaxtma paper``) prints, plots and writes it.
+
+Choices:
+
+* The single run uses the key ``fold_in(PRNGKey(seed), 0)``; the Monte Carlo's trajectory ``i``
+  uses ``fold_in(fold_in(PRNGKey(seed), 1), i)``, so the single run is not one of the Monte Carlo
+  runs and neither depends on the run count.
+* Percentiles of convergence samples treat censored runs as +infinity; a percentile that
+  falls among censored runs is ``None`` (JSON ``null``).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtma import metrics, montecarlo, scenario as scenario_lib
+from jaxtma.params import FilterConfig, FilterParams
+
+__all__ = [
+    "PAPER_TABLES",
+    "ScenarioResult",
+    "censored_percentile",
+    "reproduce_scenario",
+    "reproduce",
+]
+
+#: The paper's Tables 3 and 5 (absolute sample numbers).
+PAPER_TABLES = {
+    1: {"course": 28, "speed": 25, "elevation": 3, "total": 28},
+    2: {"course": 348, "speed": 313, "elevation": 313, "total": 348},
+}
+KEYS = ("course", "speed", "elevation", "total")
+
+
+class ScenarioResult(NamedTuple):
+    """Everything reported for one scenario (numpy arrays, user units for errors: deg, m/s)."""
+
+    scenario_id: int
+    maneuvering: bool
+    onset: int | None
+    single_sample: np.ndarray  # (4,) int
+    single_converged: np.ndarray  # (4,) bool
+    single_errors: np.ndarray  # (T, 3) course deg, speed m/s, elevation deg
+    single_truth: scenario_lib.Truth
+    single_estimate: np.ndarray  # (T, 6)
+    single_initialised: np.ndarray  # (T,)
+    mc_sample: np.ndarray  # (N, 4)
+    mc_converged: np.ndarray  # (N, 4)
+    mc_error_percentiles: np.ndarray  # (3 [5, 50, 95], T, 3)
+    mc_gate_fraction: float
+    mc_repairs: int
+    mc_nonfinite: int
+    wall_time_s: float
+
+
+def censored_percentile(samples, converged, q):
+    """Percentile ``q`` (0-100) of convergence samples with censored runs at +infinity.
+
+    Uses the "lower" order statistic, so the result is an observed sample number. Returns
+    ``None`` where it falls among censored runs or there are no runs.
+    """
+    samples = np.asarray(samples, dtype=float)
+    converged = np.asarray(converged, dtype=bool)
+    if samples.size == 0:
+        return None
+    values = np.where(converged, samples, np.inf)
+    value = np.percentile(values, q, method="lower")
+    return None if not np.isfinite(value) else int(value)
+
+
+def _errors_user_units(err: metrics.Errors):
+    return np.stack(
+        [np.degrees(np.asarray(err.course)), np.asarray(err.speed),
+         np.degrees(np.asarray(err.elevation))], axis=-1)
+
+
+def reproduce_scenario(scenario_id: int, params: FilterParams, config: FilterConfig, *,
+                       seed: int = 0, runs: int = 1000, num_samples: int = 600,
+                       dtype=jnp.float64, block_size: int = 1000, progress=None) -> ScenarioResult:
+    """Single run and Monte Carlo of the paper's scenario 1 or 2."""
+    if scenario_id not in (1, 2):
+        raise ValueError(f"scenario_id = {scenario_id!r}: allowed 1 or 2")
+    if runs < 1:
+        raise ValueError(f"runs = {runs!r} is out of range: allowed >= 1")
+    start = time.perf_counter()
+    scen = (scenario_lib.scenario1 if scenario_id == 1 else scenario_lib.scenario2)(dtype=dtype)
+    params = jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
+    base = jax.random.PRNGKey(seed)
+
+    single, (truth, _, est, info) = jax.jit(
+        lambda k, s, p: montecarlo.run_one(k, s, p, config, num_samples, return_history=True)
+    )(jax.random.fold_in(base, 0), scen, params)
+    single_err = metrics.errors(truth.state, est.x)
+
+    @jax.jit
+    def block(keys, scen, params):
+        def one(key):
+            res, (tr, _, es, inf) = montecarlo.run_one(key, scen, params, config, num_samples,
+                                                       return_history=True)
+            err = metrics.errors(tr.state, es.x)
+            return res, err, jnp.mean(inf.gate)
+
+        return jax.vmap(one)(keys)
+
+    mc_base = jax.random.fold_in(base, 1)
+    summaries, errs = [], []
+    block_size = max(1, min(block_size, runs))
+    for first in range(0, runs, block_size):
+        count = min(block_size, runs - first)
+        keys = montecarlo.trajectory_keys(mc_base, first, block_size)
+        res, err, _ = block(keys, scen, params)
+        summaries.append(jax.tree_util.tree_map(lambda a, c=count: np.asarray(a)[:c], res))
+        errs.append(_errors_user_units(err)[:count])
+        if progress is not None:
+            progress(first + count, runs)
+    mc = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *summaries)
+    errors_all = np.concatenate(errs)
+    pct = np.percentile(errors_all, [5, 50, 95], axis=0)
+
+    onset, _ = scenario_lib.maneuver_window(scen)
+    maneuvering = bool(scenario_lib.has_maneuver(scen))
+    return ScenarioResult(
+        scenario_id=scenario_id,
+        maneuvering=maneuvering,
+        onset=int(onset) if maneuvering else None,
+        single_sample=np.asarray(single.convergence_sample),
+        single_converged=np.asarray(single.converged),
+        single_errors=_errors_user_units(single_err),
+        single_truth=jax.tree_util.tree_map(np.asarray, truth),
+        single_estimate=np.asarray(est.x),
+        single_initialised=np.asarray(info.initialised),
+        mc_sample=np.asarray(mc.convergence_sample),
+        mc_converged=np.asarray(mc.converged),
+        mc_error_percentiles=pct,
+        mc_gate_fraction=float(np.mean(mc.gate_fraction)),
+        mc_repairs=int(np.sum(mc.repairs)),
+        mc_nonfinite=int(np.sum(mc.nonfinite)),
+        wall_time_s=time.perf_counter() - start,
+    )
+
+
+def table_row(result: ScenarioResult) -> dict:
+    """The JSON record of one scenario (shape fixed by the issue)."""
+
+    def by_key(values):
+        return {k: values[i] for i, k in enumerate(KEYS)}
+
+    single = [int(s) if c else None for s, c in zip(result.single_sample, result.single_converged)]
+    mc = {"runs": int(result.mc_sample.shape[0])}
+    for name, q in (("median", 50), ("p10", 10), ("p90", 90)):
+        mc[name] = by_key([censored_percentile(result.mc_sample[:, i], result.mc_converged[:, i], q)
+                           for i in range(4)])
+    mc["fraction_converged"] = by_key([float(np.mean(result.mc_converged[:, i]))
+                                       for i in range(4)])
+    mc["gate_fraction"] = result.mc_gate_fraction
+    mc["covariance_repairs"] = result.mc_repairs
+    mc["nonfinite_values"] = result.mc_nonfinite
+    return {
+        "id": result.scenario_id,
+        "maneuvering": result.maneuvering,
+        "paper": PAPER_TABLES[result.scenario_id],
+        "single_run": by_key(single),
+        "monte_carlo": mc,
+    }
+
+
+def reproduce(params: FilterParams, config: FilterConfig, *, seed=0, runs=1000,
+              num_samples=600, dtype=jnp.float64, progress=None):
+    """Both scenarios; returns a list of :class:`ScenarioResult`."""
+    results = []
+    for sid in (1, 2):
+        cb = None if progress is None else (lambda d, n, s=sid: progress(s, d, n))
+        results.append(reproduce_scenario(sid, params, config, seed=seed, runs=runs,
+                                          num_samples=num_samples, dtype=dtype, progress=cb))
+    return results
+
