@@ -16,13 +16,15 @@ Choices:
 from __future__ import annotations
 
 import time
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtma import metrics, montecarlo, scenario as scenario_lib
+from jaxtma import metrics, montecarlo
+from jaxtma import scenario as scenario_lib
 from jaxtma.params import FilterConfig, FilterParams
 
 __all__ = [
@@ -65,22 +67,44 @@ class ScenarioResult(NamedTuple):
 def censored_percentile(samples, converged, q):
     """Percentile ``q`` (0-100) of convergence samples with censored runs at +infinity.
 
-    Uses the "lower" order statistic, so the result is an observed sample number. Returns
-    ``None`` where it falls among censored runs or there are no runs.
+    Linear interpolation between order statistics (numpy's default). Returns ``None`` where
+    the percentile depends on a censored run (its sample number is unknown, only > K), or
+    there are no runs; integral results are returned as ``int``.
     """
     samples = np.asarray(samples, dtype=float)
     converged = np.asarray(converged, dtype=bool)
     if samples.size == 0:
         return None
-    values = np.where(converged, samples, np.inf)
-    value = np.percentile(values, q, method="lower")
-    return None if not np.isfinite(value) else int(value)
+    values = np.sort(np.where(converged, samples, np.inf))
+    position = q / 100.0 * (values.size - 1)
+    lo, hi = int(np.floor(position)), int(np.ceil(position))
+    frac = position - lo
+    if not np.isfinite(values[lo]) or (frac > 0 and not np.isfinite(values[hi])):
+        return None
+    value = float(values[lo] + frac * (values[hi] - values[lo])) if frac > 0 else float(values[lo])
+    return int(value) if value.is_integer() else value
 
 
 def _errors_user_units(err: metrics.Errors):
     return np.stack(
         [np.degrees(np.asarray(err.course)), np.asarray(err.speed),
          np.degrees(np.asarray(err.elevation))], axis=-1)
+
+
+@partial(jax.jit, static_argnums=(3, 4))
+def _single_run(key, scen, params, config, num_samples):
+    return montecarlo.run_one(key, scen, params, config, num_samples, return_history=True)
+
+
+@partial(jax.jit, static_argnums=(3, 4))
+def _mc_block(keys, scen, params, config, num_samples):
+    # Scenario and params are traced: both scenarios share one compiled block.
+    def one(key):
+        res, (truth, _, est, _) = montecarlo.run_one(key, scen, params, config, num_samples,
+                                                     return_history=True)
+        return res, metrics.errors(truth.state, est.x)
+
+    return jax.vmap(one)(keys)
 
 
 def reproduce_scenario(scenario_id: int, params: FilterParams, config: FilterConfig, *,
@@ -96,20 +120,9 @@ def reproduce_scenario(scenario_id: int, params: FilterParams, config: FilterCon
     params = jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
     base = jax.random.PRNGKey(seed)
 
-    single, (truth, _, est, info) = jax.jit(
-        lambda k, s, p: montecarlo.run_one(k, s, p, config, num_samples, return_history=True)
-    )(jax.random.fold_in(base, 0), scen, params)
+    single, (truth, _, est, info) = _single_run(jax.random.fold_in(base, 0), scen, params,
+                                                config, num_samples)
     single_err = metrics.errors(truth.state, est.x)
-
-    @jax.jit
-    def block(keys, scen, params):
-        def one(key):
-            res, (tr, _, es, inf) = montecarlo.run_one(key, scen, params, config, num_samples,
-                                                       return_history=True)
-            err = metrics.errors(tr.state, es.x)
-            return res, err, jnp.mean(inf.gate)
-
-        return jax.vmap(one)(keys)
 
     mc_base = jax.random.fold_in(base, 1)
     summaries, errs = [], []
@@ -117,7 +130,7 @@ def reproduce_scenario(scenario_id: int, params: FilterParams, config: FilterCon
     for first in range(0, runs, block_size):
         count = min(block_size, runs - first)
         keys = montecarlo.trajectory_keys(mc_base, first, block_size)
-        res, err, _ = block(keys, scen, params)
+        res, err = _mc_block(keys, scen, params, config, num_samples)
         summaries.append(jax.tree_util.tree_map(lambda a, c=count: np.asarray(a)[:c], res))
         errs.append(_errors_user_units(err)[:count])
         if progress is not None:
@@ -154,7 +167,8 @@ def table_row(result: ScenarioResult) -> dict:
     def by_key(values):
         return {k: values[i] for i, k in enumerate(KEYS)}
 
-    single = [int(s) if c else None for s, c in zip(result.single_sample, result.single_converged)]
+    single = [int(s) if c else None
+              for s, c in zip(result.single_sample, result.single_converged, strict=True)]
     mc = {"runs": int(result.mc_sample.shape[0])}
     for name, q in (("median", 50), ("p10", 10), ("p90", 90)):
         mc[name] = by_key([censored_percentile(result.mc_sample[:, i], result.mc_converged[:, i], q)

@@ -86,7 +86,9 @@ class FilterConfig(NamedTuple):
         if not (isinstance(self.window, int) and 1 <= self.window <= 1000):
             raise ValueError(f"window = {self.window!r} is out of range: allowed integer [1, 1000]")
         if not (isinstance(self.min_on, int) and 0 <= self.min_on <= 10000):
-            raise ValueError(f"min_on = {self.min_on!r} is out of range: allowed integer [0, 10000]")
+            raise ValueError(
+                f"min_on = {self.min_on!r} is out of range: allowed integer [0, 10000]"
+            )
         return self
 
 

@@ -157,7 +157,9 @@ def _check(name, value, low, high, unit, *, low_open=False, high_open=False):
     if not math.isfinite(v) or bad_low or bad_high:
         lb = "(" if low_open else "["
         hb = ")" if high_open else "]"
-        raise ValueError(f"{name} = {value!r} is out of range: allowed {lb}{low}, {high}{hb} {unit}")
+        raise ValueError(
+            f"{name} = {value!r} is out of range: allowed {lb}{low}, {high}{hb} {unit}"
+        )
     return v
 
 
@@ -220,7 +222,9 @@ def make_scenario(
     if maneuver_onset is None:
         maneuver_onset = NO_MANEUVER
     elif int(maneuver_onset) < 1:
-        raise ValueError(f"maneuver_onset = {maneuver_onset} is out of range: allowed >= 1 (sample)")
+        raise ValueError(
+            f"maneuver_onset = {maneuver_onset} is out of range: allowed >= 1 (sample)"
+        )
     if observer_turn_onset is None:
         observer_turn_onset = NO_MANEUVER
     elif int(observer_turn_onset) < 1:

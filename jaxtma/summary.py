@@ -28,7 +28,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxtma import metrics, scenario as scenario_lib
+from jaxtma import metrics
+from jaxtma import scenario as scenario_lib
 
 __all__ = [
     "TrajectorySummary",

@@ -1,0 +1,109 @@
+"""Tests of the paper experiment (jaxtma.paper) and the `jaxtma paper` command."""
+
+import json
+import os
+
+import chex
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtma import cli, paper
+from jaxtma.params import FilterConfig, make_params
+
+
+def test_censored_percentile_counts_censored_runs_as_infinite():
+    samples = np.array([10, 20, 30, 40, 601])
+    converged = np.array([True, True, True, True, False])
+    assert paper.censored_percentile(samples, converged, 50) == 30
+    assert paper.censored_percentile(samples, converged, 0) == 10
+    # The 90th percentile lands on the censored run: it has no number.
+    assert paper.censored_percentile(samples, converged, 90) is None
+    assert paper.censored_percentile(samples[:0], converged[:0], 50) is None
+
+
+def test_censored_percentile_ignores_value_of_censored_sample():
+    a = paper.censored_percentile([5, 6, 1000], [True, True, False], 50)
+    b = paper.censored_percentile([5, 6, 7], [True, True, False], 50)
+    assert a == b == 6
+    # Interpolation between two converged runs is kept; next to a censored one it is not.
+    assert paper.censored_percentile([5, 6, 9, 9], [True] * 4, 50) == 7.5
+    assert paper.censored_percentile([5, 6, 9, 9], [True, True, False, False], 50) is None
+
+
+def test_reproduce_scenario_shapes_and_single_run_consistency():
+    result = paper.reproduce_scenario(2, make_params(), FilterConfig(), seed=3, runs=6,
+                                      num_samples=330)
+    chex.assert_shape(result.mc_sample, (6, 4))
+    chex.assert_shape(result.mc_error_percentiles, (3, 330, 3))
+    chex.assert_shape(result.single_errors, (330, 3))
+    assert result.maneuvering and result.onset == 300
+    # Percentile bands are ordered.
+    p5, p50, p95 = result.mc_error_percentiles
+    assert np.all(p5 <= p50 + 1e-12) and np.all(p50 <= p95 + 1e-12)
+    # The total is the union: never earlier than any single quantity where all converged.
+    conv = result.mc_converged.all(axis=1)
+    assert np.all(result.mc_sample[conv, 3] == result.mc_sample[conv, :3].max(axis=1))
+    # k0 for the manoeuvring scenario is the onset.
+    assert np.all(result.mc_sample >= 300)
+    assert result.mc_nonfinite == 0
+
+
+def test_table_row_json_shape():
+    result = paper.reproduce_scenario(1, make_params(), FilterConfig(), seed=0, runs=4,
+                                      num_samples=330)
+    row = paper.table_row(result)
+    assert row["id"] == 1 and row["maneuvering"] is False
+    assert row["paper"] == {"course": 28, "speed": 25, "elevation": 3, "total": 28}
+    for key in ("median", "p10", "p90", "fraction_converged"):
+        assert set(row["monte_carlo"][key]) == {"course", "speed", "elevation", "total"}
+    assert row["monte_carlo"]["runs"] == 4
+    json.dumps(row)  # plain JSON types only
+
+
+def test_paper_command_writes_table_figures_and_json(tmp_path, capsys):
+    out = tmp_path / "figs"
+    path = tmp_path / "results.json"
+    rc = cli.main(["paper", "--runs", "5", "--samples", "330", "--out", str(out), "--json",
+                   str(path), "--seed", "1"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "Table 3" in printed and "Table 5" in printed and "MC median" in printed
+    pngs = sorted(os.listdir(out))
+    assert len(pngs) == 8 and all(p.endswith(".png") for p in pngs)
+    assert any(p.startswith("fig05_") for p in pngs) and any(p.startswith("fig12_") for p in pngs)
+    data = json.loads(path.read_text())
+    assert [s["id"] for s in data["scenarios"]] == [1, 2]
+    assert data["scenarios"][1]["maneuvering"] is True
+    assert data["config"]["runs"] == 5 and data["config"]["dtype"] == "float64"
+    assert data["config"]["filter"]["fudge"] == 10.0
+    for s in data["scenarios"]:
+        for v in s["single_run"].values():
+            assert v is None or (isinstance(v, int) and v >= 3)
+
+
+def test_paper_command_rejects_bad_runs(capsys):
+    assert cli.main(["paper", "--runs", "0"]) == 2
+    assert "--runs" in capsys.readouterr().err
+
+
+def test_paper_float32_smoke():
+    params = make_params(dtype=jnp.float32)
+    result = paper.reproduce_scenario(1, params, FilterConfig(), seed=0, runs=3, num_samples=330,
+                                      dtype=jnp.float32)
+    assert result.mc_nonfinite == 0
+    assert result.single_estimate.dtype == np.float32
+    assert np.all(result.mc_converged[:, 3])
+
+
+@pytest.mark.parametrize("sid", [1, 2])
+def test_default_filter_converges_near_paper(sid):
+    """Small Monte Carlo: medians in the documented neighbourhood of the paper's tables."""
+    result = paper.reproduce_scenario(sid, make_params(), FilterConfig(), seed=11, runs=48,
+                                      num_samples=600)
+    median = paper.censored_percentile(result.mc_sample[:, 3], result.mc_converged[:, 3], 50)
+    if sid == 1:
+        assert 28 * 0.6 <= median <= 28 * 1.4
+    else:
+        assert 300 < median <= 400
+    assert result.mc_converged[:, 3].mean() >= 0.95
