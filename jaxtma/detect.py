@@ -158,7 +158,8 @@ def gate_value(statistic, full, threshold, temperature, gate: str):
         g = hard
     else:
         soft = jax.nn.sigmoid((statistic - threshold) / temperature)
-        g = soft if gate == "soft" else hard + soft - jax.lax.stop_gradient(soft)
+        # Parenthesised so that the forward value is exactly ``hard``: (s - s) is 0 exactly.
+        g = soft if gate == "soft" else hard + (soft - jax.lax.stop_gradient(soft))
     return jnp.where(full, g, jnp.zeros_like(g))
 
 

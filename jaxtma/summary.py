@@ -145,9 +145,10 @@ def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES, h
         gate_fraction=jnp.mean(info.gate).astype(dtype),
         detection_delay=delay,
         detected=detected,
-        false_alarms=jnp.sum((gate_on & fa_mask).astype(jnp.int32)),
-        false_alarm_samples=jnp.sum(fa_mask.astype(jnp.int32)),
-        repairs=jnp.sum(info.repaired.astype(jnp.int32)),
+        # dtype=int32: a plain sum of int32 is int64 under x64, against the documented int32.
+        false_alarms=jnp.sum(gate_on & fa_mask, dtype=jnp.int32),
+        false_alarm_samples=jnp.sum(fa_mask, dtype=jnp.int32),
+        repairs=jnp.sum(info.repaired, dtype=jnp.int32),
         nonfinite=nonfinite.astype(jnp.int32),
     )
 

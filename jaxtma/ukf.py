@@ -58,6 +58,7 @@ __all__ = [
     "update",
     "initial_state",
     "run_filter",
+    "make_filter",
 ]
 
 N = models.STATE_DIM
@@ -241,7 +242,8 @@ def _two_point(r1, P1, r2, P2, observer_displacement, dt):
     return x, _symmetrise(P)
 
 
-def _filter_step(params: FilterParams, config: FilterConfig, state: FilterState, inputs):
+def _filter_step(params: FilterParams, config: FilterConfig, state: FilterState, inputs,
+                 update_fn=update):
     time, z, observer = inputs
     dtype = state.x.dtype
     valid = jnp.all(jnp.isfinite(z))
@@ -258,7 +260,7 @@ def _filter_step(params: FilterParams, config: FilterConfig, state: FilterState,
     dt = jnp.where(running, time - state.time, jnp.ones((), dtype))
     q_mult = detect.process_noise_multiplier(state.gate, params.fudge)
     x_pred, P_pred = predict(x_run, P_run, dt, observer - state.observer, params.sigma_w, q_mult)
-    x_upd, P_upd, nu, Pyy, repaired = update(x_pred, P_pred, safe_z, params)
+    x_upd, P_upd, nu, Pyy, repaired = update_fn(x_pred, P_pred, safe_z, params)
 
     # Initialisation branch (second valid sample).
     R = models.measurement_noise(params.sigma_range, params.sigma_bearing, params.sigma_elevation)
@@ -350,6 +352,46 @@ def _initial_carry(dtype, window: int) -> FilterState:
     )
 
 
+def make_filter(update_fn):
+    """A ``run_filter`` with another measurement update in the same scan step.
+
+    Everything but the update (initialisation, prediction, NaN handling, uneven intervals, the
+    detector and its gates) is this module's; the EKF baseline uses it.
+
+    Args:
+        update_fn: ``(x_pred (6,), P_pred (6, 6), z (3,), params) -> (x_new, P_new,
+            innovation (3,), Pyy (3, 3), repaired)``, with the semantics of :func:`update`
+            (wrapped bearing innovation, ``Pyy`` including R).
+
+    Returns:
+        A function with the signature and outputs of :func:`run_filter`.
+    """
+
+    def run(
+        params: FilterParams,
+        measurements: Measurements,
+        config: FilterConfig = FilterConfig(),
+    ) -> tuple[Estimates, StepInfo]:
+        config.validate()  # an unknown detector/gate must raise, not silently run another
+        dtype = measurements.z.dtype
+        params = jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
+        carry = _initial_carry(dtype, config.window)
+
+        def step(state, inputs):
+            return _filter_step(params, config, state, inputs, update_fn)
+
+        _, (estimates, info) = jax.lax.scan(
+            step, carry, (measurements.time.astype(dtype), measurements.z,
+                          measurements.observer_position.astype(dtype))
+        )
+        return estimates, info
+
+    return run
+
+
+_run_ukf = make_filter(update)
+
+
 def run_filter(
     params: FilterParams,
     measurements: Measurements,
@@ -367,15 +409,4 @@ def run_filter(
         ``(Estimates, StepInfo)``, every leaf with leading axis ``T``. The dtype follows
         ``measurements.z``.
     """
-    dtype = measurements.z.dtype
-    params = jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
-    carry = _initial_carry(dtype, config.window)
-
-    def step(state, inputs):
-        return _filter_step(params, config, state, inputs)
-
-    _, (estimates, info) = jax.lax.scan(
-        step, carry, (measurements.time.astype(dtype), measurements.z,
-                      measurements.observer_position.astype(dtype))
-    )
-    return estimates, info
+    return _run_ukf(params, measurements, config)

@@ -1,0 +1,129 @@
+"""Tests of jaxtma.params: defaults, validation messages, pytree structure, dtypes."""
+
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import pytest
+
+from jaxtma import params
+from jaxtma.params import FilterConfig, FilterParams, make_params
+
+
+def test_defaults():
+    p = make_params()
+    assert isinstance(p, FilterParams)
+    assert float(p.fudge) == 10.0
+    assert float(p.threshold) == pytest.approx(30.578, abs=1e-3)
+    assert float(p.sigma_w) == params.DEFAULT_SIGMA_W == 0.04
+    assert float(p.gate_temperature) == 1.0
+    assert (float(p.alpha), float(p.beta), float(p.kappa)) == (0.5, 2.0, 0.0)
+    assert float(p.sigma_range) == 10.0
+    assert float(p.sigma_bearing) == pytest.approx(math.radians(0.33), rel=1e-15)
+    assert float(p.sigma_elevation) == pytest.approx(math.radians(0.33), rel=1e-15)
+    for leaf in jax.tree.leaves(p):
+        chex.assert_shape(leaf, ())
+        assert leaf.dtype == jnp.float64
+    assert len(jax.tree.leaves(p)) == 10
+
+
+def test_threshold_defaults_follow_detector_and_probability():
+    assert float(make_params(detector="bearing").threshold) == pytest.approx(15.086, abs=1e-3)
+    assert float(make_params(threshold_probability=0.95).threshold) == pytest.approx(
+        24.996, abs=1e-3
+    )
+    assert float(make_params(threshold_probability=0.9999).threshold) == pytest.approx(
+        44.263, abs=1e-3
+    )
+    assert float(make_params(detector="bearing", threshold_probability=0.95).threshold) == (
+        pytest.approx(11.070, abs=1e-3)
+    )
+    # Window of 1 bearing-only sample: chi2(1) 99 % = 2.5758^2.
+    assert float(make_params(detector="bearing", window=1).threshold) == pytest.approx(
+        2.5758293035489**2, rel=1e-9
+    )
+    # An explicit threshold wins.
+    assert float(make_params(threshold=12.5, detector="bearing").threshold) == 12.5
+
+
+def test_float32_params():
+    p = make_params(dtype=jnp.float32)
+    for leaf in jax.tree.leaves(p):
+        assert leaf.dtype == jnp.float32
+    assert float(p.threshold) == pytest.approx(30.578, abs=1e-3)
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("fudge", 0.5),
+        ("fudge", float("nan")),
+        ("fudge", 1e7),
+        ("threshold", -1.0),
+        ("threshold", 0.0),
+        ("threshold", float("inf")),
+        ("sigma_w", 0.0),
+        ("sigma_w", -0.1),
+        ("sigma_w", float("nan")),
+        ("gate_temperature", 0.0),
+        ("alpha", 0.0),
+        ("alpha", 11.0),
+        ("beta", -0.5),
+        ("beta", float("nan")),
+        ("kappa", -6.0),
+        ("kappa", 101.0),
+        ("sigma_range_m", 0.0),
+        ("sigma_bearing_deg", -1.0),
+        ("sigma_bearing_deg", 31.0),
+        ("sigma_elevation_deg", 0.0),
+    ],
+)
+def test_make_params_validation_names_field(field, value):
+    with pytest.raises(ValueError, match=field) as info:
+        make_params(**{field: value})
+    assert "allowed" in str(info.value)
+
+
+def test_make_params_bad_probability_and_detector():
+    with pytest.raises(ValueError, match="probability"):
+        make_params(threshold_probability=1.0)
+    with pytest.raises(ValueError, match="probability"):
+        make_params(threshold_probability=0.0)
+    with pytest.raises(ValueError, match="detector"):
+        make_params(detector="nope")
+
+
+def test_filter_config_defaults_and_validation():
+    c = FilterConfig()
+    assert (c.detector, c.gate, c.window, c.min_on) == ("full", "hard", 5, 0)
+    assert c.validate() is c
+    hash(c)  # static argument: must be hashable
+    assert FilterConfig(detector="bearing", gate="soft") == FilterConfig("bearing", "soft")
+    for kwargs, field in (
+        (dict(detector="both"), "detector"),
+        (dict(gate="sigmoid"), "gate"),
+        (dict(window=0), "window"),
+        (dict(window=2.5), "window"),
+        (dict(min_on=-1), "min_on"),
+    ):
+        with pytest.raises(ValueError, match=field):
+            FilterConfig(**kwargs).validate()
+    for ok in (
+        dict(detector="off"),
+        dict(gate="straight_through"),
+        dict(window=1),
+        dict(min_on=10),
+    ):
+        FilterConfig(**ok).validate()
+
+
+def test_params_are_a_pytree_for_vmap_and_grad():
+    p = make_params()
+    batch = jax.tree.map(lambda a: jnp.stack([a, 2 * a]), p)
+    out = jax.vmap(lambda q: q.sigma_w * q.fudge)(batch)
+    chex.assert_shape(out, (2,))
+    chex.assert_trees_all_close(out, jnp.array([0.4, 1.6]))
+    g = jax.grad(lambda q: q.sigma_w**2 * q.threshold)(p)
+    assert isinstance(g, FilterParams)
+    assert float(g.sigma_w) == pytest.approx(2 * 0.04 * float(p.threshold))
