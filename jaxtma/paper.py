@@ -10,7 +10,8 @@ Choices:
   uses ``fold_in(fold_in(PRNGKey(seed), 1), i)``, so the single run is not one of the Monte Carlo
   runs and neither depends on the run count.
 * Percentiles of convergence samples treat censored runs as +infinity; a percentile that
-  falls among censored runs is ``None`` (JSON ``null``).
+  depends on a censored run is ``None`` (JSON ``null``), see
+  :func:`jaxtma.montecarlo.censored_percentile`.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from jaxtma.params import FilterConfig, FilterParams
 __all__ = [
     "PAPER_TABLES",
     "ScenarioResult",
-    "censored_percentile",
+    "sample_percentile",
     "reproduce_scenario",
     "reproduce",
 ]
@@ -64,31 +65,21 @@ class ScenarioResult(NamedTuple):
     wall_time_s: float
 
 
-def censored_percentile(samples, converged, q):
-    """Percentile ``q`` (0-100) of convergence samples with censored runs at +infinity.
-
-    Linear interpolation between order statistics (numpy's default). Returns ``None`` where
-    the percentile depends on a censored run (its sample number is unknown, only > K), or
-    there are no runs; integral results are returned as ``int``.
-    """
-    samples = np.asarray(samples, dtype=float)
-    converged = np.asarray(converged, dtype=bool)
-    if samples.size == 0:
-        return None
-    values = np.sort(np.where(converged, samples, np.inf))
-    position = q / 100.0 * (values.size - 1)
-    lo, hi = int(np.floor(position)), int(np.ceil(position))
-    frac = position - lo
-    if not np.isfinite(values[lo]) or (frac > 0 and not np.isfinite(values[hi])):
-        return None
-    value = float(values[lo] + frac * (values[hi] - values[lo])) if frac > 0 else float(values[lo])
-    return int(value) if value.is_integer() else value
+def sample_percentile(samples, converged, q):
+    """:func:`jaxtma.montecarlo.censored_percentile`, as an ``int`` where it is integral."""
+    value = montecarlo.censored_percentile(samples, converged, q)
+    return int(value) if value is not None and float(value).is_integer() else value
 
 
 def _errors_user_units(err: metrics.Errors):
     return np.stack(
-        [np.degrees(np.asarray(err.course)), np.asarray(err.speed),
-         np.degrees(np.asarray(err.elevation))], axis=-1)
+        [
+            np.degrees(np.asarray(err.course)),
+            np.asarray(err.speed),
+            np.degrees(np.asarray(err.elevation)),
+        ],
+        axis=-1,
+    )
 
 
 @partial(jax.jit, static_argnums=(3, 4))
@@ -100,16 +91,26 @@ def _single_run(key, scen, params, config, num_samples):
 def _mc_block(keys, scen, params, config, num_samples):
     # Scenario and params are traced: both scenarios share one compiled block.
     def one(key):
-        res, (truth, _, est, _) = montecarlo.run_one(key, scen, params, config, num_samples,
-                                                     return_history=True)
+        res, (truth, _, est, _) = montecarlo.run_one(
+            key, scen, params, config, num_samples, return_history=True
+        )
         return res, metrics.errors(truth.state, est.x)
 
     return jax.vmap(one)(keys)
 
 
-def reproduce_scenario(scenario_id: int, params: FilterParams, config: FilterConfig, *,
-                       seed: int = 0, runs: int = 1000, num_samples: int = 600,
-                       dtype=jnp.float64, block_size: int = 1000, progress=None) -> ScenarioResult:
+def reproduce_scenario(
+    scenario_id: int,
+    params: FilterParams,
+    config: FilterConfig,
+    *,
+    seed: int = 0,
+    runs: int = 1000,
+    num_samples: int = 600,
+    dtype=jnp.float64,
+    block_size: int = 1000,
+    progress=None,
+) -> ScenarioResult:
     """Single run and Monte Carlo of the paper's scenario 1 or 2."""
     if scenario_id not in (1, 2):
         raise ValueError(f"scenario_id = {scenario_id!r}: allowed 1 or 2")
@@ -120,8 +121,9 @@ def reproduce_scenario(scenario_id: int, params: FilterParams, config: FilterCon
     params = jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
     base = jax.random.PRNGKey(seed)
 
-    single, (truth, _, est, info) = _single_run(jax.random.fold_in(base, 0), scen, params,
-                                                config, num_samples)
+    single, (truth, _, est, info) = _single_run(
+        jax.random.fold_in(base, 0), scen, params, config, num_samples
+    )
     single_err = metrics.errors(truth.state, est.x)
 
     mc_base = jax.random.fold_in(base, 1)
@@ -167,14 +169,19 @@ def table_row(result: ScenarioResult) -> dict:
     def by_key(values):
         return {k: values[i] for i, k in enumerate(KEYS)}
 
-    single = [int(s) if c else None
-              for s, c in zip(result.single_sample, result.single_converged, strict=True)]
+    single = [
+        int(s) if c else None
+        for s, c in zip(result.single_sample, result.single_converged, strict=True)
+    ]
     mc = {"runs": int(result.mc_sample.shape[0])}
     for name, q in (("median", 50), ("p10", 10), ("p90", 90)):
-        mc[name] = by_key([censored_percentile(result.mc_sample[:, i], result.mc_converged[:, i], q)
-                           for i in range(4)])
-    mc["fraction_converged"] = by_key([float(np.mean(result.mc_converged[:, i]))
-                                       for i in range(4)])
+        mc[name] = by_key(
+            [
+                sample_percentile(result.mc_sample[:, i], result.mc_converged[:, i], q)
+                for i in range(4)
+            ]
+        )
+    mc["fraction_converged"] = by_key([float(np.mean(result.mc_converged[:, i])) for i in range(4)])
     mc["gate_fraction"] = result.mc_gate_fraction
     mc["covariance_repairs"] = result.mc_repairs
     mc["nonfinite_values"] = result.mc_nonfinite
@@ -187,13 +194,30 @@ def table_row(result: ScenarioResult) -> dict:
     }
 
 
-def reproduce(params: FilterParams, config: FilterConfig, *, seed=0, runs=1000,
-              num_samples=600, dtype=jnp.float64, progress=None):
+def reproduce(
+    params: FilterParams,
+    config: FilterConfig,
+    *,
+    seed=0,
+    runs=1000,
+    num_samples=600,
+    dtype=jnp.float64,
+    progress=None,
+):
     """Both scenarios; returns a list of :class:`ScenarioResult`."""
     results = []
     for sid in (1, 2):
         cb = None if progress is None else (lambda d, n, s=sid: progress(s, d, n))
-        results.append(reproduce_scenario(sid, params, config, seed=seed, runs=runs,
-                                          num_samples=num_samples, dtype=dtype, progress=cb))
+        results.append(
+            reproduce_scenario(
+                sid,
+                params,
+                config,
+                seed=seed,
+                runs=runs,
+                num_samples=num_samples,
+                dtype=dtype,
+                progress=cb,
+            )
+        )
     return results
-

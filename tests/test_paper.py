@@ -12,23 +12,13 @@ from jaxtma import cli, paper
 from jaxtma.params import FilterConfig, make_params
 
 
-def test_censored_percentile_counts_censored_runs_as_infinite():
+def test_sample_percentile_is_integral_where_possible_and_null_when_censored():
     samples = np.array([10, 20, 30, 40, 601])
     converged = np.array([True, True, True, True, False])
-    assert paper.censored_percentile(samples, converged, 50) == 30
-    assert paper.censored_percentile(samples, converged, 0) == 10
-    # The 90th percentile lands on the censored run: it has no number.
-    assert paper.censored_percentile(samples, converged, 90) is None
-    assert paper.censored_percentile(samples[:0], converged[:0], 50) is None
-
-
-def test_censored_percentile_ignores_value_of_censored_sample():
-    a = paper.censored_percentile([5, 6, 1000], [True, True, False], 50)
-    b = paper.censored_percentile([5, 6, 7], [True, True, False], 50)
-    assert a == b == 6
-    # Interpolation between two converged runs is kept; next to a censored one it is not.
-    assert paper.censored_percentile([5, 6, 9, 9], [True] * 4, 50) == 7.5
-    assert paper.censored_percentile([5, 6, 9, 9], [True, True, False, False], 50) is None
+    median = paper.sample_percentile(samples, converged, 50)
+    assert median == 30 and isinstance(median, int)
+    assert paper.sample_percentile(samples, converged, 90) is None  # between 40 and censored
+    assert paper.sample_percentile([5, 6, 9, 9], [True] * 4, 50) == 7.5
 
 
 def test_reproduce_scenario_shapes_and_single_run_consistency():
@@ -101,7 +91,7 @@ def test_default_filter_converges_near_paper(sid):
     """Small Monte Carlo: medians in the documented neighbourhood of the paper's tables."""
     result = paper.reproduce_scenario(sid, make_params(), FilterConfig(), seed=11, runs=48,
                                       num_samples=600)
-    median = paper.censored_percentile(result.mc_sample[:, 3], result.mc_converged[:, 3], 50)
+    median = paper.sample_percentile(result.mc_sample[:, 3], result.mc_converged[:, 3], 50)
     if sid == 1:
         assert 28 * 0.6 <= median <= 28 * 1.4
     else:

@@ -1,0 +1,328 @@
+"""``jaxtma mc``: batched Monte Carlo over a scenario family and a filter bank.
+
+Examples::
+
+    jaxtma mc --family paper --runs 10000 --bank 'fudge=1,10,100;threshold=22.307,30.578'
+    jaxtma mc --family broad --runs 20000 --dtype float32 --json broad.json
+    jaxtma mc --family scenario2 --runs 500 --params tuned.json --bank-file bank.json
+
+``--bank`` is a grid: ``field=v1,v2,...`` groups separated by ``;`` (Cartesian product, last
+field varying fastest). ``--bank-file`` is a JSON list of settings (``[{"fudge": 5}, ...]``)
+or ``{"bank": [...]}``. Fields are the user-unit names of ``jaxtma tune`` JSON files:
+fudge, threshold, sigma_w, gate_temperature, alpha, beta, kappa, sigma_range_m,
+sigma_bearing_deg, sigma_elevation_deg. ``--params`` gives the base values (and the config)
+for the fields a setting does not set. Convergence samples, delays and detection delays are in
+samples; the JSON's ``null`` marks a percentile that falls among non-converged runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+FAMILY_NAMES = ("paper", "broad", "scenario1", "scenario2")
+_CONFIG_DEFAULTS = {"detector": "full", "gate": "hard", "window": 5, "min_on": 0}
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--family", default="paper", choices=FAMILY_NAMES, help="scenario family (default: paper)"
+    )
+    parser.add_argument("--runs", type=int, default=1000, help="trajectories N (default 1000)")
+    parser.add_argument(
+        "--samples", type=int, default=600, help="samples per trajectory T (default 600)"
+    )
+    parser.add_argument(
+        "--maneuver-fraction",
+        type=float,
+        default=0.5,
+        help="fraction of manoeuvring targets of the paper family (default 0.5)",
+    )
+    parser.add_argument(
+        "--bank",
+        default=None,
+        help="grid of filter settings, e.g. 'fudge=1,10,100;threshold=22.3,30.6'",
+    )
+    parser.add_argument(
+        "--bank-file", default=None, help="JSON list of filter settings (user units)"
+    )
+    parser.add_argument(
+        "--params", default=None, help="base parameter JSON (as written by 'jaxtma tune')"
+    )
+    parser.add_argument(
+        "--detector",
+        default=None,
+        choices=("full", "bearing", "off"),
+        help="detector (default: from --params, else full)",
+    )
+    parser.add_argument(
+        "--gate",
+        default=None,
+        choices=("hard", "soft", "straight_through"),
+        help="gate (default: from --params, else hard)",
+    )
+    parser.add_argument("--window", type=int, default=None, help="detector window (default 5)")
+    parser.add_argument("--min-on", type=int, default=None, help="hard-gate minimum on-time")
+    parser.add_argument("--seed", type=int, default=0, help="base PRNG seed (default 0)")
+    parser.add_argument(
+        "--block-size",
+        type=int,
+        default=4096,
+        help="trajectories per device per compiled block (default 4096)",
+    )
+    parser.add_argument(
+        "--backend",
+        default="auto",
+        choices=("auto", "fast", "reference"),
+        help="kernel: fast (batch-last), reference (vmap of the readable UKF)",
+    )
+    parser.add_argument(
+        "--filter", default="ukf", help="filter for the reference backend (default ukf)"
+    )
+    parser.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    parser.add_argument("--json", default=None, help="write the summary as JSON to this path")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _parse_grid(text: str) -> dict:
+    grid = {}
+    for part in text.split(";"):
+        part = part.strip()
+        if not part:
+            continue
+        if "=" not in part:
+            raise ValueError(f"--bank: {part!r} is not field=v1,v2,...")
+        name, values = (s.strip() for s in part.split("=", 1))
+        if name in grid:
+            raise ValueError(f"--bank: field {name!r} given twice")
+        try:
+            grid[name] = [float(v) for v in values.split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"--bank: {name}: values must be numbers, got {values!r}") from None
+        if not grid[name]:
+            raise ValueError(f"--bank: field {name!r} has no values")
+    if not grid:
+        raise ValueError("--bank is empty")
+    return grid
+
+
+def _read_bank_file(path: str) -> list:
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--bank-file {path}: not valid JSON ({err})") from None
+    if isinstance(data, dict) and "bank" in data:
+        data = data["bank"]
+    if not isinstance(data, list) or not data:
+        raise ValueError(f"--bank-file {path}: must be a non-empty JSON list of settings")
+    return data
+
+
+def _read_params(path: str, dtype):
+    """``(base FilterParams, config dict)`` of a ``jaxtma tune`` JSON file."""
+    try:
+        from jaxtma import io
+    except ImportError:
+        io = None
+    if io is not None and hasattr(io, "load_params"):
+        params, config = io.load_params(path, dtype=dtype)
+        return params, dict(config._asdict())
+    return _read_params_json(path, dtype)
+
+
+def _read_params_json(path: str, dtype):
+    from jaxtma.params import make_params
+
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--params {path}: not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--params {path}: top level must be an object")
+    config = {**_CONFIG_DEFAULTS, **(data.get("config") or {})}
+    params = {k: v for k, v in (data.get("params") or {}).items() if v is not None}
+    try:
+        return make_params(
+            detector=config["detector"], window=int(config["window"]), dtype=dtype, **params
+        ), config
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"--params {path}: {err}") from None
+
+
+def _fmt(v, digits=1):
+    if v is None:
+        return "-"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "-"
+    return f"{v:.{digits}f}"
+
+
+def _label(params: dict, varied) -> str:
+    if not varied:
+        return "default" if not params else "base"
+    return " ".join(f"{k}={params[k]:g}" for k in varied)
+
+
+def format_table(stats: list, varied) -> str:
+    """Plain-text table, one row per bank member."""
+    head = (
+        "setting",
+        "conv",
+        "total med [p10,p90]",
+        "delay med",
+        "det",
+        "det delay",
+        "FA rate",
+        "pos RMSE",
+        "NIS",
+        "repairs",
+        "nonfin",
+    )
+    rows = []
+    for s in stats:
+        t = s["total"]
+        rows.append(
+            (
+                _label(s["params"], varied),
+                f"{100 * t['fraction_converged']:.1f}%",
+                f"{_fmt(t['sample_median'])} [{_fmt(t['sample_p10'])},{_fmt(t['sample_p90'])}]",
+                _fmt(t["delay_median"]),
+                "-" if s["fraction_detected"] is None else f"{100 * s['fraction_detected']:.1f}%",
+                _fmt(s["detection_delay_median"]),
+                "-" if s["false_alarm_rate"] is None else f"{100 * s['false_alarm_rate']:.2f}%",
+                _fmt(s["position_rmse_mean"]),
+                _fmt(s["mean_nis"], 2),
+                str(s["repairs"]),
+                str(s["nonfinite"]),
+            )
+        )
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    lines = [
+        "  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True)),
+        "  ".join("-" * w for w in widths),
+    ]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    return "\n".join(lines)
+
+
+def _validate(args) -> None:
+    if args.runs < 1:
+        raise ValueError(f"--runs = {args.runs}: allowed integer >= 1")
+    if args.samples < 3:
+        raise ValueError(f"--samples = {args.samples}: allowed integer >= 3")
+    if args.block_size < 1:
+        raise ValueError(f"--block-size = {args.block_size}: allowed integer >= 1")
+    if not 0.0 <= args.maneuver_fraction <= 1.0:
+        raise ValueError(f"--maneuver-fraction = {args.maneuver_fraction}: allowed [0, 1]")
+    if args.bank is not None and args.bank_file is not None:
+        raise ValueError("--bank and --bank-file are exclusive: give one")
+    if args.seed < 0:
+        raise ValueError(f"--seed = {args.seed}: allowed integer >= 0")
+
+
+def main(args) -> int:
+    try:
+        _validate(args)
+    except ValueError as err:
+        print(f"jaxtma mc: error: {err}", file=sys.stderr)
+        return 2
+
+    import jax
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)  # the CLI chooses; the library never does
+    import jax.numpy as jnp
+
+    from jaxtma import families, montecarlo
+    from jaxtma.params import FilterConfig
+
+    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    try:
+        base, config = None, dict(_CONFIG_DEFAULTS)
+        if args.params is not None:
+            base, config = _read_params(args.params, dtype)
+        for name, flag in (
+            ("detector", args.detector),
+            ("gate", args.gate),
+            ("window", args.window),
+            ("min_on", args.min_on),
+        ):
+            if flag is not None:
+                config[name] = flag
+        config = FilterConfig(**config).validate()
+        if args.bank is not None:
+            settings = _parse_grid(args.bank)
+            varied = [k for k, v in settings.items() if len(v) > 1] or list(settings)
+        elif args.bank_file is not None:
+            settings = _read_bank_file(args.bank_file)
+            varied = sorted({k for s in settings if isinstance(s, dict) for k in s})
+        else:
+            settings, varied = None, []
+        bank = montecarlo.make_bank(
+            settings, base=base, detector=config.detector, window=config.window, dtype=dtype
+        )
+        if args.family == "paper":
+            family = families.Paper(args.maneuver_fraction, args.samples, dtype).validate()
+        else:
+            family = families.get_family(args.family, args.samples, dtype)
+        backend = None if args.backend == "auto" else args.backend
+        result = montecarlo.run(
+            jax.random.PRNGKey(args.seed),
+            family,
+            bank,
+            config,
+            args.samples,
+            args.runs,
+            block_size=args.block_size,
+            backend=backend,
+            filter=args.filter,
+            progress=not args.no_progress,
+            dtype=dtype,
+        )
+    except (ValueError, OSError) as err:
+        print(f"jaxtma mc: error: {err}", file=sys.stderr)
+        return 2
+
+    stats = montecarlo.summarise_bank(result)
+    steps = result.num_runs * result.num_samples * len(stats)
+    run_s = max(result.wall_time_s - result.compile_time_s, 1e-9)
+    print(
+        f"family {args.family}, {result.num_runs} runs x {result.num_samples} samples, "
+        f"{len(stats)} filter setting(s), backend {result.backend}, {result.dtype}, "
+        f"config {config.detector}/{config.gate}/window {config.window}"
+    )
+    print(format_table(stats, varied))
+    print(
+        f"wall {result.wall_time_s:.1f} s (compile {result.compile_time_s:.1f} s), "
+        f"{steps / run_s:,.0f} trajectory-steps/s over {result.num_devices} device(s); "
+        f"sample numbers and delays in samples, conv = fraction converged (total)"
+    )
+    if args.json is not None:
+        payload = {
+            "command": "mc",
+            "family": args.family,
+            "runs": result.num_runs,
+            "samples": result.num_samples,
+            "seed": args.seed,
+            "backend": result.backend,
+            "filter": result.filter,
+            "dtype": result.dtype,
+            "config": dict(config._asdict()),
+            "block_size": result.block_size,
+            "num_devices": result.num_devices,
+            "wall_time_s": result.wall_time_s,
+            "compile_time_s": result.compile_time_s,
+            "results": stats,
+        }
+        try:
+            path = Path(args.json)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        except OSError as err:
+            print(f"jaxtma mc: error: cannot write {args.json}: {err}", file=sys.stderr)
+            return 2
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,495 @@
+"""Monte Carlo engine: bank shapes, blocking, sharding, keys, censoring, the ``mc`` command.
+
+Compilation dominates the cost here, so most tests share one compiled configuration
+(:func:`base`): the default backend (fast if importable), paper family with T = 40, a 2-member
+bank, 4 trajectories per block. The 2-device run happens in a subprocess started first, in
+parallel. Histories are recomputed with the reference path, so comparing them with the
+blocked results also checks fast against reference. Tests that need more compilations
+(another block shape, an explicit reference-backend bank) or many trajectories are ``slow``.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtma import cli, families, scenario, summary
+from jaxtma import montecarlo as mc
+from jaxtma.params import FilterConfig, make_params
+
+T = 40
+N = 10
+BLOCK = 4
+SEED = 3
+FAMILY = families.Paper(0.5, T, jnp.float64)
+GRID = {"fudge": [1.0, 10.0]}
+BACKEND = "fast" if mc.fast_available() else "reference"
+# Fast vs reference: equal to 1e-9 (issue 3); the same program on other shapes: 1e-12.
+CROSS_RTOL = 1e-9 if BACKEND == "fast" else 1e-12
+
+_SHARDED_SCRIPT = textwrap.dedent(
+    f"""
+    import sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    from jaxtma import families, montecarlo as mc
+    assert len(jax.devices()) == 2, jax.devices()
+    res = mc.run(jax.random.PRNGKey({SEED}), families.Paper(0.5, {T}, jnp.float64),
+                 mc.make_bank({GRID!r}), num_samples={T}, num_runs={N}, block_size={BLOCK},
+                 backend={BACKEND!r}, progress=False)
+    assert res.num_devices == 2
+    np.savez(sys.argv[1], maneuvering=res.maneuvering,
+             **{{f: np.asarray(getattr(res.summary, f)) for f in res.summary._fields}})
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def sharded(tmp_path_factory):
+    """Start the 2-host-device run in a subprocess; yields a function that waits for it."""
+    out = tmp_path_factory.mktemp("sharded") / "result.npz"
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SHARDED_SCRIPT, str(out)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+    def wait():
+        log, _ = proc.communicate(timeout=600)
+        assert proc.returncode == 0, log
+        return np.load(out)
+
+    yield wait
+    if proc.poll() is None:
+        proc.kill()
+
+
+@pytest.fixture(scope="module")
+def base(sharded):
+    del sharded  # started first so that it compiles while this process does
+    return mc.run(
+        jax.random.PRNGKey(SEED),
+        FAMILY,
+        mc.make_bank(GRID),
+        num_samples=T,
+        num_runs=N,
+        block_size=BLOCK,
+        backend=BACKEND,
+        progress=False,
+        devices=jax.local_devices()[:1],
+    )
+
+
+@pytest.fixture(scope="module")
+def with_histories(base):
+    return mc.run(
+        jax.random.PRNGKey(SEED),
+        FAMILY,
+        mc.make_bank(GRID),
+        num_samples=T,
+        num_runs=N,
+        block_size=BLOCK,
+        backend=BACKEND,
+        progress=False,
+        history_indices=(1, 6),
+        devices=jax.local_devices()[:1],
+    )
+
+
+def test_bank_output_shapes(base):
+    F = 2
+    s = base.summary
+    chex.assert_shape(s.convergence_sample, (F, N, 4))
+    chex.assert_shape(s.converged, (F, N, 4))
+    chex.assert_shape(s.soft_convergence, (F, N, 4))
+    for field in ("k0", "position_rmse", "mean_nis", "gate_fraction", "detected", "repairs"):
+        chex.assert_shape(getattr(s, field), (F, N))
+    chex.assert_shape(base.maneuvering, (N,))
+    assert base.num_blocks == 3 and base.block_size == BLOCK and base.num_devices == 1
+    assert base.backend == BACKEND and base.dtype == "float64"
+    assert s.position_rmse.dtype == np.float64
+    np.testing.assert_array_equal(np.asarray(base.bank.fudge), [1.0, 10.0])
+    # The two members differ where the gate was ever on (fudge 1 vs 10), equal elsewhere.
+    gate_on = s.gate_fraction[1] > 0
+    assert np.any(gate_on)
+    assert np.all(s.position_rmse[0][gate_on] != s.position_rmse[1][gate_on])
+
+
+def test_trajectory_result_independent_of_batch_cut(base):
+    # The same compiled blocks, shifted by one index: every trajectory lands in another slot
+    # of another block, and its result is bitwise the same.
+    traces = mc.trace_count()
+    r = mc.run(
+        jax.random.PRNGKey(SEED),
+        FAMILY,
+        mc.make_bank(GRID),
+        num_samples=T,
+        num_runs=N - 1,
+        first_index=1,
+        block_size=BLOCK,
+        backend=BACKEND,
+        progress=False,
+        devices=jax.local_devices()[:1],
+    )
+    assert r.block_size == BLOCK and mc.trace_count() == traces
+    for name in summary.TrajectorySummary._fields:
+        np.testing.assert_array_equal(
+            getattr(r.summary, name), getattr(base.summary, name)[:, 1:], err_msg=name
+        )
+    # Scenario key = fold_in(fold_in(base, i), SCENARIO_SALT).
+    keys = mc.trajectory_keys(jax.random.PRNGKey(SEED), 0, N)
+    skeys = jax.vmap(lambda k: jax.random.fold_in(k, mc.SCENARIO_SALT))(keys)
+    scens = jax.jit(jax.vmap(lambda k: FAMILY(k)))(skeys)
+    np.testing.assert_array_equal(base.maneuvering, jax.vmap(scenario.has_maneuver)(scens))
+
+
+@pytest.mark.slow
+def test_histories_follow_the_global_index(base, with_histories):
+    base = with_histories
+    h = base.histories
+    np.testing.assert_array_equal(h.indices, [1, 6])
+    chex.assert_shape(h.truth.state, (2, T, 6))
+    chex.assert_shape(h.estimates.x, (2, 2, T, 6))
+    chex.assert_shape(h.info.gate, (2, 2, T))
+    # Histories are recomputed by another program (the reference UKF) from
+    # fold_in(base_key, i) alone; their summaries must equal the blocked results there.
+    h = base.histories
+    per_member = jax.vmap(summary.summarise, in_axes=(0, 0, 0, 0))
+    ref = jax.jit(jax.vmap(per_member, in_axes=(None, 0, 0, None)))(
+        h.truth, h.estimates, h.info, h.scenarios
+    )
+    got = jax.tree_util.tree_map(lambda a: a[:, h.indices], base.summary)
+    cmp = mc.compare_summaries(ref, got)
+    assert cmp["gate_differences"] == 0 and cmp["discrete_differences"] == 0, cmp
+    assert cmp["max_rel_diff"] <= CROSS_RTOL, cmp
+    # Scenario key = fold_in(fold_in(base, i), SCENARIO_SALT), noise key = fold_in(base, i).
+    keys = mc.trajectory_keys(jax.random.PRNGKey(SEED), 0, N)
+    skeys = jax.vmap(lambda k: jax.random.fold_in(k, mc.SCENARIO_SALT))(keys)
+    scens = jax.jit(jax.vmap(lambda k: FAMILY(k)))(skeys)
+    np.testing.assert_array_equal(base.maneuvering, jax.vmap(scenario.has_maneuver)(scens))
+    # (another program: equal to rounding)
+    np.testing.assert_allclose(h.scenarios.target_range, scens.target_range[h.indices], rtol=1e-14)
+    truth, _ = jax.jit(scenario.simulate, static_argnums=2)(
+        keys[6], jax.tree_util.tree_map(lambda a: a[6], scens), T
+    )
+    np.testing.assert_allclose(h.truth.state[1], truth.state, rtol=1e-12, atol=1e-9)
+
+
+def test_fixed_block_shape_any_number_of_blocks_bitwise_and_no_retrace(base):
+    traces = mc.trace_count()
+    bank = mc.make_bank(GRID)
+    for n in (4, 7, 9):  # 1, 2 and 3 blocks, padded to the same compiled shape
+        r = mc.run(
+            jax.random.PRNGKey(SEED),
+            FAMILY,
+            bank,
+            num_samples=T,
+            num_runs=n,
+            block_size=BLOCK,
+            backend=BACKEND,
+            progress=False,
+            devices=jax.local_devices()[:1],
+        )
+        assert r.compile_time_s == 0.0 and r.block_size == BLOCK
+        for name in summary.TrajectorySummary._fields:
+            np.testing.assert_array_equal(
+                getattr(r.summary, name), getattr(base.summary, name)[:, :n], err_msg=name
+            )
+        np.testing.assert_array_equal(r.maneuvering, base.maneuvering[:n])
+    assert mc.trace_count() == traces  # one compiled function served every block
+
+
+@pytest.mark.slow
+def test_other_block_shape_equal_within_rounding(base):
+    # Unchunked: one block of all N trajectories (another compiled shape).
+    r = mc.run(
+        jax.random.PRNGKey(SEED),
+        FAMILY,
+        mc.make_bank(GRID),
+        num_samples=T,
+        num_runs=N,
+        block_size=64,
+        backend=BACKEND,
+        progress=False,
+        devices=jax.local_devices()[:1],
+    )
+    assert r.num_blocks == 1 and r.block_size == N
+    cmp = mc.compare_summaries(r.summary, base.summary)
+    assert cmp["pairs"] == 2 * N
+    assert cmp["gate_differences"] == 0, cmp
+    assert cmp["discrete_differences"] == 0, cmp
+    assert cmp["max_rel_diff"] <= 1e-12, cmp
+
+
+def test_sharded_equals_unsharded_bitwise(base, sharded):
+    two = sharded()
+    for name in summary.TrajectorySummary._fields:
+        np.testing.assert_array_equal(
+            two[name], np.asarray(getattr(base.summary, name)), err_msg=name
+        )
+    np.testing.assert_array_equal(two["maneuvering"], base.maneuvering)
+
+
+def test_cli_mc_tiny_run_writes_json(base, tmp_path, capsys):
+    path = tmp_path / "mc.json"
+    rc = cli.main(
+        [
+            "mc",
+            "--family",
+            "paper",
+            "--runs",
+            "5",
+            "--samples",
+            str(T),
+            "--bank",
+            "fudge=1,10",
+            "--block-size",
+            str(BLOCK),
+            "--backend",
+            BACKEND,
+            "--seed",
+            str(SEED),
+            "--json",
+            str(path),
+            "--no-progress",
+        ]
+    )
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "fudge=1" in out and "fudge=10" in out
+    data = json.loads(path.read_text())
+    assert data["runs"] == 5 and len(data["results"]) == 2
+    assert data["results"][1]["params"]["fudge"] == 10.0
+    expected = mc.summarise_bank(
+        base._replace(
+            summary=jax.tree_util.tree_map(lambda a: a[:, :5], base.summary),
+            maneuvering=base.maneuvering[:5],
+        )
+    )
+    assert data["results"][0]["total"] == expected[0]["total"]
+    # Bad input: a clear error before anything is traced.
+    assert cli.main(["mc", "--runs", "0"]) == 2
+    assert cli.main(["mc", "--bank", "fudge=0.5", "--runs", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "--runs" in err and "fudge" in err
+
+
+@pytest.mark.slow
+def test_fast_backend_matches_reference_backend(base):
+    if BACKEND != "fast":
+        pytest.skip("jaxtma.fast not importable")
+    r = mc.run(
+        jax.random.PRNGKey(SEED),
+        FAMILY,
+        mc.make_bank(GRID),
+        num_samples=T,
+        num_runs=N,
+        block_size=BLOCK,
+        backend="reference",
+        progress=False,
+        devices=jax.local_devices()[:1],
+    )
+    assert r.backend == "reference"
+    cmp = mc.compare_summaries(r.summary, base.summary)
+    assert cmp["gate_differences"] <= 1, cmp
+    assert cmp["max_rel_diff"] <= 1e-9, cmp
+
+
+def test_censored_percentile_hand_made():
+    s = np.array([50.0, 10.0, 40.0, 20.0, 30.0])
+    ok = np.ones(5, bool)
+    assert mc.censored_percentile(s, ok, 50) == 30.0
+    assert mc.censored_percentile(s, ok, 10) == pytest.approx(14.0)  # numpy's linear rule
+    assert mc.censored_percentile(s, ok, 90) == pytest.approx(np.percentile(s, 90))
+    cens = np.array([True, True, False, True, False])  # 40 and 30 censored: +inf
+    assert mc.censored_percentile(s, cens, 50) == 50.0  # sorted 10, 20, 50, inf, inf
+    assert mc.censored_percentile(s, cens, 40) == pytest.approx(38.0)  # 20 + 0.6 * 30
+    assert mc.censored_percentile(s, cens, 51) is None  # interpolates towards a censored run
+    assert mc.censored_percentile(s, cens, 90) is None
+    assert mc.censored_percentile(s, np.zeros(5, bool), 0) is None
+    assert mc.censored_percentile([], [], 50) is None
+    with pytest.raises(ValueError, match="q"):
+        mc.censored_percentile(s, ok, 101)
+
+
+def _hand_result():
+    F, n = 1, 4
+    z = np.zeros((F, n))
+    conv_sample = np.array(
+        [[[10, 10, 3, 12], [20, 15, 3, 25], [30, 20, 3, 601], [40, 25, 3, 601]]], np.int32
+    )
+    converged = np.array([[[1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 1, 0]]], bool)
+    s = summary.TrajectorySummary(
+        convergence_sample=conv_sample,
+        converged=converged,
+        k0=np.array([[3, 3, 300, 300]], np.int32),
+        soft_convergence=np.zeros((F, n, 4)),
+        position_rmse=np.array([[1.0, 2.0, np.nan, 3.0]]),
+        velocity_rmse=z + 0.5,
+        mean_nis=z + 3.0,
+        gate_fraction=z + 0.1,
+        detection_delay=np.array([[0, 0, 7, 0]], np.int32),
+        detected=np.array([[False, False, True, False]]),
+        false_alarms=np.array([[1, 0, 2, 0]], np.int32),
+        false_alarm_samples=np.array([[100, 100, 50, 50]], np.int32),
+        repairs=np.array([[0, 2, 0, 0]], np.int32),
+        nonfinite=np.array([[0, 0, 6, 0]], np.int32),
+    )
+    bank = jax.tree_util.tree_map(lambda v: np.asarray(v)[None], make_params())
+    return mc.BankResult(
+        summary=s,
+        maneuvering=np.array([False, False, True, True]),
+        histories=None,
+        bank=bank,
+        config=FilterConfig(),
+        num_runs=n,
+        num_samples=600,
+        first_index=0,
+        block_size=4,
+        num_blocks=1,
+        num_devices=1,
+        backend="reference",
+        filter="ukf",
+        dtype="float64",
+        wall_time_s=0.0,
+        compile_time_s=0.0,
+    )
+
+
+def test_summarise_bank_censoring_and_pooling():
+    (st,) = mc.summarise_bank(_hand_result())
+    t = st["total"]
+    assert t["fraction_converged"] == 0.5
+    assert t["sample_median"] is None  # sorted 12, 25, inf, inf: median among the censored
+    assert t["sample_p10"] == pytest.approx(12.0 + 0.3 * 13.0)
+    assert t["delay_p10"] == pytest.approx(9.0 + 0.3 * 13.0)  # delays 9, 22
+    assert t["sample_p90"] is None
+    c = st["course"]
+    assert c["fraction_converged"] == 1.0
+    assert c["sample_median"] == 25.0
+    # Delays: 10-3, 20-3, 30-300, 40-300 -> -270, -260, 7, 17 -> median (-260 + 7) / 2.
+    assert c["delay_median"] == pytest.approx(-126.5)
+    assert st["position_rmse_mean"] == pytest.approx(2.0)  # the NaN is left out
+    assert st["maneuvering_runs"] == 2 and st["fraction_detected"] == 0.5
+    assert st["detection_delay_median"] == 7.0
+    assert st["false_alarm_rate"] == pytest.approx(3 / 300)  # pooled, not a mean of rates
+    assert st["repairs"] == 2 and st["runs_with_repairs"] == 1
+    assert st["nonfinite"] == 6 and st["runs_nonfinite"] == 1
+    assert st["params"]["sigma_bearing_deg"] == pytest.approx(0.33)
+    json.dumps(st, allow_nan=False)
+
+
+def test_make_bank_grid_list_and_validation():
+    bank = mc.make_bank({"fudge": [1, 10, 100], "threshold": [22.307, 30.578]})
+    assert mc.bank_size(bank) == 6
+    np.testing.assert_allclose(bank.fudge, [1, 1, 10, 10, 100, 100])
+    np.testing.assert_allclose(bank.threshold, [22.307, 30.578] * 3)
+    np.testing.assert_allclose(bank.sigma_w, 0.04)
+    listed = mc.make_bank([{"fudge": 5.0}, {"sigma_bearing_deg": 1.0}], base={"sigma_w": 0.1})
+    np.testing.assert_allclose(listed.sigma_bearing, np.radians([0.33, 1.0]))
+    np.testing.assert_allclose(listed.sigma_w, [0.1, 0.1])
+    assert mc.bank_settings(listed)[1]["sigma_bearing_deg"] == pytest.approx(1.0)
+    one = mc.make_bank(detector="bearing")
+    np.testing.assert_allclose(one.threshold, [15.086], atol=1e-3)
+    from_params = mc.make_bank({"fudge": [2.0]}, base=make_params(sigma_w=0.2))
+    np.testing.assert_allclose(from_params.sigma_w, [0.2])
+    with pytest.raises(ValueError, match="fudge"):
+        mc.make_bank({"fudge": [0.5]})
+    with pytest.raises(ValueError, match="unknown field 'fudg'"):
+        mc.make_bank([{"fudg": 1.0}])
+    with pytest.raises(ValueError, match="sigma_w"):
+        mc.make_bank({"sigma_w": [-1.0]})
+    with pytest.raises(ValueError, match="empty"):
+        mc.make_bank([])
+
+
+def test_run_validates_before_tracing():
+    bank = mc.make_bank()
+    key = jax.random.PRNGKey(0)
+    traces = mc.trace_count()
+    cases = [
+        (dict(num_runs=0), "num_runs"),
+        (dict(num_samples=2), "num_samples"),
+        (dict(block_size=0), "block_size"),
+        (dict(backend="gpu"), "backend"),
+        (dict(filter="nope"), "filter"),
+        (dict(temperatures=(0.1, -1.0, 0.1)), "temperatures"),
+        (dict(history_indices=(10,)), "history_indices"),
+        (dict(horizon=0), "horizon"),
+        (dict(dtype=jnp.int32), "dtype"),
+    ]
+    for kwargs, field in cases:
+        args = dict(num_samples=T, num_runs=10, progress=False)
+        args.update(kwargs)
+        with pytest.raises(ValueError, match=field):
+            mc.run(key, FAMILY, bank, **args)
+    with pytest.raises(ValueError, match="max_samples"):
+        mc.run(key, families.Broad(num_samples=100), bank, num_samples=200, num_runs=2)
+    bad = bank._replace(fudge=jnp.array([0.5]))
+    with pytest.raises(ValueError, match="fudge"):
+        mc.run(key, FAMILY, bad, num_samples=T, num_runs=2)
+    with pytest.raises(ValueError, match="different lengths"):
+        mc.run(
+            key,
+            FAMILY,
+            bank._replace(fudge=jnp.array([1.0, 2.0]), threshold=jnp.array([20.0, 25.0, 30.0])),
+            num_samples=T,
+            num_runs=2,
+        )
+    mc.FILTERS["ukf2"] = mc.FILTERS["ukf"]
+    with pytest.raises(ValueError, match="reference"):
+        mc.run(key, FAMILY, bank, num_samples=T, num_runs=2, backend="fast", filter="ukf2")
+    del mc.FILTERS["ukf2"]
+    assert mc.trace_count() == traces
+
+
+def test_register_filter_and_backend_choice():
+    with pytest.raises(ValueError, match="identifier"):
+        mc.register_filter("not a name", lambda *a: None)
+    with pytest.raises(ValueError, match="callable"):
+        mc.register_filter("x", 3)
+    mc.register_filter("ukf_alias", mc.FILTERS["ukf"])
+    assert "ukf_alias" in mc.FILTERS
+    assert mc.resolve_backend(None, "ukf_alias") == "reference"
+    assert mc.resolve_backend(None, "ukf") == BACKEND
+    del mc.FILTERS["ukf_alias"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dtype, n", [(jnp.float64, 20_000), (jnp.float32, 10_000)])
+def test_broad_family_no_nonfinite(dtype, n):
+    """No NaN/inf over 20,000 ``broad`` trajectories in float64 and 10,000 in float32."""
+    r = mc.run(
+        jax.random.PRNGKey(2026),
+        families.Broad(dtype=dtype),
+        mc.make_bank(),
+        num_samples=600,
+        num_runs=n,
+        block_size=2048,
+        progress=False,
+        dtype=dtype,
+    )
+    s = r.summary
+    assert int(np.sum(s.nonfinite)) == 0
+    for name in ("position_rmse", "velocity_rmse", "mean_nis", "gate_fraction", "soft_convergence"):
+        assert np.all(np.isfinite(getattr(s, name))), name
+    print(
+        f"\n{jnp.dtype(dtype).name}: {n} broad runs, backend {r.backend}, "
+        f"{r.wall_time_s:.1f} s (compile {r.compile_time_s:.1f} s), "
+        f"repairs {int(np.sum(s.repairs))} in {int(np.sum(s.repairs > 0))} runs"
+    )
