@@ -23,20 +23,26 @@ FIGURES = {
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--runs", type=int, default=1000,
-                        help="Monte Carlo runs per scenario (default 1000)")
+    parser.add_argument(
+        "--runs", type=int, default=1000, help="Monte Carlo runs per scenario (default 1000)"
+    )
     parser.add_argument("--samples", type=int, default=600, help="run length (default 600)")
     parser.add_argument("--out", default="paper_out", help="output folder for figures")
     parser.add_argument("--json", dest="json_path", default=None, help="write results as JSON")
     parser.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    parser.add_argument("--params", default=None,
-                        help="filter settings JSON (as written by `jaxtma tune`)")
+    parser.add_argument(
+        "--params", default=None, help="filter settings JSON (as written by `jaxtma tune`)"
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
 def _progress(scenario_id, done, total):
-    print(f"\r  scenario {scenario_id}: Monte Carlo {done}/{total} runs", end="", file=sys.stderr,
-          flush=True)
+    print(
+        f"\r  scenario {scenario_id}: Monte Carlo {done}/{total} runs",
+        end="",
+        file=sys.stderr,
+        flush=True,
+    )
     if done == total:
         print(file=sys.stderr)
 
@@ -51,20 +57,29 @@ def _fmt(value):
 
 def format_table(record) -> str:
     mc = record["monte_carlo"]
-    title = ("Table 3 - scenario 1, non-manoeuvring" if record["id"] == 1
-             else "Table 5 - scenario 2, manoeuvring (turn at sample 300)")
-    lines = [f"{title}: convergence sample", "",
-             f"{'quantity':<10} {'paper':>6} {'single':>7} {'MC median':>10} {'MC p10':>7} "
-             f"{'MC p90':>7} {'converged':>10}"]
+    title = (
+        "Table 3 - scenario 1, non-manoeuvring"
+        if record["id"] == 1
+        else "Table 5 - scenario 2, manoeuvring (turn at sample 300)"
+    )
+    lines = [
+        f"{title}: convergence sample",
+        "",
+        f"{'quantity':<10} {'paper':>6} {'single':>7} {'MC median':>10} {'MC p10':>7} "
+        f"{'MC p90':>7} {'converged':>10}",
+    ]
     for key in ("course", "speed", "elevation", "total"):
         lines.append(
             f"{key:<10} {record['paper'][key]:>6} {_fmt(record['single_run'][key]):>7} "
             f"{_fmt(mc['median'][key]):>10} {_fmt(mc['p10'][key]):>7} {_fmt(mc['p90'][key]):>7} "
-            f"{mc['fraction_converged'][key]:>10.3f}")
-    lines.append(f"({mc['runs']} Monte Carlo runs; n/c = not converged by the last sample; "
-                 f"gate on {100 * mc['gate_fraction']:.2f} % of samples; "
-                 f"{mc['covariance_repairs']} covariance repairs; "
-                 f"{mc['nonfinite_values']} non-finite values)")
+            f"{mc['fraction_converged'][key]:>10.3f}"
+        )
+    lines.append(
+        f"({mc['runs']} Monte Carlo runs; n/c = not converged by the last sample; "
+        f"gate on {100 * mc['gate_fraction']:.2f} % of samples; "
+        f"{mc['covariance_repairs']} covariance repairs; "
+        f"{mc['nonfinite_values']} non-finite values)"
+    )
     return "\n".join(lines)
 
 
@@ -79,32 +94,57 @@ def _figures(result, out_dir, runs):
     onset = result.onset
     written = []
     label = f"scenario {sid}"
-    fig = plots.paths_figure(truth.target_position, est_target, truth.observer_position,
-                             f"Fig. {numbers['paths']}: true and estimated target paths, {label}",
-                             onset_index=None if onset is None else onset - 1)
-    written.append(plots.save(fig, os.path.join(out_dir, f"fig{numbers['paths']:02d}_paths_"
-                                                         f"scenario{sid}.png")))
+    fig = plots.paths_figure(
+        truth.target_position,
+        est_target,
+        truth.observer_position,
+        f"Fig. {numbers['paths']}: true and estimated target paths, {label}",
+        onset_index=None if onset is None else onset - 1,
+    )
+    written.append(
+        plots.save(fig, os.path.join(out_dir, f"fig{numbers['paths']:02d}_paths_scenario{sid}.png"))
+    )
     k0 = 3 if onset is None else onset
-    specs = (("speed", 1, 1.0, "speed error (m/s)"), ("course", 0, 3.0, "course error (deg)"),
-             ("elevation", 2, 1.0, "elevation error (deg)"))
+    specs = (
+        ("speed", 1, 1.0, "speed error (m/s)"),
+        ("course", 0, 3.0, "course error (deg)"),
+        ("elevation", 2, 1.0, "elevation error (deg)"),
+    )
     for name, col, bound, ylabel in specs:
         p5, p50, p95 = (result.mc_error_percentiles[i, :, col] for i in range(3))
         fig = plots.error_figure(
-            result.single_errors[:, col], p50, p5, p95, bound, ylabel,
-            f"Fig. {numbers[name]}: {name} error, {label}", k0=k0, onset=onset, runs=runs)
-        written.append(plots.save(fig, os.path.join(
-            out_dir, f"fig{numbers[name]:02d}_{name}_error_scenario{sid}.png")))
+            result.single_errors[:, col],
+            p50,
+            p5,
+            p95,
+            bound,
+            ylabel,
+            f"Fig. {numbers[name]}: {name} error, {label}",
+            k0=k0,
+            onset=onset,
+            runs=runs,
+        )
+        written.append(
+            plots.save(
+                fig, os.path.join(out_dir, f"fig{numbers[name]:02d}_{name}_error_scenario{sid}.png")
+            )
+        )
     return written
 
 
 def main(args) -> int:
     if args.runs < 1 or args.runs > 10_000_000:
-        print(f"jaxtma paper: --runs = {args.runs} is out of range: allowed [1, 10000000]",
-              file=sys.stderr)
+        print(
+            f"jaxtma paper: --runs = {args.runs} is out of range: allowed [1, 10000000]",
+            file=sys.stderr,
+        )
         return 2
     if args.samples < 320 or args.samples > 100_000:
-        print(f"jaxtma paper: --samples = {args.samples} is out of range: allowed [320, 100000] "
-              "(scenario 2 turns at sample 300-312)", file=sys.stderr)
+        print(
+            f"jaxtma paper: --samples = {args.samples} is out of range: allowed [320, 100000] "
+            "(scenario 2 turns at sample 300-312)",
+            file=sys.stderr,
+        )
         return 2
     import jax
 
@@ -127,10 +167,20 @@ def main(args) -> int:
     else:
         params, config = make_params(dtype=dtype), FilterConfig()
     start = time.perf_counter()
-    print(f"jaxtma paper: scenarios 1 and 2, single run + {args.runs} Monte Carlo runs each, "
-          f"{args.samples} samples, {args.dtype}", file=sys.stderr)
-    results = paper.reproduce(params, config, seed=args.seed, runs=args.runs,
-                              num_samples=args.samples, dtype=dtype, progress=_progress)
+    print(
+        f"jaxtma paper: scenarios 1 and 2, single run + {args.runs} Monte Carlo runs each, "
+        f"{args.samples} samples, {args.dtype}",
+        file=sys.stderr,
+    )
+    results = paper.reproduce(
+        params,
+        config,
+        seed=args.seed,
+        runs=args.runs,
+        num_samples=args.samples,
+        dtype=dtype,
+        progress=_progress,
+    )
     records = [paper.table_row(r) for r in results]
     for record in records:
         print()
@@ -143,13 +193,14 @@ def main(args) -> int:
         print(f"\nfigures: {len(written)} PNG files in {args.out}/")
     if args.json_path:
         config_record = {
-            "seed": args.seed, "runs": args.runs, "samples": args.samples, "dtype": args.dtype,
+            "seed": args.seed,
+            "runs": args.runs,
+            "samples": args.samples,
+            "dtype": args.dtype,
             "filter": {k: float(v) for k, v in params._asdict().items()},
             "filter_units": "SI and radians (sigma_bearing, sigma_elevation in rad)",
             "filter_config": config._asdict(),
-            "scenarios": {
-                str(r.scenario_id): _scenario_record(r.scenario_id) for r in results
-            },
+            "scenarios": {str(r.scenario_id): _scenario_record(r.scenario_id) for r in results},
             "acceptance": {"course_deg": 3.0, "speed_mps": 1.0, "elevation_deg": 1.0},
             "wall_time_s": round(time.perf_counter() - start, 2),
         }
@@ -168,7 +219,8 @@ def _scenario_record(sid):
     out = {}
     for name, value in scen._asdict().items():
         arr = np.asarray(value)
-        out[name] = arr.tolist() if arr.ndim else (int(arr) if arr.dtype.kind == "i"
-                                                   else float(arr))
+        out[name] = (
+            arr.tolist() if arr.ndim else (int(arr) if arr.dtype.kind == "i" else float(arr))
+        )
     out["units"] = "SI and radians; onsets are sample numbers (2**30 = none)"
     return out

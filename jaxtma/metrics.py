@@ -80,8 +80,9 @@ def errors(true_state, estimated_state) -> Errors:
 
 def violations(err: Errors, bounds=BOUNDS):
     """``(T, 3)`` bool: the error of each quantity exceeds its bound."""
-    return jnp.stack([err.course > bounds[0], err.speed > bounds[1], err.elevation > bounds[2]],
-                     axis=-1)
+    return jnp.stack(
+        [err.course > bounds[0], err.speed > bounds[1], err.elevation > bounds[2]], axis=-1
+    )
 
 
 def convergence_sample(violated, k0):
@@ -118,8 +119,11 @@ def violation_logits(err: Errors, temperatures, bounds=BOUNDS):
         temperatures: 3 temperatures (course rad, speed m/s, elevation rad).
     """
     return jnp.stack(
-        [(err.course - bounds[0]) / temperatures[0], (err.speed - bounds[1]) / temperatures[1],
-         (err.elevation - bounds[2]) / temperatures[2]],
+        [
+            (err.course - bounds[0]) / temperatures[0],
+            (err.speed - bounds[1]) / temperatures[1],
+            (err.elevation - bounds[2]) / temperatures[2],
+        ],
         axis=-1,
     )
 

@@ -37,8 +37,13 @@ def paths_figure(true_target, estimated_target, observer, title, onset_index=Non
     ax.plot(true_target[0, 0], true_target[0, 1], "ko", ms=6)
     ax.plot(observer[0, 0], observer[0, 1], "C0o", ms=6)
     if onset_index is not None:
-        ax.plot(true_target[onset_index, 0], true_target[onset_index, 1], "r^", ms=9,
-                label=f"manoeuvre onset (sample {onset_index + 1})")
+        ax.plot(
+            true_target[onset_index, 0],
+            true_target[onset_index, 1],
+            "r^",
+            ms=9,
+            label=f"manoeuvre onset (sample {onset_index + 1})",
+        )
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -49,8 +54,20 @@ def paths_figure(true_target, estimated_target, observer, title, onset_index=Non
     return fig
 
 
-def error_figure(single, mc_median, mc_low, mc_high, bound, ylabel, title, *, k0=None,
-                 onset=None, band_label="Monte Carlo 5-95 %", runs=None):
+def error_figure(
+    single,
+    mc_median,
+    mc_low,
+    mc_high,
+    bound,
+    ylabel,
+    title,
+    *,
+    k0=None,
+    onset=None,
+    band_label="Monte Carlo 5-95 %",
+    runs=None,
+):
     """Absolute error against sample number, on a log scale, with the acceptance bound.
 
     Args:
@@ -65,10 +82,22 @@ def error_figure(single, mc_median, mc_low, mc_high, bound, ylabel, title, *, k0
     samples = np.arange(1, single.shape[0] + 1)
     fig, ax = plt.subplots(figsize=(7.2, 4.2))
     floor = bound * 1e-3
-    ax.fill_between(samples, np.maximum(mc_low, floor), np.maximum(mc_high, floor), color="C0",
-                    alpha=0.25, lw=0, label=band_label)
-    ax.plot(samples, np.maximum(mc_median, floor), "C0-", lw=1.5,
-            label="Monte Carlo median" + (f" ({runs} runs)" if runs else ""))
+    ax.fill_between(
+        samples,
+        np.maximum(mc_low, floor),
+        np.maximum(mc_high, floor),
+        color="C0",
+        alpha=0.25,
+        lw=0,
+        label=band_label,
+    )
+    ax.plot(
+        samples,
+        np.maximum(mc_median, floor),
+        "C0-",
+        lw=1.5,
+        label="Monte Carlo median" + (f" ({runs} runs)" if runs else ""),
+    )
     ax.plot(samples, np.maximum(single, floor), "k-", lw=0.8, label="single run")
     ax.axhline(bound, color="C3", ls="--", lw=1.2, label=f"acceptance bound ({bound:g})")
     if onset is not None:

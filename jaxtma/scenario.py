@@ -231,8 +231,10 @@ def make_scenario(
         raise ValueError(
             f"observer_turn_onset = {observer_turn_onset} is out of range: allowed >= 1 (sample)"
         )
-    for name, val in (("next_course_deg", next_course_deg),
-                      ("observer_next_course_deg", observer_next_course_deg)):
+    for name, val in (
+        ("next_course_deg", next_course_deg),
+        ("observer_next_course_deg", observer_next_course_deg),
+    ):
         if val is not None:
             _check(name, val, -360.0, 360.0, "deg")
     if next_speed_mps is not None:
@@ -252,8 +254,13 @@ def make_scenario(
         observer_course=f(rad(observer_course_deg)),
         observer_pitch=f(rad(observer_pitch_deg)),
         observer_turn_onset=jnp.asarray(observer_turn_onset, dtype=jnp.int32),
-        observer_next_course=f(rad(observer_next_course_deg if observer_next_course_deg
-                                   is not None else observer_course_deg)),
+        observer_next_course=f(
+            rad(
+                observer_next_course_deg
+                if observer_next_course_deg is not None
+                else observer_course_deg
+            )
+        ),
         observer_turn_rate=f(rad(observer_turn_rate_deg_s)),
         target_range=f(range_m),
         target_bearing=f(rad(bearing_deg)),
@@ -297,8 +304,20 @@ def _ramp(start, end, rate, onset, samples, dt, *, angular):
     return geometry.wrap_angle(value) if angular else value
 
 
-def _velocity_profile(speed_, course_, pitch_, onset, next_speed, speed_rate, next_course,
-                      turn_rate, next_pitch, pitch_rate, samples, dt):
+def _velocity_profile(
+    speed_,
+    course_,
+    pitch_,
+    onset,
+    next_speed,
+    speed_rate,
+    next_course,
+    turn_rate,
+    next_pitch,
+    pitch_rate,
+    samples,
+    dt,
+):
     c = _ramp(course_, next_course, turn_rate, onset, samples, dt, angular=True)
     s = _ramp(speed_, next_speed, speed_rate, onset, samples, dt, angular=False)
     p = _ramp(pitch_, next_pitch, pitch_rate, onset, samples, dt, angular=False)
@@ -310,8 +329,10 @@ def has_maneuver(scenario: Scenario):
     dc = jnp.abs(geometry.wrap_angle(scenario.next_course - scenario.target_course))
     ds = jnp.abs(scenario.next_speed - scenario.target_speed)
     dp = jnp.abs(scenario.next_pitch - scenario.target_pitch)
-    moving = ((dc > 0) & (scenario.turn_rate > 0)) | ((ds > 0) & (scenario.speed_rate > 0)) | (
-        (dp > 0) & (scenario.pitch_rate > 0)
+    moving = (
+        ((dc > 0) & (scenario.turn_rate > 0))
+        | ((ds > 0) & (scenario.speed_rate > 0))
+        | ((dp > 0) & (scenario.pitch_rate > 0))
     )
     return moving & (scenario.maneuver_onset < NO_MANEUVER)
 
@@ -332,8 +353,10 @@ def maneuver_window(scenario: Scenario):
 
     n = jnp.maximum(
         jnp.maximum(
-            steps(geometry.wrap_angle(scenario.next_course - scenario.target_course),
-                  scenario.turn_rate),
+            steps(
+                geometry.wrap_angle(scenario.next_course - scenario.target_course),
+                scenario.turn_rate,
+            ),
             steps(scenario.next_speed - scenario.target_speed, scenario.speed_rate),
         ),
         steps(scenario.next_pitch - scenario.target_pitch, scenario.pitch_rate),
@@ -364,10 +387,18 @@ def simulate(key: jax.Array, scenario: Scenario, num_samples: int) -> tuple[Trut
     time = (samples - 1).astype(dtype) * dt
 
     observer_velocity = _velocity_profile(
-        scenario.observer_speed, scenario.observer_course, scenario.observer_pitch,
-        scenario.observer_turn_onset, scenario.observer_speed, jnp.zeros_like(dt),
-        scenario.observer_next_course, scenario.observer_turn_rate, scenario.observer_pitch,
-        jnp.zeros_like(dt), samples, dt,
+        scenario.observer_speed,
+        scenario.observer_course,
+        scenario.observer_pitch,
+        scenario.observer_turn_onset,
+        scenario.observer_speed,
+        jnp.zeros_like(dt),
+        scenario.observer_next_course,
+        scenario.observer_turn_rate,
+        scenario.observer_pitch,
+        jnp.zeros_like(dt),
+        samples,
+        dt,
     )
     observer_steps = jnp.cumsum(observer_velocity[:-1] * dt, axis=0)
     observer_position = scenario.observer_position + jnp.concatenate(
@@ -375,9 +406,18 @@ def simulate(key: jax.Array, scenario: Scenario, num_samples: int) -> tuple[Trut
     )
 
     velocity = _velocity_profile(
-        scenario.target_speed, scenario.target_course, scenario.target_pitch,
-        scenario.maneuver_onset, scenario.next_speed, scenario.speed_rate, scenario.next_course,
-        scenario.turn_rate, scenario.next_pitch, scenario.pitch_rate, samples, dt,
+        scenario.target_speed,
+        scenario.target_course,
+        scenario.target_pitch,
+        scenario.maneuver_onset,
+        scenario.next_speed,
+        scenario.speed_rate,
+        scenario.next_course,
+        scenario.turn_rate,
+        scenario.next_pitch,
+        scenario.pitch_rate,
+        samples,
+        dt,
     )
     key_accel, key_noise = jax.random.split(key)
     accel = scenario.sigma_accel * jax.random.normal(key_accel, (num_samples - 1, 3), dtype)

@@ -85,8 +85,9 @@ class TrajectorySummary(NamedTuple):
 
 def first_counted_sample(scen: scenario_lib.Scenario):
     """``k0``: the manoeuvre onset for a manoeuvring run, else 3 (the first update)."""
-    return jnp.where(scenario_lib.has_maneuver(scen), scen.maneuver_onset,
-                     FIRST_UPDATE_SAMPLE).astype(jnp.int32)
+    return jnp.where(
+        scenario_lib.has_maneuver(scen), scen.maneuver_onset, FIRST_UPDATE_SAMPLE
+    ).astype(jnp.int32)
 
 
 def false_alarm_mask(scen: scenario_lib.Scenario, num_samples: int):
@@ -151,4 +152,3 @@ def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES, h
         repairs=jnp.sum(info.repaired, dtype=jnp.int32),
         nonfinite=nonfinite.astype(jnp.int32),
     )
-

@@ -242,8 +242,9 @@ def _two_point(r1, P1, r2, P2, observer_displacement, dt):
     return x, _symmetrise(P)
 
 
-def _filter_step(params: FilterParams, config: FilterConfig, state: FilterState, inputs,
-                 update_fn=update):
+def _filter_step(
+    params: FilterParams, config: FilterConfig, state: FilterState, inputs, update_fn=update
+):
     time, z, observer = inputs
     dtype = state.x.dtype
     valid = jnp.all(jnp.isfinite(z))
@@ -267,7 +268,11 @@ def _filter_step(params: FilterParams, config: FilterConfig, state: FilterState,
     r_now, P_now = _cartesian_with_cov(safe_z, R)
     init_dt = jnp.where(state.stage == 1, time - state.first_time, jnp.ones((), dtype))
     x_init, P_init = _two_point(
-        state.first_position, state.first_cov, r_now, P_now, observer - state.first_observer,
+        state.first_position,
+        state.first_cov,
+        r_now,
+        P_now,
+        observer - state.first_observer,
         init_dt,
     )
     initialising = valid & (state.stage == 1)
@@ -287,8 +292,9 @@ def _filter_step(params: FilterParams, config: FilterConfig, state: FilterState,
         gate = jnp.zeros((), dtype)
         hold = state.hold
     else:
-        gate = detect.gate_value(statistic, full, params.threshold, params.gate_temperature,
-                                 config.gate)
+        gate = detect.gate_value(
+            statistic, full, params.threshold, params.gate_temperature, config.gate
+        )
         hold = state.hold
         if config.min_on > 0:
             opened = full & (statistic > params.threshold)
@@ -381,8 +387,13 @@ def make_filter(update_fn):
             return _filter_step(params, config, state, inputs, update_fn)
 
         _, (estimates, info) = jax.lax.scan(
-            step, carry, (measurements.time.astype(dtype), measurements.z,
-                          measurements.observer_position.astype(dtype))
+            step,
+            carry,
+            (
+                measurements.time.astype(dtype),
+                measurements.z,
+                measurements.observer_position.astype(dtype),
+            ),
         )
         return estimates, info
 
