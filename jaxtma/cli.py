@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 COMMANDS = {
@@ -20,7 +21,23 @@ COMMANDS = {
 }
 
 
+def avoid_cpu_scheduler_deadlock() -> None:
+    """Turn off XLA:CPU's concurrency-optimised scheduler unless the user set it.
+
+    With jaxlib 0.10.2 on a 2-core machine, large batched programs (the IMM at >= 64 runs, and
+    more rarely the UKF at 200 runs) hung for good inside ``block_until_ready``, every thread
+    idle on a futex; with this flag off the same programs run. The flag only orders the thunks
+    (results are unchanged). It is read when the CPU backend starts, so it must be set before
+    the first computation: the CLI, the test suite and the benchmarks call this first.
+    """
+    flag = "--xla_cpu_enable_concurrency_optimized_scheduler"
+    flags = os.environ.get("XLA_FLAGS", "")
+    if flag not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {flag}=false".strip()
+
+
 def main(argv=None) -> int:
+    avoid_cpu_scheduler_deadlock()
     parser = argparse.ArgumentParser(prog="jaxtma", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     argv = list(sys.argv[1:] if argv is None else argv)
