@@ -1,0 +1,183 @@
+"""``jaxtma tune``: gradient-based tuning of the fudge factor and threshold, and its evaluation.
+
+Tunes on training trajectories of a scenario family with the relaxed loss (soft gate, soft
+convergence delay), grid-searches the same two parameters as a filter bank, and evaluates
+the paper's defaults, the tuned and the grid-best settings on held-out trajectories with the
+hard filter and the hard metric. Writes the tuned settings (``--params-out``, the
+:func:`jaxtma.io.save_params` format, evaluation under ``"evaluation"``) and the full study
+(``--json``), and prints the evaluation table.
+
+The defaults finish in a few minutes on a 2-core CPU. Bigger settings (for the figures in the
+README): ``--runs 32 --steps 40 --grid 16 --eval-runs 1000 --tune sigma_w,alpha``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--runs", type=int, default=32, help="trajectories per step (32)")
+    parser.add_argument("--steps", type=int, default=30, help="optimiser steps (30)")
+    parser.add_argument(
+        "--family",
+        default="mixed",
+        help="scenario family: mixed (default), paper, scenario1, scenario2",
+    )
+    parser.add_argument(
+        "--maneuver-fraction",
+        type=float,
+        default=0.5,
+        help="fraction of manoeuvring targets of the mixed family (0.5)",
+    )
+    parser.add_argument("--samples", type=int, default=600, help="run length T (600)")
+    parser.add_argument(
+        "--grid",
+        type=int,
+        default=8,
+        help="grid size per axis (8; 16 for the full study; 0 = no grid)",
+    )
+    parser.add_argument(
+        "--grid-runs", type=int, default=None, help="trajectories per grid cell (default: --runs)"
+    )
+    parser.add_argument(
+        "--eval-runs", type=int, default=256, help="held-out trajectories for the evaluation (256)"
+    )
+    parser.add_argument(
+        "--mode", choices=("forward", "reverse"), default="forward", help="gradient mode (forward)"
+    )
+    parser.add_argument(
+        "--tune", default="", help="extra parameters tuned in a second run, e.g. sigma_w,alpha"
+    )
+    parser.add_argument("--loss", choices=("mean", "quantile", "post_maneuver"), default="mean")
+    parser.add_argument("--quantile", type=float, default=0.9, help="for --loss quantile")
+    parser.add_argument(
+        "--temperature-scale",
+        type=float,
+        default=50.0,
+        help="soft-violation temperatures = bounds / this (50)",
+    )
+    parser.add_argument(
+        "--gate-temperature",
+        type=float,
+        default=1.0,
+        help="soft gate temperature (1.0, statistic units)",
+    )
+    parser.add_argument(
+        "--horizon",
+        type=int,
+        default=0,
+        help="samples counted by the soft convergence from k0 (0 = all, the default)",
+    )
+    parser.add_argument("--lr", type=float, default=0.15, help="peak learning rate (0.15)")
+    parser.add_argument(
+        "--crn", action="store_true", help="common random numbers: one fixed training batch"
+    )
+    parser.add_argument(
+        "--no-soft-grid", action="store_true", help="skip the soft-loss grid (rank correlation)"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--params", default=None, help="start from these settings (io.save_params JSON)"
+    )
+    parser.add_argument("--params-out", default="tuned.json", help="tuned settings (JSON)")
+    parser.add_argument("--json", default=None, help="full study (JSON)")
+    parser.add_argument(
+        "--grad-backend",
+        choices=("reference", "fast"),
+        default="reference",
+        help="kernel differentiated by the tuning loop (reference)",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=("auto", "reference", "fast"),
+        default="auto",
+        help="kernel of the grid and the evaluation (auto: fast if present)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def main(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxtma import io, tune
+    from jaxtma.params import FilterConfig
+
+    extra = tuple(n.strip() for n in args.tune.split(",") if n.strip())
+    try:
+        settings = tune.LossSettings(
+            kind=args.loss,
+            quantile=args.quantile,
+            temperature_scale=args.temperature_scale,
+            gate_temperature=args.gate_temperature,
+            horizon=args.horizon or None,
+        ).validate()
+        if args.params:
+            base, config = io.load_params(args.params)
+        else:
+            base, config = None, FilterConfig()
+        family = tune.family_by_name(args.family, args.maneuver_fraction, args.samples)
+        for name in ("runs", "steps", "eval_runs"):
+            if getattr(args, name) < 1:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} = {getattr(args, name)}: allowed >= 1"
+                )
+        if args.grid < 0 or args.grid == 1:
+            raise ValueError(f"--grid = {args.grid}: allowed 0 or >= 2")
+        result = tune.study(
+            family=family,
+            base=base,
+            config=config,
+            num_samples=args.samples,
+            runs=args.runs,
+            steps=args.steps,
+            grid_size=args.grid,
+            grid_runs=args.grid_runs,
+            eval_runs=args.eval_runs,
+            seed=args.seed,
+            extra=extra,
+            mode=args.mode,
+            settings=settings,
+            learning_rate=args.lr,
+            backend=args.backend,
+            grad_backend=args.grad_backend,
+            fresh_batches=not args.crn,
+            soft_grid=not args.no_soft_grid,
+            progress=not args.quiet,
+        )
+    except ValueError as err:
+        print(f"jaxtma tune: error: {err}", file=sys.stderr)
+        return 2
+    report = result.report
+    report["family"] = {"name": args.family, "maneuver_fraction": args.maneuver_fraction}
+    io.save_params(
+        args.params_out,
+        result.tuned.params,
+        config,
+        extra={
+            "evaluation": {
+                "table": report["evaluation"],
+                "comparisons": report["comparisons"],
+                "compute_trajectory_steps": report["compute_trajectory_steps"],
+            }
+        },
+    )
+    if args.json:
+        io.atomic_write_text(args.json, json.dumps(io.to_jsonable(report), indent=2) + "\n")
+    print(tune.format_table(result.evaluation, result.compute))
+    for name, c in result.comparisons.items():
+        se = c["mean_diff_se"]
+        rel = c["relative"]
+        p90 = c["straight_p90_relative"]
+        print(
+            f"{name:<15} mean delay diff {c['mean_diff']:+7.2f} ± {se:.2f} samples "
+            f"({100 * rel:+.1f} %), straight p90 "
+            + (f"{100 * p90:+.1f} %" if p90 is not None else "n/a")
+        )
+    if result.grid is not None and not args.no_soft_grid:
+        print(f"Spearman(soft loss, hard metric) over the grid: {result.grid.spearman:.3f}")
+    print(f"tuned settings written to {args.params_out}", file=sys.stderr)
+    return 0
