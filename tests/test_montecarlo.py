@@ -470,7 +470,6 @@ def test_register_filter_and_backend_choice():
     del mc.FILTERS["ukf_alias"]
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("dtype, n", [(jnp.float64, 20_000), (jnp.float32, 10_000)])
 def test_broad_family_no_nonfinite(dtype, n):
     """No NaN/inf over 20,000 ``broad`` trajectories in float64 and 10,000 in float32."""

@@ -21,7 +21,6 @@ NOTEBOOK = ROOT / "notebooks" / "tune_noise.ipynb"
 KERNEL = "jaxtma-test-python"
 
 
-@pytest.mark.slow
 def test_tune_notebook_runs_small(tmp_path, monkeypatch):
     spec_dir = tmp_path / "kernels" / KERNEL
     spec_dir.mkdir(parents=True)
