@@ -51,7 +51,7 @@ def _fmt(value):
     if value is None:
         return "n/c"
     if isinstance(value, float):
-        return f"{value:.3f}"
+        return f"{value:.1f}"
     return str(value)
 
 
