@@ -32,9 +32,14 @@ import subprocess
 import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from jaxtma.cli import avoid_cpu_scheduler_deadlock
+
+# Before jax starts its CPU backend: large batched programs hung here without it.
+avoid_cpu_scheduler_deadlock()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
