@@ -2,12 +2,13 @@
 
 Measures, in one run on this machine:
 
-* the fast kernel (:func:`jaxtma.fast.run_summaries`: simulate + filter + online summary) in
-  trajectory-steps per second for N in {1e3, 1e4, 1e5} at T = 600, float64 and float32, run in
-  blocks of ``--block`` trajectories; compile time (first call) separate from the steady state
-  (the best of the following calls);
-* the straightforward formulation, ``jax.jit(jax.vmap(montecarlo.run_one))`` (the reference
-  UKF + summary), at ``--baseline-n`` trajectories, normalised per trajectory-step;
+* the fast kernel (``UKF().summaries``, :mod:`jaxtma.filters.fast_ukf`: simulate + filter +
+  online summary) in trajectory-steps per second for N in {1e3, 1e4, 1e5} at T = 600,
+  float64 and float32, run in blocks of ``--block`` trajectories; compile time (first call)
+  separate from the steady state (the best of the following calls);
+* the straightforward formulation, ``jax.jit(jax.vmap(simulate_and_summarise))``
+  (``Vmapped(UKF())``: the reference UKF + summary), at ``--baseline-n`` trajectories,
+  normalised per trajectory-step;
 * filterpy's ``UnscentedKalmanFilter`` in a per-trajectory Python loop on a few trajectories
   (MerweScaledSigmaPoints with the same alpha, beta, kappa; bearing-wrapping residual; fixed Q:
   filterpy has no manoeuvre detector, so it runs the UKF alone);
@@ -32,7 +33,7 @@ import subprocess
 import sys
 import time
 
-from jaxtma.cli import avoid_cpu_scheduler_deadlock
+from jaxtma.runtime import avoid_cpu_scheduler_deadlock
 
 # Before jax starts its CPU backend: large batched programs hung here without it.
 avoid_cpu_scheduler_deadlock()
@@ -43,7 +44,8 @@ import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxtma import fast, montecarlo, scenario  # noqa: E402
+from jaxtma import montecarlo, scenario  # noqa: E402
+from jaxtma.filters import UKF, base, ukf  # noqa: E402
 from jaxtma.params import FilterConfig, make_params  # noqa: E402
 
 T = 600
@@ -83,7 +85,8 @@ def bench_fast(n, dtype, block, repeats, config):
     sc = _batch_scenarios(scenario.scenario2(dtype=dtype), block)
     params = make_params(dtype=dtype)
     base = jax.random.PRNGKey(0)
-    fn = jax.jit(lambda k, s, p: fast.run_summaries(k, s, p, config, T))
+    filt = UKF(*config)
+    fn = jax.jit(lambda k, s, p: filt.summaries(k, s, p, T))
     t0 = time.perf_counter()
     c0 = time.process_time()
     compiled = fn.lower(montecarlo.trajectory_keys(base, 0, block), sc, params).compile()
@@ -131,8 +134,11 @@ def bench_reference(n, dtype, repeats, config):
     sc = _batch_scenarios(scenario.scenario2(dtype=dtype), n)
     params = make_params(dtype=dtype)
     keys = montecarlo.trajectory_keys(jax.random.PRNGKey(0), 0, n)
+    filt = UKF(*config)
     fn = jax.jit(
-        jax.vmap(lambda k, s, p: montecarlo.run_one(k, s, p, config, T), in_axes=(0, 0, None))
+        jax.vmap(
+            lambda k, s, p: base.simulate_and_summarise(filt, k, s, p, T), in_axes=(0, 0, None)
+        )
     )
     t0 = time.perf_counter()
     compiled = fn.lower(keys, sc, params).compile()
@@ -163,7 +169,7 @@ def bench_filterpy(n):
         from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
     except ImportError:
         return None
-    from jaxtma import models, ukf
+    from jaxtma import models
 
     p = make_params()
     sw = float(p.sigma_w)
@@ -233,7 +239,7 @@ def bench_gradient(n, repeats):
 
     def loss(theta):
         params = base._replace(**{k: theta[i] for i, k in enumerate(names)})
-        s = fast.run_summaries(keys, sc, params, config, T)
+        s = UKF(*config).summaries(keys, sc, params, T)
         return jnp.mean(s.soft_convergence[:, 3] - s.k0)
 
     theta = jnp.array([10.0, 30.578, 0.04, 1.0])
@@ -287,13 +293,13 @@ def shard_child(n, devices, block):
 
     devs = jax.devices()[:devices]
     bank = make_params()
-    kw = dict(block_size=block, backend="fast", progress=False, devices=devs, dtype="float64")
+    kw = dict(block_size=block, progress=False, devices=devs, dtype="float64")
     key = jax.random.PRNGKey(0)
     t = time.perf_counter()
-    montecarlo.run(key, families.scenario2, bank, FilterConfig(), T, n, **kw)
+    montecarlo.run(key, families.scenario2, UKF(), bank, T, n, **kw)
     first = time.perf_counter() - t
     t = time.perf_counter()
-    res = montecarlo.run(key, families.scenario2, bank, FilterConfig(), T, n, **kw)
+    res = montecarlo.run(key, families.scenario2, UKF(), bank, T, n, **kw)
     wall = time.perf_counter() - t
     print(
         json.dumps(
@@ -350,12 +356,11 @@ def bench_million(block):
     res = montecarlo.run(
         jax.random.PRNGKey(0),
         families.paper,
+        UKF(),
         make_params(),
-        FilterConfig(),
         T,
         n,
         block_size=block,
-        backend="fast",
         progress=True,
         dtype="float64",
     )

@@ -1,39 +1,42 @@
-"""jaxtma: batched, differentiable UKF target motion analysis for AUVs, in JAX.
+"""jaxtma: batched, differentiable target motion analysis for AUVs, in JAX.
 
 Implements "Target Tracking in Autonomous Underwater Vehicle" (UKF with range, bearing and
 elevation measurements, sliding-window NIS manoeuvre detection and process-noise inflation) as
 pure JAX functions: simulate, filter, measure convergence, batch, tune, compare.
 
-Modules (one concept each): ``geometry``, ``scenario``, ``families``, ``models``, ``params``,
-``detect``, ``ukf``, ``fast`` (batch-last kernels), ``ekf``, ``imm``, ``metrics``, ``summary``,
-``montecarlo``, ``crlb``, ``consistency``, ``tune``, ``io``, ``plots``, ``paper``, ``cli``.
+Filters are values (:mod:`jaxtma.filters`: :class:`UKF`, :class:`EKF`, :class:`IMM`,
+:class:`Vmapped`) that the drivers receive (:func:`jaxtma.montecarlo.run`,
+:mod:`jaxtma.tune`, :mod:`jaxtma.paper`, :mod:`jaxtma.compare`); their tunable parameters are
+array leaves described by one schema per filter (:mod:`jaxtma.params`).
 """
 
-# ekf and imm register themselves with the Monte Carlo engine's filter registry on import.
 from jaxtma import (
+    compare,
     consistency,
     crlb,
     detect,
-    ekf,
     families,
-    fast,
+    filters,
     geometry,
-    imm,
     io,
     metrics,
     models,
     montecarlo,
+    paper,
+    params,
     scenario,
+    stats,
     summary,
     tune,
-    ukf,
+    tuning_study,
 )
 from jaxtma.crlb import Bound, posterior_crlb
-from jaxtma.imm import IMMParams, make_imm_params, run_imm
-from jaxtma.io import LogError, load_params, read_log, save_params, write_track
+from jaxtma.filters import EKF, IMM, UKF, Estimates, StepInfo, Vmapped
+from jaxtma.filters.ukf import run_filter
+from jaxtma.io import LogError, load_params, load_preset, read_log, save_params, write_track
 from jaxtma.metrics import BOUNDS, Convergence, Errors, convergence, errors, soft_convergence
-from jaxtma.montecarlo import BankResult, censored_percentile, make_bank, run, summarise_bank
-from jaxtma.params import FilterConfig, FilterParams, make_params
+from jaxtma.montecarlo import BankResult, run
+from jaxtma.params import FilterConfig, FilterParams, IMMParams, make_bank, make_params
 from jaxtma.scenario import (
     Measurements,
     Scenario,
@@ -43,21 +46,22 @@ from jaxtma.scenario import (
     scenario2,
     simulate,
 )
+from jaxtma.stats import censored_percentile, summarise_bank
 from jaxtma.summary import TrajectorySummary, summarise
-from jaxtma.ukf import Estimates, FilterState, StepInfo, run_filter
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "BOUNDS",
     "BankResult",
     "Bound",
     "Convergence",
+    "EKF",
     "Errors",
     "Estimates",
     "FilterConfig",
     "FilterParams",
-    "FilterState",
+    "IMM",
     "IMMParams",
     "LogError",
     "Measurements",
@@ -65,41 +69,44 @@ __all__ = [
     "StepInfo",
     "TrajectorySummary",
     "Truth",
+    "UKF",
+    "Vmapped",
     "censored_percentile",
+    "compare",
     "consistency",
     "convergence",
     "crlb",
     "detect",
-    "ekf",
     "errors",
     "families",
-    "fast",
+    "filters",
     "geometry",
-    "imm",
     "io",
     "load_params",
+    "load_preset",
     "make_bank",
-    "make_imm_params",
     "make_params",
     "make_scenario",
     "metrics",
     "models",
     "montecarlo",
+    "paper",
+    "params",
     "posterior_crlb",
     "read_log",
     "run",
     "run_filter",
-    "run_imm",
     "save_params",
     "scenario",
     "scenario1",
     "scenario2",
     "simulate",
     "soft_convergence",
+    "stats",
     "summarise",
     "summarise_bank",
     "summary",
     "tune",
-    "ukf",
+    "tuning_study",
     "write_track",
 ]

@@ -10,12 +10,11 @@ Definitions (Bar-Shalom, Li & Kirubarajan, ch. 5.4):
   ``[chi2_{0.025}(N n) / N, chi2_{0.975}(N n) / N]``. Runs are counted per sample (only
   initialised samples for NEES, only fused samples for NIS), so the band may vary by sample.
 * Judged by the fraction of counted samples outside the band (about 5 % expected), never by
-  every sample inside (spec).
+  every sample inside.
 
 The per-run histories (:func:`nees_history`, :func:`nis_history`) are jnp and jit/vmap
 friendly; the bands and :func:`summarise` are computed outside tracing (the quantiles are pure
-Python). Plot helpers build ``matplotlib.figure.Figure`` objects directly (no pyplot state, no
-display needed; the Agg canvas writes files).
+Python, ``scipy.stats.chi2``). The figures are in :mod:`jaxtma.plots`.
 """
 
 from __future__ import annotations
@@ -37,8 +36,6 @@ __all__ = [
     "chi2_band",
     "fraction_outside",
     "summarise",
-    "plot_consistency",
-    "plot_rmse_vs_bound",
 ]
 
 
@@ -179,85 +176,3 @@ def summarise(
         first_sample=int(first_sample),
         probability=float(probability),
     )
-
-
-def _figure(rows, width=8.0, height=2.8):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height * rows), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig, [fig.add_subplot(rows, 1, i + 1) for i in range(rows)]
-
-
-def plot_consistency(result: Consistency, title: str = "", path=None):
-    """ANEES and ANIS per sample with their 95 % bands.
-
-    Args:
-        result: :class:`Consistency`.
-        title: figure title.
-        path: optional file to write (PNG, SVG, ... by extension).
-
-    Returns:
-        ``matplotlib.figure.Figure``.
-    """
-    fig, (ax1, ax2) = _figure(2)
-    samples = np.arange(1, result.anees.shape[0] + 1)
-    pct = int(round(100 * result.probability))
-    for ax, avg, band, count, name, dof, frac in (
-        (ax1, result.anees, result.nees_band, result.nees_count, "ANEES", 6, result.nees_outside),
-        (ax2, result.anis, result.nis_band, result.nis_count, "ANIS", 3, result.nis_outside),
-    ):
-        use = count > 0
-        ax.plot(samples[use], avg[use], lw=0.8, label=name)
-        ax.fill_between(
-            samples[use], band[use, 0], band[use, 1], alpha=0.25, color="C1", label=f"{pct} % band"
-        )
-        ax.axhline(dof, color="k", lw=0.5, ls="--")
-        ax.set_ylabel(f"{name} ({dof} dof)")
-        ax.set_yscale("log")
-        ax.set_title(f"{name}: {100 * frac:.1f} % of samples outside", fontsize=9)
-        ax.legend(fontsize=8, loc="upper right")
-    ax2.set_xlabel("sample")
-    if title:
-        fig.suptitle(title)
-    if path is not None:
-        fig.savefig(path, dpi=120)
-    return fig
-
-
-def plot_rmse_vs_bound(rmse, bound, title: str = "", path=None):
-    """Position and velocity RMSE of each filter per sample against ``sqrt`` of the bound.
-
-    Args:
-        rmse: ``{name: (position (T,), velocity (T,))}``.
-        bound: :class:`jaxtma.crlb.Bound` (``position``, ``velocity``, ``defined``).
-        title: figure title.
-        path: optional output file.
-
-    Returns:
-        ``matplotlib.figure.Figure``.
-    """
-    fig, (ax1, ax2) = _figure(2)
-    defined = np.asarray(bound.defined)
-    samples = np.arange(1, defined.shape[0] + 1)
-    for i, (name, (pos, vel)) in enumerate(rmse.items()):
-        ax1.plot(samples[2:], np.asarray(pos)[2:], lw=0.8, color=f"C{i}", label=name)
-        ax2.plot(samples[2:], np.asarray(vel)[2:], lw=0.8, color=f"C{i}", label=name)
-    ax1.plot(
-        samples[defined], np.asarray(bound.position)[defined], "k--", lw=1.0, label="sqrt(PCRLB)"
-    )
-    ax2.plot(
-        samples[defined], np.asarray(bound.velocity)[defined], "k--", lw=1.0, label="sqrt(PCRLB)"
-    )
-    ax1.set_ylabel("position RMSE (m)")
-    ax2.set_ylabel("velocity RMSE (m/s)")
-    ax2.set_xlabel("sample")
-    for ax in (ax1, ax2):
-        ax.set_yscale("log")
-        ax.legend(fontsize=7, ncol=3, loc="upper right")
-    if title:
-        fig.suptitle(title)
-    if path is not None:
-        fig.savefig(path, dpi=120)
-    return fig

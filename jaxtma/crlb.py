@@ -9,13 +9,14 @@ with ``H`` the Jacobian of ``h`` (eq. 7) at the *true* state and the expectation
 truths. The known own-ship input ``b`` does not enter. ``J(k)^-1`` bounds the MSE matrix of any
 estimator from below; its position and velocity traces are compared with each filter's RMSE.
 
-Choices where the spec is silent:
+Choices where the paper is silent:
 
 * The expectation is the average over a batch of Monte Carlo truths ``(N, T, 6)``.
 * Initial information at the filters' first estimate (sample 2): the average over the truths
-  of the inverse of the two-point initialisation covariance (:func:`jaxtma.ukf.initial_state`'s
-  covariance evaluated at the true range, bearing and elevation of samples 1 and 2). That
-  covariance is exactly the information of two noisy position fixes with no velocity prior
+  of the inverse of the two-point initialisation covariance
+  (:func:`jaxtma.filters.ukf.initial_state`'s covariance evaluated at the true range, bearing
+  and elevation of samples 1 and 2). That covariance is exactly the information of two noisy
+  position fixes with no velocity prior
   (no process noise over the first interval), i.e. the data-only bound of the first two
   samples up to the linearisation of the polar-to-Cartesian conversion.
 * Q is the model Q for ``sigma_w`` (the filters' nominal Q, not inflated): on matched truths
@@ -33,7 +34,7 @@ Choices where the spec is silent:
   condition number about 1e4 here; Cholesky is the backward-stable way), and the average is
   turned back into a covariance the same way.
 * Samples before the first estimate (sample 1) carry zeros and ``defined = False``, like
-  :class:`jaxtma.ukf.Estimates` before initialisation.
+  :class:`jaxtma.filters.Estimates` before initialisation.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxtma import geometry, models, ukf
+from jaxtma import geometry, models
+from jaxtma.filters import base
 
 __all__ = ["Bound", "expected_information", "initial_information", "recursion", "posterior_crlb"]
 
@@ -104,7 +106,7 @@ def initial_information(true_states, dt, R):
     zero = jnp.zeros(3, R.dtype)
 
     def one(state):
-        _, P = ukf._two_point(
+        _, P = base.two_point(
             zero, _polar_cov(state[0, 3:], R), zero, _polar_cov(state[1, 3:], R), zero, dt
         )
         return _chol_inverse(P)
@@ -115,9 +117,7 @@ def initial_information(true_states, dt, R):
 def _polar_cov(r, R):
     """Cartesian covariance of a polar fix at relative position ``r`` (as the filter's)."""
     rng, b, e = geometry.cartesian_to_polar(r)
-    J = geometry.polar_to_cartesian_jacobian(rng, b, e)
-    P = J @ R @ J.T
-    return 0.5 * (P + P.T)
+    return base.polar_to_cartesian_with_cov(jnp.stack([rng, b, e]), R)[1]
 
 
 def recursion(initial_cov, dts, sigma_w, measurement_info):

@@ -4,106 +4,77 @@ Glossary: ``nu`` the wrapped innovation ``z - y_hat``; ``S`` (``Pyy``) its covar
 ``eps = nu^T S^-1 nu`` the NIS of one sample; ``W`` the window (5, static); ``c`` the threshold;
 ``f`` the fudge factor; ``g`` the gate in [0, 1].
 
-Definitions (``shared/spec.md``):
+Definitions:
 
 * Full detector (default): ``eps = nu^T S^-1 nu`` (3 dof). Bearing-only (paper eq. 20):
-  ``eps_B = nu_B^2 / S[B, B]`` (1 dof) - the bearing variance of ``S``, not an element of its
+  ``eps_B = nu_B^2 / S[B, B]`` (1 dof), the bearing variance of ``S``, not an element of its
   inverse.
-* Statistic at sample k: the sum of ``eps`` over the last ``W`` fused samples. Under no
-  manoeuvre it is chi-square with ``W * m`` dof. Until ``W`` fused samples exist the gate is off.
-* The statistic after the update at sample k decides the process noise of the prediction from
-  k to k+1: ``Q(k) = Q * (1 + (f - 1) g)``.
-* Hard gate ``g = [stat > c]``; soft gate ``g = sigmoid((stat - c) / tau)`` (tends to the hard
-  one as tau -> 0); straight-through: hard forward, soft gradient.
-* Optional minimum on-time (``min_on`` samples, static, default 0 = the paper's behaviour):
-  once the hard gate opens it stays open for at least that many samples.
+* Statistic at sample k: the sum of ``eps`` over the last ``W`` fused samples, k-W+1 .. k
+  (paper eq. 22). Under no manoeuvre, for a consistent filter, it is chi-square with ``W * m``
+  dof (m = 3 full, 1 bearing-only). Until ``W`` fused samples exist the gate stays off.
+* Default threshold: the 99 % chi-square quantile of ``W * m`` dof (``scipy.stats.chi2``):
+  30.578 for 15 dof, 15.086 for 5 dof.
+* **Timing**: the statistic computed after the update at sample k decides the process noise
+  of the prediction from k to k+1: ``Q(k) = Q * (1 + (f - 1) g)`` (the paper: ``f Q`` while
+  the statistic exceeds ``c``). A sample that is not fused (a missing measurement) leaves the
+  window, hence the gate, as it was.
+* Hard gate ``g = [stat > c]``; soft gate ``g = sigmoid((stat - c) / tau)`` (tends to the
+  hard one as tau -> 0); straight-through: the hard value forward, the soft gradient backward.
+* Optional minimum on-time (``min_on`` samples, static, default 0 = the paper's behaviour,
+  no hysteresis): once the hard gate opens it stays open for at least that many samples.
+
+:func:`detector_step` is the one implementation of a detector step: the readable reference
+filters call it on scalars with the window as a ``(W,)`` array, and the batch-last fast kernel
+calls it on ``(B,)`` vectors with the window as a tuple of ``W`` vectors.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, NamedTuple
+
 import jax
 import jax.numpy as jnp
+from scipy.stats import chi2
+
+from jaxtma.params import DETECTORS, GATES, FilterConfig, check_int
+
+if TYPE_CHECKING:
+    from jaxtma.params import FilterParams
 
 __all__ = [
     "DETECTORS",
     "GATES",
+    "SPEC_QUANTILES",
+    "DetectorState",
     "chi2_quantile",
     "default_threshold",
     "detector_dof",
     "nis",
     "push_window",
+    "window_sum",
     "gate_value",
     "process_noise_multiplier",
+    "initial_detector",
+    "detector_step",
 ]
-
-DETECTORS = ("full", "bearing", "off")
-GATES = ("hard", "soft", "straight_through")
-
-
-def _chi2_cdf(x: float, dof: int) -> float:
-    """Chi-square CDF via the regularised lower incomplete gamma function (series/CF)."""
-    a, x2 = 0.5 * dof, 0.5 * x
-    if x2 <= 0:
-        return 0.0
-    from math import exp, lgamma, log
-
-    if x2 < a + 1.0:
-        term = total = 1.0 / a
-        n = a
-        for _ in range(10000):
-            n += 1.0
-            term *= x2 / n
-            total += term
-            if abs(term) < abs(total) * 1e-16:
-                break
-        return total * exp(-x2 + a * log(x2) - lgamma(a))
-    # Lentz continued fraction for the upper tail.
-    tiny = 1e-300
-    b = x2 + 1.0 - a
-    c = 1.0 / tiny
-    d = 1.0 / b
-    h = d
-    for i in range(1, 10000):
-        an = -i * (i - a)
-        b += 2.0
-        d = an * d + b
-        d = tiny if abs(d) < tiny else d
-        c = b + an / c
-        c = tiny if abs(c) < tiny else c
-        d = 1.0 / d
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < 1e-16:
-            break
-    return 1.0 - exp(-x2 + a * log(x2) - lgamma(a)) * h
 
 
 def chi2_quantile(probability: float, dof: int) -> float:
-    """Quantile of the chi-square distribution (pure Python, computed before tracing).
+    """Quantile of the chi-square distribution (``scipy.stats.chi2.ppf``, before tracing).
 
     Args:
         probability: in (0, 1), e.g. 0.99.
         dof: degrees of freedom (positive integer).
 
-    Returns:
-        ``x`` with ``P(chi2_dof <= x) = probability`` (to about 1e-12 relative).
+    Raises:
+        ValueError: naming the argument and its allowed range.
     """
+    if isinstance(probability, bool) or not isinstance(probability, (int, float)):
+        raise ValueError(f"probability = {probability!r}: must be a number in (0, 1)")
     if not 0.0 < float(probability) < 1.0:
         raise ValueError(f"probability = {probability!r} is out of range: allowed (0, 1)")
-    if int(dof) < 1:
-        raise ValueError(f"dof = {dof!r} is out of range: allowed >= 1")
-    lo, hi = 0.0, max(10.0, 10.0 * dof)
-    while _chi2_cdf(hi, dof) < probability:
-        hi *= 2.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if _chi2_cdf(mid, dof) < probability:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-13 * hi:
-            break
-    return 0.5 * (lo + hi)
+    dof = check_int("dof", dof, 1)
+    return float(chi2.ppf(float(probability), dof))
 
 
 def detector_dof(detector: str) -> int:
@@ -115,6 +86,7 @@ def detector_dof(detector: str) -> int:
 
 def default_threshold(detector: str = "full", probability: float = 0.99, window: int = 5):
     """Threshold ``c``: the chi-square quantile of ``window * m`` dof (30.578 full, 99 %)."""
+    window = check_int("window", window, 1, 1000)
     return chi2_quantile(probability, window * detector_dof(detector))
 
 
@@ -137,19 +109,40 @@ def nis(innovation, innovation_cov, detector: str):
 
 
 def push_window(window, value, fused):
-    """Shift ``value`` into the NIS ring ``window`` ``(W,)`` if ``fused``; else unchanged."""
+    """Shift ``value`` into the NIS window where ``fused``; elsewhere unchanged.
+
+    Args:
+        window: ``(W,)`` array (oldest first), or a tuple of ``W`` arrays of one shape.
+        value: the new NIS, scalar (or of the tuple entries' shape).
+        fused: bool of the same shape as ``value``.
+    """
+    if isinstance(window, tuple):
+        return tuple(
+            jnp.where(fused, new, old)
+            for new, old in zip(window[1:] + (value,), window, strict=True)
+        )
     shifted = jnp.concatenate([window[1:], value[None]])
     return jnp.where(fused, shifted, window)
+
+
+def window_sum(window):
+    """The window statistic: the sum of the window (a ``(W,)`` array or a tuple)."""
+    if isinstance(window, tuple):
+        total = window[0]
+        for v in window[1:]:
+            total = total + v
+        return total
+    return jnp.sum(window)
 
 
 def gate_value(statistic, full, threshold, temperature, gate: str):
     """Gate ``g`` in [0, 1] from the window statistic.
 
     Args:
-        statistic: scalar window statistic.
+        statistic: window statistic (any shape).
         full: bool, whether ``W`` fused samples exist.
-        threshold: scalar ``c``.
-        temperature: scalar ``tau`` of the soft gate.
+        threshold: ``c``.
+        temperature: ``tau`` of the soft gate.
         gate: ``"hard"``, ``"soft"`` or ``"straight_through"`` (static).
     """
     dtype = jnp.result_type(statistic)
@@ -168,7 +161,69 @@ def process_noise_multiplier(gate, fudge):
     return 1.0 + (fudge - 1.0) * gate
 
 
-# Tabulated for the docs and tests: the spec's quantiles.
+class DetectorState(NamedTuple):
+    """Carry of the detector.
+
+    Attributes:
+        window: NIS of the last ``W`` fused samples, oldest first: a ``(W,)`` array (reference
+            filters) or a tuple of ``W`` arrays (the batch-last kernel).
+        num_fused: int32 count of fused updates so far.
+        gate: gate decided at the last sample, used by the next prediction.
+        hold: int32 samples left of the minimum on-time.
+    """
+
+    window: jax.Array | tuple
+    num_fused: jax.Array
+    gate: jax.Array
+    hold: jax.Array
+
+
+def initial_detector(config: FilterConfig, dtype, batch_shape: tuple = ()) -> DetectorState:
+    """Detector carry before the first sample (``batch_shape`` () for the reference)."""
+    zero = jnp.zeros(batch_shape, dtype)
+    izero = jnp.zeros(batch_shape, jnp.int32)
+    window = (zero,) * config.window if batch_shape else jnp.zeros((config.window,), dtype)
+    return DetectorState(window=window, num_fused=izero, gate=zero, hold=izero)
+
+
+def detector_step(
+    config: FilterConfig, params: FilterParams, state: DetectorState, nis_value, fused, running
+):
+    """One detector step after the update of a sample.
+
+    Args:
+        config: static detector configuration.
+        params: ``threshold``, ``gate_temperature`` (scalar leaves).
+        state: the carry.
+        nis_value: NIS of this sample (any value where not fused: it is zeroed).
+        fused: bool, the sample was fused.
+        running: bool, the filter was running before this sample.
+
+    Returns:
+        ``(state, nis, statistic, gate)``: the new carry, the NIS as reported (zero where not
+        fused), the window statistic and the gate that drives the next prediction.
+    """
+    dtype = jnp.result_type(nis_value)
+    sample_nis = jnp.where(fused, nis_value, jnp.zeros((), dtype))
+    window = push_window(state.window, sample_nis, fused)
+    num_fused = state.num_fused + fused.astype(jnp.int32)
+    statistic = window_sum(window)
+    full = num_fused >= config.window
+    hold = state.hold
+    if config.detector == "off":
+        gate = jnp.zeros_like(statistic)
+    else:
+        gate = gate_value(statistic, full, params.threshold, params.gate_temperature, config.gate)
+        if config.min_on > 0:
+            opened = full & (statistic > params.threshold)
+            hold = jnp.where(opened, config.min_on, jnp.maximum(state.hold - 1, 0))
+            gate = jnp.maximum(gate, (hold > 0).astype(dtype))
+    # A sample that was not fused leaves the window, hence the gate, as it was.
+    gate = jnp.where(fused | ~running, gate, state.gate)
+    return DetectorState(window, num_fused, gate, hold), sample_nis, statistic, gate
+
+
+# Tabulated for the docs and tests: chi-square quantiles quoted in the README.
 SPEC_QUANTILES = {
     (15, 0.90): 22.307,
     (15, 0.95): 24.996,

@@ -92,6 +92,7 @@ __all__ = [
     "mixed",
     "FAMILIES",
     "get_family",
+    "by_name",
     "true_min_range",
     "closest_ranges",
     "MAX_RELATIVE_SPEED",
@@ -530,12 +531,20 @@ FAMILIES = {
 }
 
 
-def get_family(name: str, num_samples: int = 600, dtype=None):
-    """A family by name (``scenario1``, ``scenario2``, ``paper``, ``broad``).
+def get_family(name: str, num_samples: int = 600, dtype=None, *, maneuver_fraction: float = 0.5):
+    """A family by name (``scenario1``, ``scenario2``, ``paper``, ``broad``, ``mixed``).
+
+    ``maneuver_fraction`` applies to ``paper`` and ``mixed`` (the same family: paper-like
+    geometry with that fraction of manoeuvring targets).
 
     Raises:
         ValueError: naming the allowed families.
     """
+    if name in ("paper", "mixed"):
+        return mixed(maneuver_fraction, num_samples, dtype)
     if name not in FAMILIES:
-        raise ValueError(f"family = {name!r}: allowed {sorted(FAMILIES)}")
+        raise ValueError(f"family = {name!r}: allowed {sorted([*FAMILIES, 'mixed'])}")
     return FAMILIES[name](num_samples, dtype)
+
+
+by_name = get_family

@@ -1,6 +1,6 @@
 """Geometry: frames, angle conventions, polar <-> Cartesian, angle wrapping, angular means.
 
-Frame and conventions (``shared/spec.md``):
+Frame and conventions (README, "Conventions"):
 
 * x east, y north, **z down** (depth, positive downward). This is a *left-handed* frame. It is
   kept because it leaves the paper's formulas (eqs. 31-33, 40-42) unchanged; nothing in the
@@ -158,7 +158,7 @@ def weighted_angle_mean(angles, weights, reference):
 
     The offsets ``wrap(angles - reference)`` are averaged with ``weights`` (which must sum to
     one) and added back to ``reference``, then wrapped. This is the sigma-point mean of
-    bearings required by the spec: a plain weighted mean of raw bearings of a target due north
+    bearings the filter needs: a plain weighted mean of raw bearings of a target due north
     would flip to 180 degrees.
 
     Args:

@@ -10,7 +10,7 @@ Recorded log (input of ``jaxtma track``), CSV with a header line:
   observer_z_m``, in any order; extra columns are ignored; header names are matched after
   stripping blanks, case-insensitively; a column named twice is an error. Lines whose first cell
   starts with ``#`` are comments, and blank lines are skipped (both still count as file lines).
-* Observer positions come from navigation, in the spec's frame: x east, y north, **z down**
+* Observer positions come from navigation, in the library's frame: x east, y north, **z down**
   (depth, m). Only differences of times and of observer positions enter the filter, so any
   origin (epoch seconds, UTM-like coordinates) is fine; :func:`shift_origin` recentres a log so
   that float32 keeps its precision.
@@ -43,18 +43,24 @@ for float32 results.
 Files are written atomically (a temporary file in the same folder, then ``os.replace``): a
 failure leaves the destination as it was.
 
-Parameter JSON (:func:`save_params`, :func:`load_params`)::
+Parameter JSON (:func:`save_params`, :func:`load_params`; also the shipped presets in
+``jaxtma/presets/``, :func:`load_preset`)::
 
-    {"params": {"fudge": 10.0, "threshold": 30.578, "sigma_w": 0.04, "gate_temperature": 1.0,
+    {"filter": "ukf",
+     "params": {"fudge": 10.0, "threshold": 30.578, "sigma_w": 0.04, "gate_temperature": 1.0,
                 "alpha": 0.5, "beta": 2.0, "kappa": 0.0, "sigma_range_m": 10.0,
                 "sigma_bearing_deg": 0.33, "sigma_elevation_deg": 0.33},
      "config": {"detector": "full", "gate": "hard", "window": 5, "min_on": 0},
      ...any other top-level keys (provenance, results) are ignored on load}
 
-Angles in degrees, as everywhere at the edges. A missing key, or ``null``, takes the default
-(``threshold``: the chi-square 99 % quantile for the file's detector and window). An unknown key
-inside ``"params"`` or ``"config"`` is an error (a misspelt field must not be silently dropped).
-Values are validated by :func:`jaxtma.params.make_params` and :meth:`FilterConfig.validate`.
+``"filter"`` is ``"ukf"``, ``"ekf"`` or ``"imm"`` (a file without it, as written before filters
+became values, is a UKF file); ``"params"`` holds that filter's schema keys in user units
+(:data:`jaxtma.params.UKF_SCHEMA`, :data:`jaxtma.params.IMM_SCHEMA`; degrees at the edges, as
+everywhere) and ``"config"`` the filter value's static fields. A missing key, or ``null``, takes
+the default (``threshold``: the chi-square 99 % quantile for the file's detector and window). An
+unknown key inside ``"params"`` or ``"config"`` is an error (a misspelt field must not be
+silently dropped), and so is a parameter key at the top level (a flat file). Values are
+validated by the filter's schema before anything is traced.
 """
 
 from __future__ import annotations
@@ -71,25 +77,28 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtma import geometry
-from jaxtma.params import DEFAULT_SIGMA_W, FilterConfig, FilterParams, make_params
+from jaxtma import params as params_lib
+from jaxtma.filters import FILTER_CLASSES
+from jaxtma.filters.base import Estimates, StepInfo
 from jaxtma.scenario import Measurements
-from jaxtma.ukf import Estimates, StepInfo
 
 __all__ = [
     "LogError",
     "LOG_COLUMNS",
     "TRACK_COLUMNS",
-    "PARAM_KEYS",
-    "CONFIG_KEYS",
     "read_log",
     "write_log",
     "shift_origin",
     "track_table",
     "write_track",
+    "filter_to_dict",
+    "filter_from_dict",
     "params_to_dict",
     "params_from_dict",
     "save_params",
     "load_params",
+    "preset_names",
+    "load_preset",
     "to_jsonable",
     "atomic_write_text",
 ]
@@ -131,22 +140,6 @@ TRACK_COLUMNS = (
     "fused",
     *_COV_COLUMNS,
 )
-
-#: Keys of the ``"params"`` object of a parameter JSON, user units, with their defaults.
-PARAM_KEYS = {
-    "fudge": 10.0,
-    "threshold": None,  # chi-square 99 % quantile of window * dof(detector)
-    "sigma_w": DEFAULT_SIGMA_W,
-    "gate_temperature": 1.0,
-    "alpha": 0.5,
-    "beta": 2.0,
-    "kappa": 0.0,
-    "sigma_range_m": 10.0,
-    "sigma_bearing_deg": 0.33,
-    "sigma_elevation_deg": 0.33,
-}
-#: Keys of the ``"config"`` object, with their defaults.
-CONFIG_KEYS = dict(FilterConfig()._asdict())
 
 _BEARING_RANGE = (-180.0, 360.0)
 _ELEVATION_RANGE = (0.0, 180.0)
@@ -476,31 +469,54 @@ def write_track(path, measurements: Measurements, estimates: Estimates, info: St
 # Parameter JSON
 
 
-def params_to_dict(params: FilterParams, config: FilterConfig) -> dict:
-    """``{"params": {...user units, degrees...}, "config": {...}}`` of a filter setting."""
+def _kinds() -> dict:
+    return {cls.kind: cls for cls in FILTER_CLASSES}
 
-    def f(v):
-        return float(np.asarray(v))
 
+def filter_to_dict(filter) -> dict:
+    """``{"filter": kind, "config": {...static fields...}}`` of a filter value."""
+    inner = getattr(filter, "filter", filter)  # a Vmapped wrapper is saved as its filter
+    return {"filter": inner.kind, "config": dict(inner._asdict())}
+
+
+def filter_from_dict(data: dict, source: str = ""):
+    """The filter value of ``{"filter": kind, "config": {...}}`` (kind default ``"ukf"``).
+
+    Raises:
+        ValueError: naming the key, for an unknown kind or config field or a bad value.
+    """
+    prefix = f"{source}: " if source else ""
+    kind = data.get("filter", "ukf")
+    kinds = _kinds()
+    if kind not in kinds:
+        raise ValueError(f"{prefix}filter = {kind!r}: allowed {', '.join(map(repr, kinds))}")
+    cls = kinds[kind]
+    config = _section(data, "config", cls._fields, prefix)
+    for key, value in config.items():
+        default = cls._field_defaults[key]
+        if isinstance(default, int):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{prefix}config.{key} = {value!r}: must be an integer")
+        elif isinstance(default, str) and not isinstance(value, str):
+            raise ValueError(f"{prefix}config.{key} = {value!r}: must be a string")
+        config[key] = value
+    filt = cls(**config)
+    try:
+        filt.validate()
+    except ValueError as err:
+        raise ValueError(f"{prefix}config.{err}") from None
+    return filt
+
+
+def params_to_dict(filter, params) -> dict:
+    """``{"filter": ..., "params": {...user units, degrees...}, "config": {...}}``."""
+    out = filter_to_dict(filter)
     return {
-        "params": {
-            "fudge": f(params.fudge),
-            "threshold": f(params.threshold),
-            "sigma_w": f(params.sigma_w),
-            "gate_temperature": f(params.gate_temperature),
-            "alpha": f(params.alpha),
-            "beta": f(params.beta),
-            "kappa": f(params.kappa),
-            "sigma_range_m": f(params.sigma_range),
-            "sigma_bearing_deg": math.degrees(f(params.sigma_bearing)),
-            "sigma_elevation_deg": math.degrees(f(params.sigma_elevation)),
-        },
-        "config": {
-            "detector": str(config.detector),
-            "gate": str(config.gate),
-            "window": int(config.window),
-            "min_on": int(config.min_on),
-        },
+        "filter": out["filter"],
+        "params": params_lib.to_user(filter.schema, params),
+        "config": out["config"],
     }
 
 
@@ -519,13 +535,19 @@ def _section(data, name, allowed, source):
 
 
 def params_from_dict(
-    data: dict, *, overrides: dict | None = None, dtype=None, source: str = ""
-) -> tuple[FilterParams, FilterConfig]:
-    """Validated ``(FilterParams, FilterConfig)`` from a parameter dict (the JSON format).
+    data: dict,
+    *,
+    expect=None,
+    overrides: dict | None = None,
+    dtype=None,
+    source: str = "",
+):
+    """Validated ``(filter, params)`` from a parameter dict (the JSON format).
 
     Args:
-        data: ``{"params": {...}, "config": {...}, ...}``; other top-level keys are ignored;
-            missing or null fields take the defaults.
+        data: ``{"filter": ..., "params": {...}, "config": {...}, ...}``; other top-level keys
+            are ignored; missing or null fields take the defaults.
+        expect: a filter class or value; if given, the file must hold that kind of filter.
         overrides: flat ``{field: value}`` over both sections (e.g. from CLI flags); ``None``
             values are ignored.
         dtype: dtype of the parameter leaves (default: the JAX default float).
@@ -534,51 +556,60 @@ def params_from_dict(
     Raises:
         ValueError: naming the field (``params.fudge``...) and its allowed range.
     """
-    if not isinstance(data, dict):
-        raise ValueError(f"{source}top level must be a JSON object")
     prefix = f"{source}: " if source else ""
-    p = _section(data, "params", PARAM_KEYS, prefix)
-    c = _section(data, "config", CONFIG_KEYS, prefix)
-    for key, value in (overrides or {}).items():
-        if value is None:
-            continue
-        if key in PARAM_KEYS:
-            p[key] = value
-        elif key in CONFIG_KEYS:
-            c[key] = value
-        else:
-            raise ValueError(f"unknown parameter override {key!r}")
-    for key, value in p.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{prefix}params.{key} = {value!r}: must be a number")
-    for key in ("window", "min_on"):
-        if key in c:
-            value = c[key]
-            if isinstance(value, float) and value.is_integer():
-                value = int(value)
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ValueError(f"{prefix}config.{key} = {value!r}: must be an integer")
-            c[key] = value
-    for key in ("detector", "gate"):
-        if key in c and not isinstance(c[key], str):
-            raise ValueError(f"{prefix}config.{key} = {c[key]!r}: must be a string")
-    config = FilterConfig(**{**CONFIG_KEYS, **c})
+    if not isinstance(data, dict):
+        raise ValueError(f"{prefix}top level must be a JSON object")
+    kind = data.get("filter", "ukf")
+    kinds = _kinds()
+    cls = kinds.get(kind)
+    flat = sorted(k for k in data if cls is not None and k in cls.schema.keys())
+    if flat:
+        raise ValueError(
+            f'{prefix}{flat[0]} is at the top level: filter parameters go under "params" '
+            f'(format: {{"filter": "{kind}", "params": {{"{flat[0]}": ...}}}})'
+        )
+    if expect is not None and kind in kinds and expect.kind != kind:
+        raise ValueError(
+            f'{prefix}holds {kind!r} parameters ("filter": {kind!r}); expected {expect.kind!r}'
+        )
+    data = dict(data)
+    config = dict(data.get("config") or {})
+    p = (
+        dict(data.get("params") or {})
+        if isinstance(data.get("params"), dict)
+        else data.get("params")
+    )
+    if overrides:
+        if cls is None:
+            raise ValueError(f"{prefix}filter = {kind!r}: allowed {', '.join(map(repr, kinds))}")
+        if not isinstance(p, dict):
+            p = {}
+        for key, value in overrides.items():
+            if value is None:
+                continue
+            if key in cls.schema.keys():
+                p[key] = value
+            elif key in cls._fields:
+                config[key] = value
+            else:
+                raise ValueError(
+                    f"{key} does not apply to the {kind.upper()}; allowed: "
+                    f"{', '.join(cls.schema.keys() + cls._fields)}"
+                )
+    data["config"], data["params"] = config, p
+    filt = filter_from_dict(data, source)
+    values = _section(data, "params", filt.schema.keys(), prefix)
     try:
-        config.validate()
-    except ValueError as err:
-        raise ValueError(f"{prefix}config.{err}") from None
-    kwargs = {k: float(v) for k, v in p.items()}
-    try:
-        params = make_params(detector=config.detector, window=config.window, dtype=dtype, **kwargs)
+        params = filt.make_params(dtype=dtype, **values)
     except ValueError as err:
         raise ValueError(f"{prefix}params.{err}") from None
-    return params, config
+    return filt, params
 
 
-def save_params(path, params: FilterParams, config: FilterConfig, extra: dict | None = None):
+def save_params(path, filter, params, extra: dict | None = None):
     """Write a parameter JSON (atomic); ``extra`` top-level keys are added via
     :func:`to_jsonable` and ignored by :func:`load_params`."""
-    data = params_to_dict(params, config)
+    data = params_to_dict(filter, params)
     for key, value in (extra or {}).items():
         if key in data:
             raise ValueError(f"extra key {key!r} clashes with the parameter sections")
@@ -586,21 +617,64 @@ def save_params(path, params: FilterParams, config: FilterConfig, extra: dict | 
     atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
-def load_params(
-    path, *, overrides: dict | None = None, dtype=None
-) -> tuple[FilterParams, FilterConfig]:
+def _read_json(path: Path, what: str):
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not a UTF-8 text file ({err.reason})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    except (ValueError, OverflowError) as err:  # e.g. an integer beyond the digit limit
+        raise ValueError(f"{path}: {what}: {str(err)[:200]}") from None
+
+
+def load_params(path, *, expect=None, overrides: dict | None = None, dtype=None):
     """Read a parameter JSON (see the module docstring) and validate it.
+
+    Args:
+        path: the file.
+        expect: a filter class or value; the file must hold that kind of filter.
+        overrides: flat ``{field: value}`` applied over the file (``None`` values ignored).
+        dtype: leaf dtype.
+
+    Returns:
+        ``(filter, params)``: the filter value and its params container.
 
     Raises:
         ValueError: for malformed JSON or a bad field, naming the file and the field.
         OSError: if the file cannot be read.
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
-    return params_from_dict(data, overrides=overrides, dtype=dtype, source=str(path))
+    data = _read_json(path, "cannot read the parameters")
+    return params_from_dict(data, expect=expect, overrides=overrides, dtype=dtype, source=str(path))
+
+
+def preset_names() -> tuple[str, ...]:
+    """Names of the shipped presets (``jaxtma/presets/<name with _>.json``), with ``-``."""
+    from importlib import resources
+
+    files = resources.files("jaxtma.presets").iterdir()
+    return tuple(sorted(f.name[:-5].replace("_", "-") for f in files if f.name.endswith(".json")))
+
+
+def load_preset(name: str, *, expect=None, overrides: dict | None = None, dtype=None):
+    """``(filter, params)`` of a shipped preset by name (e.g. ``"tuned-mixed"``).
+
+    Raises:
+        ValueError: for an unknown name (the allowed names listed) or a bad override.
+    """
+    from importlib import resources
+
+    names = preset_names()
+    if name not in names:
+        raise ValueError(f"preset = {name!r}: allowed {', '.join(names)}")
+    ref = resources.files("jaxtma.presets").joinpath(name.replace("-", "_") + ".json")
+    data = json.loads(ref.read_text(encoding="utf-8"))
+    return params_from_dict(
+        data, expect=expect, overrides=overrides, dtype=dtype, source=f"preset {name}"
+    )
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """Per-sample errors, the acceptance criterion, hard and soft convergence times, RMSE, NEES/NIS.
 
-Definitions (``shared/spec.md``, section "Acceptance and convergence time"):
+Definitions (README, "Conventions"; the paper's section 4):
 
 * Errors per sample: course error (wrapped difference of the estimated and true velocity
   courses), speed error ``| |v_hat| - |v| |`` (3-D speed) and elevation error (wrapped

@@ -11,7 +11,10 @@ Choices:
   runs and neither depends on the run count.
 * Percentiles of convergence samples treat censored runs as +infinity; a percentile that
   depends on a censored run is ``None`` (JSON ``null``), see
-  :func:`jaxtma.montecarlo.censored_percentile`.
+  :func:`jaxtma.stats.censored_percentile`.
+* The experiment receives a filter value and runs its readable per-trajectory ``run`` under
+  ``vmap`` (the reference path), whatever batched kernel the filter has, so the tables are
+  reproducible bit for bit at a seed.
 """
 
 from __future__ import annotations
@@ -24,9 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtma import metrics, montecarlo
+from jaxtma import metrics, montecarlo, stats
 from jaxtma import scenario as scenario_lib
-from jaxtma.params import FilterConfig, FilterParams
+from jaxtma.filters import base
 
 __all__ = [
     "PAPER_TABLES",
@@ -66,8 +69,8 @@ class ScenarioResult(NamedTuple):
 
 
 def sample_percentile(samples, converged, q):
-    """:func:`jaxtma.montecarlo.censored_percentile`, as an ``int`` where it is integral."""
-    value = montecarlo.censored_percentile(samples, converged, q)
+    """:func:`jaxtma.stats.censored_percentile`, as an ``int`` where it is integral."""
+    value = stats.censored_percentile(samples, converged, q)
     return int(value) if value is not None and float(value).is_integer() else value
 
 
@@ -82,17 +85,17 @@ def _errors_user_units(err: metrics.Errors):
     )
 
 
-@partial(jax.jit, static_argnums=(3, 4))
-def _single_run(key, scen, params, config, num_samples):
-    return montecarlo.run_one(key, scen, params, config, num_samples, return_history=True)
+@partial(jax.jit, static_argnums=(0, 4))
+def _single_run(filter, key, scen, params, num_samples):
+    return base.simulate_and_summarise(filter, key, scen, params, num_samples, return_history=True)
 
 
-@partial(jax.jit, static_argnums=(3, 4))
-def _mc_block(keys, scen, params, config, num_samples):
+@partial(jax.jit, static_argnums=(0, 4))
+def _mc_block(filter, keys, scen, params, num_samples):
     # Scenario and params are traced: both scenarios share one compiled block.
     def one(key):
-        res, (truth, _, est, _) = montecarlo.run_one(
-            key, scen, params, config, num_samples, return_history=True
+        res, (truth, _, est, _) = base.simulate_and_summarise(
+            filter, key, scen, params, num_samples, return_history=True
         )
         return res, metrics.errors(truth.state, est.x)
 
@@ -101,8 +104,8 @@ def _mc_block(keys, scen, params, config, num_samples):
 
 def reproduce_scenario(
     scenario_id: int,
-    params: FilterParams,
-    config: FilterConfig,
+    filter,
+    params,
     *,
     seed: int = 0,
     runs: int = 1000,
@@ -111,7 +114,14 @@ def reproduce_scenario(
     block_size: int = 1000,
     progress=None,
 ) -> ScenarioResult:
-    """Single run and Monte Carlo of the paper's scenario 1 or 2."""
+    """Single run and Monte Carlo of the paper's scenario 1 or 2.
+
+    Args:
+        scenario_id: 1 (Table 2) or 2 (Table 4).
+        filter: the filter value (e.g. ``UKF()``; its ``run`` is vmapped).
+        params: its parameters (scalar leaves).
+    """
+    filter.validate()
     if scenario_id not in (1, 2):
         raise ValueError(f"scenario_id = {scenario_id!r}: allowed 1 or 2")
     if runs < 1:
@@ -119,20 +129,20 @@ def reproduce_scenario(
     start = time.perf_counter()
     scen = (scenario_lib.scenario1 if scenario_id == 1 else scenario_lib.scenario2)(dtype=dtype)
     params = jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
-    base = jax.random.PRNGKey(seed)
+    key = jax.random.PRNGKey(seed)
 
     single, (truth, _, est, info) = _single_run(
-        jax.random.fold_in(base, 0), scen, params, config, num_samples
+        filter, jax.random.fold_in(key, 0), scen, params, num_samples
     )
     single_err = metrics.errors(truth.state, est.x)
 
-    mc_base = jax.random.fold_in(base, 1)
+    mc_base = jax.random.fold_in(key, 1)
     summaries, errs = [], []
     block_size = max(1, min(block_size, runs))
     for first in range(0, runs, block_size):
         count = min(block_size, runs - first)
         keys = montecarlo.trajectory_keys(mc_base, first, block_size)
-        res, err = _mc_block(keys, scen, params, config, num_samples)
+        res, err = _mc_block(filter, keys, scen, params, num_samples)
         summaries.append(jax.tree_util.tree_map(lambda a, c=count: np.asarray(a)[:c], res))
         errs.append(_errors_user_units(err)[:count])
         if progress is not None:
@@ -195,8 +205,8 @@ def table_row(result: ScenarioResult) -> dict:
 
 
 def reproduce(
-    params: FilterParams,
-    config: FilterConfig,
+    filter,
+    params,
     *,
     seed=0,
     runs=1000,
@@ -211,8 +221,8 @@ def reproduce(
         results.append(
             reproduce_scenario(
                 sid,
+                filter,
                 params,
-                config,
                 seed=seed,
                 runs=runs,
                 num_samples=num_samples,

@@ -1,41 +1,90 @@
-"""Filter parameters (traced, tunable) and filter configuration (static).
+"""Filter parameters: one user-unit schema per filter, from which everything else is derived.
 
-:class:`FilterParams` holds every value one may want to differentiate or put in a filter bank
-as an array leaf. :class:`FilterConfig` holds the choices that change the computation's
-structure or shapes (detector form, gate form, window size); it is hashable and passed as a
-static argument.
+Two kinds of settings:
+
+* **Tunable parameters** are scalar array leaves of a params container (:class:`FilterParams`
+  for the UKF and the EKF, :class:`IMMParams` for the IMM), in SI units and radians. They can
+  be differentiated and stacked into a filter bank (leaves with a leading axis ``F``).
+* **Static configuration** (detector form, gate form, window, minimum on-time) fixes the
+  structure of the computation. It lives in the filter value (:mod:`jaxtma.filters`), never in
+  a traced leaf.
+
+Every tunable field is described once, by a :class:`Field` of a :class:`Schema`: its leaf name,
+its user-unit key (JSON files, CLI flags, ``--bank`` grids), its default, its allowed range,
+its unit and whether the user value is in degrees. :func:`from_user` (validated construction),
+:func:`to_user`, :func:`check` (validation of leaves, bank or not, without a round trip through
+user units), :func:`make_bank`, the params JSON of :mod:`jaxtma.io` and the command-line flags
+of :mod:`jaxtma.cli` are all derived from the schemas.
 
 Defaults and why:
 
-* ``sigma_w`` (white-acceleration std) = 0.04 m/s^2. The paper's scenarios are deterministic, so
-  any Q > 0 is a tuning choice; this value, with the default detector (full innovation,
+* ``sigma_w`` (white-acceleration std) = 0.04 m/s^2. The paper's scenarios are deterministic,
+  so any Q > 0 is a tuning choice; this value, with the default detector (full innovation,
   chi-square 99 % threshold, fudge 10), puts the Monte Carlo medians of the total convergence
   sample near the paper's Tables 3 and 5 (README, "Reproducing the paper").
 * ``alpha, beta, kappa`` = 0.5, 2, 0 (scaled unscented transform). ``beta = 2`` is optimal for
   Gaussian priors; ``alpha = 0.5`` keeps the sigma points within about 1.2 standard deviations,
   and ``beta >= alpha^2`` keeps the centred innovation covariance positive semi-definite.
-* ``fudge`` = 10 (paper), ``threshold`` = 30.578 (chi-square 99 % of 15 dof, full detector),
-  ``gate_temperature`` = 1.0 (used only by the soft and straight-through gates).
+* ``fudge`` = 10 (paper); ``threshold``: the chi-square 99 % quantile of ``window * m`` dof for
+  the filter's own detector (30.578 for the full detector, 15.086 bearing-only), so the
+  default threshold always follows the filter's configuration; ``gate_temperature`` = 1.0
+  (statistic units, used only by the soft and straight-through gates).
 * Measurement noise: the paper's 10 m, 0.33 deg, 0.33 deg, stored in radians.
+* IMM: the quiet model's ``sigma_w`` = 0.04 m/s^2 and the high-noise model's
+  ``sigma_w_high`` = 0.04 sqrt(10) m/s^2 (the UKF's quiet and inflated Q); switching *rates*
+  per second, ``rate_up`` (quiet to high) = 0.021305 /s and ``rate_down`` = 0.10653 /s, which
+  at ``dt = 1 s`` give the transition matrix ``[[0.98, 0.02], [0.10, 0.90]]`` per sample
+  (mean sojourns 50 and 10 samples); initial high-mode probability 0.1.
+
+``None`` for a value means "the default", as ``null`` does in a params JSON.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from jaxtma import detect
+if TYPE_CHECKING:
+    from jaxtma.filters.base import Filter
 
-__all__ = ["FilterParams", "FilterConfig", "make_params", "DEFAULT_SIGMA_W"]
+__all__ = [
+    "DEFAULT_SIGMA_W",
+    "Field",
+    "Schema",
+    "FilterParams",
+    "IMMParams",
+    "FilterConfig",
+    "UKF_SCHEMA",
+    "IMM_SCHEMA",
+    "make_params",
+    "from_user",
+    "to_user",
+    "check",
+    "bank_size",
+    "member",
+    "stack",
+    "make_bank",
+    "float_dtype",
+    "DETECTORS",
+    "GATES",
+]
 
 DEFAULT_SIGMA_W = 0.04
+#: Detector forms and gate forms of :class:`FilterConfig`.
+DETECTORS = ("full", "bearing", "off")
+GATES = ("hard", "soft", "straight_through")
+
+# --------------------------------------------------------------------------------------------
+# Containers
 
 
 class FilterParams(NamedTuple):
-    """Tunable filter parameters; every field a scalar array leaf.
+    """Tunable parameters of the UKF and the EKF; every field a scalar array leaf.
 
     Attributes:
         fudge: process-noise multiplier ``f`` while a manoeuvre is declared (paper: 10).
@@ -62,8 +111,38 @@ class FilterParams(NamedTuple):
     sigma_elevation: jax.Array
 
 
+class IMMParams(NamedTuple):
+    """Tunable parameters of the two-model IMM; every field a scalar array leaf.
+
+    Attributes:
+        sigma_w: white-acceleration std of the quiet constant-velocity model (m/s^2).
+        sigma_w_high: white-acceleration std of the high-noise model (m/s^2).
+        rate_up: switching rate quiet -> high (1/s).
+        rate_down: switching rate high -> quiet (1/s). The transition matrix over an interval
+            ``dt`` is ``Pi = expm(Lambda dt)`` with ``Lambda = [[-up, up], [down, -down]]``.
+        initial_high_probability: probability of the high-noise model at initialisation.
+        alpha, beta, kappa: unscented-transform parameters of the model-conditioned UKFs.
+        sigma_range, sigma_bearing, sigma_elevation: assumed measurement noise (m, rad, rad).
+    """
+
+    sigma_w: jax.Array
+    sigma_w_high: jax.Array
+    rate_up: jax.Array
+    rate_down: jax.Array
+    initial_high_probability: jax.Array
+    alpha: jax.Array
+    beta: jax.Array
+    kappa: jax.Array
+    sigma_range: jax.Array
+    sigma_bearing: jax.Array
+    sigma_elevation: jax.Array
+
+
 class FilterConfig(NamedTuple):
-    """Static filter choices (hashable; pass as a static argument).
+    """Static detector configuration of the UKF and the EKF (hashable; never traced).
+
+    :class:`jaxtma.filters.UKF` and :class:`jaxtma.filters.EKF` are filter values with these
+    fields; ``FilterConfig`` itself is what the per-trajectory ``run_filter`` functions take.
 
     Attributes:
         detector: ``"full"`` (3-component NIS, default), ``"bearing"`` (paper eq. 20) or
@@ -78,81 +157,437 @@ class FilterConfig(NamedTuple):
     window: int = 5
     min_on: int = 0
 
-    def validate(self) -> FilterConfig:
-        if self.detector not in detect.DETECTORS:
-            raise ValueError(f"detector = {self.detector!r}: allowed {detect.DETECTORS}")
-        if self.gate not in detect.GATES:
-            raise ValueError(f"gate = {self.gate!r}: allowed {detect.GATES}")
-        if not (isinstance(self.window, int) and 1 <= self.window <= 1000):
-            raise ValueError(f"window = {self.window!r} is out of range: allowed integer [1, 1000]")
-        if not (isinstance(self.min_on, int) and 0 <= self.min_on <= 10000):
-            raise ValueError(
-                f"min_on = {self.min_on!r} is out of range: allowed integer [0, 10000]"
-            )
+    def validate(self):
+        """Check every field; returns ``self``. Raises ``ValueError`` naming the field."""
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector = {self.detector!r}: allowed {DETECTORS}")
+        if self.gate not in GATES:
+            raise ValueError(f"gate = {self.gate!r}: allowed {GATES}")
+        check_int("window", self.window, 1, 1000)
+        check_int("min_on", self.min_on, 0, 10000)
         return self
 
 
-def _positive(name, value, high=math.inf, unit=""):
-    v = float(value)
-    if not (math.isfinite(v) and 0.0 < v <= high):
-        raise ValueError(f"{name} = {value!r} is out of range: allowed (0, {high}] {unit}".rstrip())
-    return v
+def check_int(name: str, value, low: int, high: int | None = None) -> int:
+    """``value`` as an int if it is an integer (not a bool) in ``[low, high]``; else raise."""
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if not ok or value < low or (high is not None and value > high):
+        allowed = f"integer >= {low}" if high is None else f"integer [{low}, {high}]"
+        raise ValueError(f"{name} = {value!r} is out of range: allowed {allowed}")
+    return int(value)
+
+
+# --------------------------------------------------------------------------------------------
+# Schema
+
+
+class Field(NamedTuple):
+    """One tunable parameter, described in user units.
+
+    Attributes:
+        name: leaf name in the params container (internal units: SI, radians).
+        key: user-unit key (JSON, CLI flag ``--key-with-dashes``, ``--bank`` grids).
+        default: default in user units; ``None`` when the filter derives it (the threshold).
+        low, high: allowed range in user units.
+        unit: unit of the user value, for messages and help.
+        low_open, high_open: whether the bound itself is excluded.
+        degrees: the user value is in degrees and the leaf in radians.
+        scale: ``"log"`` where the parameter spans decades (search axes, the unconstrained
+            transform of tuning), else ``"linear"``.
+        search: default search range in user units (the full useful range, for tuning).
+        help: one line for ``--help`` and the README.
+    """
+
+    name: str
+    key: str
+    default: float | None
+    low: float
+    high: float
+    unit: str = ""
+    low_open: bool = False
+    high_open: bool = False
+    degrees: bool = False
+    scale: str = "linear"
+    search: tuple[float, float] | None = None
+    help: str = ""
+
+    def allowed(self) -> str:
+        """The allowed range as text, e.g. ``[1, 1e+06]`` or ``(0, 1000] m/s^2``."""
+        lb = "(" if self.low_open else "["
+        hb = ")" if self.high_open else "]"
+        return f"{lb}{self.low:g}, {self.high:g}{hb} {self.unit}".rstrip()
+
+    def check(self, value, prefix: str = "") -> float:
+        """``value`` (user units) as a float within range, else ``ValueError`` naming the key.
+
+        Args:
+            value: a real number (not a bool or a string).
+            prefix: prepended to the key in the message (e.g. ``"bank member 3: "``).
+        """
+        if isinstance(value, (bool, np.bool_)) or not isinstance(
+            value, (int, float, np.integer, np.floating)
+        ):
+            raise ValueError(
+                f"{prefix}{self.key} = {_short(value)}: must be a number, allowed {self.allowed()}"
+            )
+        try:
+            v = float(value)
+        except OverflowError:
+            v = math.inf
+        low_bad = v <= self.low if self.low_open else v < self.low
+        high_bad = v >= self.high if self.high_open else v > self.high
+        if not math.isfinite(v) or low_bad or high_bad:
+            raise ValueError(
+                f"{prefix}{self.key} = {_short(value)} is out of range: allowed {self.allowed()}"
+            )
+        return v
+
+    def to_internal(self, user: float) -> float:
+        return math.radians(user) if self.degrees else user
+
+    def to_user(self, internal: float) -> float:
+        return math.degrees(internal) if self.degrees else internal
+
+
+def _short(value, limit: int = 40) -> str:
+    """``repr`` capped at ``limit`` characters (a 400-digit integer stays readable)."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 12]}...({len(text)} chars)"
+
+
+class Schema(NamedTuple):
+    """The tunable fields of one params container, in leaf order."""
+
+    container: type
+    fields: tuple[Field, ...]
+
+    def keys(self) -> tuple[str, ...]:
+        """User-unit keys, in leaf order."""
+        return tuple(f.key for f in self.fields)
+
+    def field(self, key: str) -> Field:
+        """The field with user key (or leaf name) ``key``; ``ValueError`` naming the allowed."""
+        for f in self.fields:
+            if key in (f.key, f.name):
+                return f
+        raise ValueError(f"unknown parameter {key!r}; allowed: {', '.join(self.keys())}")
+
+
+def _measurement_fields() -> tuple[Field, ...]:
+    return (
+        Field("sigma_range", "sigma_range_m", 10.0, 0.0, 1e4, "m", low_open=True, scale="log",
+              search=(1.0, 100.0), help="assumed range noise std"),
+        Field("sigma_bearing", "sigma_bearing_deg", 0.33, 0.0, 30.0, "deg", low_open=True,
+              degrees=True, scale="log", search=(0.03, 3.0), help="assumed bearing noise std"),
+        Field("sigma_elevation", "sigma_elevation_deg", 0.33, 0.0, 30.0, "deg", low_open=True,
+              degrees=True, scale="log", search=(0.03, 3.0), help="assumed elevation noise std"),
+    )  # fmt: skip
+
+
+def _unscented_fields() -> tuple[Field, ...]:
+    return (
+        Field("alpha", "alpha", 0.5, 0.0, 10.0, low_open=True, scale="log",
+              search=(0.05, 1.0), help="unscented-transform spread"),
+        Field("beta", "beta", 2.0, 0.0, 100.0, help="unscented-transform prior parameter"),
+        Field("kappa", "kappa", 0.0, -5.0, 100.0, low_open=True,
+              help="unscented-transform secondary scaling (n + kappa > 1)"),
+    )  # fmt: skip
+
+
+#: Schema of :class:`FilterParams` (UKF and EKF).
+UKF_SCHEMA = Schema(
+    FilterParams,
+    (
+        Field("fudge", "fudge", 10.0, 1.0, 1e6, scale="log", search=(1.0, 1e6),
+              help="Q multiplier while a manoeuvre is declared"),
+        Field("threshold", "threshold", None, 0.0, 1e6, low_open=True, scale="log",
+              search=(5.0, 500.0), help="threshold c on the window statistic "
+              "(default: chi-square 99 % quantile of the detector)"),
+        Field("sigma_w", "sigma_w", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
+              scale="log", search=(0.005, 0.5), help="white-acceleration std of Q"),
+        Field("gate_temperature", "gate_temperature", 1.0, 0.0, 1e6, low_open=True,
+              scale="log", help="soft-gate temperature tau (statistic units)"),
+        *_unscented_fields()[:1],
+        *_unscented_fields()[1:],
+        *_measurement_fields(),
+    ),
+)  # fmt: skip
+
+#: Rates of the default IMM: ``Pi(1 s) = [[0.98, 0.02], [0.10, 0.90]]`` exactly (see
+#: :func:`two_state_rates`).
+_IMM_P_UP, _IMM_P_DOWN = 0.02, 0.10
+
+
+def two_state_rates(p_up: float, p_down: float, dt: float = 1.0) -> tuple[float, float]:
+    """Rates ``(up, down)`` per second whose two-state chain has these switch probabilities
+    over ``dt``: inverts ``P_up = up / s (1 - exp(-s dt))``, ``s = up + down``."""
+    total = p_up + p_down
+    if not (0.0 < p_up and 0.0 < p_down and total < 1.0):
+        raise ValueError(f"switch probabilities {p_up}, {p_down}: allowed > 0 with sum < 1")
+    s = -math.log1p(-total) / dt
+    return p_up / total * s, p_down / total * s
+
+
+_DEFAULT_UP, _DEFAULT_DOWN = two_state_rates(_IMM_P_UP, _IMM_P_DOWN)
+
+#: Schema of :class:`IMMParams`.
+IMM_SCHEMA = Schema(
+    IMMParams,
+    (
+        Field("sigma_w", "sigma_w", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
+              scale="log", search=(0.005, 0.2), help="white-acceleration std, quiet model"),
+        Field("sigma_w_high", "sigma_w_high", DEFAULT_SIGMA_W * math.sqrt(10.0), 0.0, 1e3,
+              "m/s^2", low_open=True, scale="log", search=(0.05, 20.0),
+              help="white-acceleration std, high-noise model"),
+        Field("rate_up", "rate_up", _DEFAULT_UP, 0.0, 100.0, "1/s", low_open=True,
+              scale="log", search=(1e-7, 0.1), help="switching rate quiet -> high"),
+        Field("rate_down", "rate_down", _DEFAULT_DOWN, 0.0, 100.0, "1/s", low_open=True,
+              scale="log", search=(1e-3, 1.0), help="switching rate high -> quiet"),
+        Field("initial_high_probability", "initial_high_probability", 0.1, 0.0, 1.0,
+              low_open=True, high_open=True, search=(1e-3, 0.999),
+              help="probability of the high-noise model at initialisation"),
+        *_unscented_fields(),
+        *_measurement_fields(),
+    ),
+)  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------
+# Construction and validation
+
+
+def float_dtype(dtype=None):
+    """``dtype`` as a floating numpy dtype (default: the JAX default float).
+
+    Raises:
+        ValueError: for a non-floating dtype (an integer dtype would truncate every value).
+    """
+    dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
+    if dt not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+        raise ValueError(f"dtype = {dt.name!r}: allowed float32, float64")
+    return dt
+
+
+def from_user(
+    schema: Schema,
+    values: Mapping[str, Any] | None = None,
+    *,
+    defaults: Mapping[str, float] | None = None,
+    dtype=None,
+    prefix: str = "",
+):
+    """Validated params container from user-unit values.
+
+    Args:
+        schema: the filter's schema.
+        values: ``{key: value}`` in user units; missing keys and ``None`` take the default.
+        defaults: user-unit defaults that override the schema's (e.g. the threshold derived
+            from a filter's detector); required for fields whose schema default is ``None``.
+        dtype: floating leaf dtype (default: the JAX default float).
+        prefix: prepended to messages.
+
+    Raises:
+        ValueError: naming the key and its allowed range (unknown keys too).
+    """
+    dt = float_dtype(dtype)
+    values = dict(values or {})
+    unknown = [k for k in values if k not in schema.keys()]
+    if unknown:
+        raise ValueError(
+            f"{prefix}unknown parameter {unknown[0]!r}; allowed: {', '.join(schema.keys())}"
+        )
+    defaults = dict(defaults or {})
+    leaves = {}
+    for f in schema.fields:
+        value = values.get(f.key)
+        if value is None:
+            value = defaults.get(f.key, f.default)
+        if value is None:
+            raise ValueError(f"{prefix}{f.key}: no value and no default")
+        leaves[f.name] = jnp.asarray(f.to_internal(f.check(value, prefix)), dtype=dt)
+    return schema.container(**leaves)
+
+
+def to_user(schema: Schema, params, index: int | None = None) -> dict[str, float]:
+    """User-unit dict of one setting.
+
+    Args:
+        schema: the filter's schema.
+        params: scalar leaves, or ``(F,)`` leaves with ``index`` choosing the member.
+    """
+    out = {}
+    for f in schema.fields:
+        v = np.asarray(getattr(params, f.name), dtype=np.float64)
+        if index is not None and v.ndim:
+            v = v[index]
+        out[f.key] = f.to_user(float(v))
+    return out
+
+
+def check(schema: Schema, params, prefix: str = "") -> int:
+    """Validate every value of a setting or a bank (``(F,)`` leaves); returns ``F``.
+
+    Values are checked numerically, vectorised over the members, in user units; nothing is
+    rebuilt. The message names the first bad member.
+
+    Raises:
+        ValueError: naming the member, the key and the allowed range.
+    """
+    if not isinstance(params, schema.container):
+        raise ValueError(
+            f"{prefix}params must be {schema.container.__name__}, got {type(params).__name__}"
+        )
+    F = bank_size(params)
+    for f in schema.fields:
+        v = np.broadcast_to(np.asarray(getattr(params, f.name), dtype=np.float64), (F,))
+        v = np.degrees(v) if f.degrees else v
+        low_ok = v > f.low if f.low_open else v >= f.low
+        high_ok = v < f.high if f.high_open else v <= f.high
+        bad = ~(np.isfinite(v) & low_ok & high_ok)
+        if bad.any():
+            i = int(np.argmax(bad))
+            f.check(float(v[i]), f"{prefix}bank member {i}: " if F > 1 else prefix)
+    return F
+
+
+def bank_size(params) -> int:
+    """Number of members ``F`` of a bank (1 for scalar leaves).
+
+    Raises:
+        ValueError: if leaves are not scalars or ``(F,)`` of one common ``F``.
+    """
+    sizes = set()
+    for name in params._fields:
+        shape = np.shape(getattr(params, name))
+        if len(shape) > 1:
+            raise ValueError(f"bank.{name} has shape {shape}: allowed scalar or (F,)")
+        if len(shape) == 1:
+            sizes.add(shape[0])
+    if len(sizes) > 1:
+        raise ValueError(f"bank leaves have different lengths {sorted(sizes)}: need one F")
+    size = sizes.pop() if sizes else 1
+    if size < 1:
+        raise ValueError("bank is empty: need at least one filter setting")
+    return size
+
+
+def stack_broadcast(params, F: int, dtype=None):
+    """Bank with every leaf broadcast to ``(F,)`` (and cast to ``dtype`` if given)."""
+    return jax.tree_util.tree_map(lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (F,)), params)
+
+
+def member(bank, index: int):
+    """Member ``index`` of a bank, as scalar leaves."""
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v)[index] if jnp.ndim(v) else v, bank)
+
+
+def stack(members: Sequence):
+    """Bank (``(F,)`` leaves) from settings with scalar leaves."""
+    if not members:
+        raise ValueError("bank is empty: need at least one filter setting")
+    return jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *members)
+
+
+def make_bank(filter: Filter, settings=None, *, base=None, dtype=None):
+    """Validated filter bank for ``filter``: its params container with ``(F,)`` leaves.
+
+    Args:
+        filter: the filter value (its schema and its derived defaults, e.g. the threshold).
+        settings: ``None`` (one default member); a grid ``{key: [values...]}`` (Cartesian
+            product, last key varying fastest); or a list of dicts ``[{key: value}, ...]``.
+            Keys are the filter schema's user-unit keys (degrees for angle noise).
+        base: values for the keys a member does not give: a user-unit dict or a params
+            container with scalar leaves (e.g. a tuned setting).
+        dtype: leaf dtype (default: ``base``'s, else the default float).
+
+    Raises:
+        ValueError: naming the member and the key, for unknown keys or bad values.
+    """
+    import itertools
+
+    schema = filter.schema
+    if base is None:
+        base = {}
+    elif isinstance(base, schema.container):
+        if dtype is None:
+            dtype = jnp.asarray(getattr(base, schema.fields[0].name)).dtype
+        base = to_user(schema, base)
+    elif not isinstance(base, Mapping):
+        raise ValueError(
+            f"base must be a dict or {schema.container.__name__}, got {type(base).__name__}"
+        )
+    if settings is None:
+        members: list = [{}]
+    elif isinstance(settings, Mapping):
+        grid = {}
+        for name, values in settings.items():
+            if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
+                values = [values]
+            grid[name] = list(values)
+            if not grid[name]:
+                raise ValueError(f"bank field {name!r} has no values")
+        names = list(grid)
+        members = [
+            dict(zip(names, combo, strict=True))
+            for combo in itertools.product(*(grid[n] for n in names))
+        ]
+    elif isinstance(settings, (list, tuple)):
+        members = list(settings)
+        if not members:
+            raise ValueError("bank is empty: need at least one filter setting")
+    else:
+        raise ValueError(
+            f"bank settings must be a dict (grid) or a list of dicts, got {type(settings).__name__}"
+        )
+    out = []
+    for i, m in enumerate(members):
+        if not isinstance(m, Mapping):
+            raise ValueError(f"bank member {i} must be a dict, got {type(m).__name__}")
+        out.append(filter.make_params(dtype=dtype, prefix=f"bank member {i}: ", **{**base, **m}))
+    return stack(out)
 
 
 def make_params(
     *,
-    fudge: float = 10.0,
+    fudge: float | None = 10.0,
     threshold: float | None = None,
     threshold_probability: float = 0.99,
     detector: str = "full",
     window: int = 5,
-    sigma_w: float = DEFAULT_SIGMA_W,
-    gate_temperature: float = 1.0,
-    alpha: float = 0.5,
-    beta: float = 2.0,
-    kappa: float = 0.0,
-    sigma_range_m: float = 10.0,
-    sigma_bearing_deg: float = 0.33,
-    sigma_elevation_deg: float = 0.33,
+    sigma_w: float | None = DEFAULT_SIGMA_W,
+    gate_temperature: float | None = 1.0,
+    alpha: float | None = 0.5,
+    beta: float | None = 2.0,
+    kappa: float | None = 0.0,
+    sigma_range_m: float | None = 10.0,
+    sigma_bearing_deg: float | None = 0.33,
+    sigma_elevation_deg: float | None = 0.33,
     dtype=None,
 ) -> FilterParams:
     """Validated :class:`FilterParams` from user units (degrees for angle noise).
 
     ``threshold`` defaults to the ``threshold_probability`` chi-square quantile of
-    ``window * m`` dof for ``detector`` (m = 3 full, 1 bearing-only).
+    ``window * m`` dof for ``detector`` (m = 3 full, 1 bearing-only). Prefer
+    ``UKF(detector=...).make_params(...)``, whose threshold follows the filter itself.
 
     Raises:
         ValueError: naming the field and its allowed range.
     """
-    if float(fudge) < 1.0 or not math.isfinite(float(fudge)) or float(fudge) > 1e6:
-        raise ValueError(f"fudge = {fudge!r} is out of range: allowed [1, 1e6]")
+    from jaxtma import detect
+
+    config = FilterConfig(detector=detector, window=window).validate()
     if threshold is None:
-        threshold = detect.default_threshold(detector, threshold_probability, window)
-    _positive("threshold", threshold, 1e6)
-    _positive("sigma_w", sigma_w, 1e3, "m/s^2")
-    _positive("gate_temperature", gate_temperature, 1e6)
-    _positive("alpha", alpha, 10.0)
-    if not (math.isfinite(float(beta)) and 0.0 <= float(beta) <= 100.0):
-        raise ValueError(f"beta = {beta!r} is out of range: allowed [0, 100]")
-    if not (math.isfinite(float(kappa)) and -5.0 < float(kappa) <= 100.0):
-        raise ValueError(f"kappa = {kappa!r} is out of range: allowed (-5, 100] (n + kappa > 1)")
-    _positive("sigma_range_m", sigma_range_m, 1e4, "m")
-    _positive("sigma_bearing_deg", sigma_bearing_deg, 30.0, "deg")
-    _positive("sigma_elevation_deg", sigma_elevation_deg, 30.0, "deg")
-    dtype = dtype or jnp.result_type(float)
-
-    def f(v):
-        return jnp.asarray(v, dtype=dtype)
-
-    return FilterParams(
-        fudge=f(fudge),
-        threshold=f(threshold),
-        sigma_w=f(sigma_w),
-        gate_temperature=f(gate_temperature),
-        alpha=f(alpha),
-        beta=f(beta),
-        kappa=f(kappa),
-        sigma_range=f(sigma_range_m),
-        sigma_bearing=f(math.radians(sigma_bearing_deg)),
-        sigma_elevation=f(math.radians(sigma_elevation_deg)),
+        threshold = detect.default_threshold(config.detector, threshold_probability, config.window)
+    values = dict(
+        fudge=fudge,
+        threshold=threshold,
+        sigma_w=sigma_w,
+        gate_temperature=gate_temperature,
+        alpha=alpha,
+        beta=beta,
+        kappa=kappa,
+        sigma_range_m=sigma_range_m,
+        sigma_bearing_deg=sigma_bearing_deg,
+        sigma_elevation_deg=sigma_elevation_deg,
     )
+    return from_user(UKF_SCHEMA, values, dtype=dtype)

@@ -17,7 +17,14 @@ if os.environ.get("MPLBACKEND") is None:
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["paths_figure", "error_figure", "save"]
+__all__ = [
+    "paths_figure",
+    "error_figure",
+    "consistency_figure",
+    "rmse_bound_figure",
+    "gate_figure",
+    "save",
+]
 
 
 def paths_figure(true_target, estimated_target, observer, title, onset_index=None):
@@ -113,6 +120,109 @@ def error_figure(
     ax.grid(True, which="both", alpha=0.25)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
+    return fig
+
+
+def _figure(rows, width=8.0, height=2.8):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height * rows), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig, [fig.add_subplot(rows, 1, i + 1) for i in range(rows)]
+
+
+def consistency_figure(result, title: str = "", path=None):
+    """ANEES and ANIS per sample with their 95 % bands.
+
+    Args:
+        result: :class:`jaxtma.consistency.Consistency`.
+        title: figure title.
+        path: optional file to write (PNG, SVG, ... by extension).
+
+    Returns:
+        ``matplotlib.figure.Figure``.
+    """
+    fig, (ax1, ax2) = _figure(2)
+    samples = np.arange(1, result.anees.shape[0] + 1)
+    pct = int(round(100 * result.probability))
+    for ax, avg, band, count, name, dof, frac in (
+        (ax1, result.anees, result.nees_band, result.nees_count, "ANEES", 6, result.nees_outside),
+        (ax2, result.anis, result.nis_band, result.nis_count, "ANIS", 3, result.nis_outside),
+    ):
+        use = count > 0
+        ax.plot(samples[use], avg[use], lw=0.8, label=name)
+        ax.fill_between(
+            samples[use], band[use, 0], band[use, 1], alpha=0.25, color="C1", label=f"{pct} % band"
+        )
+        ax.axhline(dof, color="k", lw=0.5, ls="--")
+        ax.set_ylabel(f"{name} ({dof} dof)")
+        ax.set_yscale("log")
+        ax.set_title(f"{name}: {100 * frac:.1f} % of samples outside", fontsize=9)
+        ax.legend(fontsize=8, loc="upper right")
+    ax2.set_xlabel("sample")
+    if title:
+        fig.suptitle(title)
+    if path is not None:
+        fig.savefig(path, dpi=120)
+    return fig
+
+
+def rmse_bound_figure(rmse, bound, title: str = "", path=None):
+    """Position and velocity RMSE of each filter per sample against ``sqrt`` of the bound.
+
+    Args:
+        rmse: ``{name: (position (T,), velocity (T,))}``.
+        bound: :class:`jaxtma.crlb.Bound` (``position``, ``velocity``, ``defined``).
+        title: figure title.
+        path: optional output file.
+
+    Returns:
+        ``matplotlib.figure.Figure``.
+    """
+    fig, (ax1, ax2) = _figure(2)
+    defined = np.asarray(bound.defined)
+    samples = np.arange(1, defined.shape[0] + 1)
+    for i, (name, (pos, vel)) in enumerate(rmse.items()):
+        ax1.plot(samples[2:], np.asarray(pos)[2:], lw=0.8, color=f"C{i}", label=name)
+        ax2.plot(samples[2:], np.asarray(vel)[2:], lw=0.8, color=f"C{i}", label=name)
+    ax1.plot(
+        samples[defined], np.asarray(bound.position)[defined], "k--", lw=1.0, label="sqrt(PCRLB)"
+    )
+    ax2.plot(
+        samples[defined], np.asarray(bound.velocity)[defined], "k--", lw=1.0, label="sqrt(PCRLB)"
+    )
+    ax1.set_ylabel("position RMSE (m)")
+    ax2.set_ylabel("velocity RMSE (m/s)")
+    ax2.set_xlabel("sample")
+    for ax in (ax1, ax2):
+        ax.set_yscale("log")
+        ax.legend(fontsize=7, ncol=3, loc="upper right")
+    if title:
+        fig.suptitle(title)
+    if path is not None:
+        fig.savefig(path, dpi=120)
+    return fig
+
+
+def gate_figure(mean_gates, title: str = "", path=None):
+    """Mean gate per sample of several filters (the IMM's: its high-noise mode probability).
+
+    Args:
+        mean_gates: ``{name: (T,) mean gate}``.
+        title: figure title.
+        path: optional output file.
+    """
+    fig, (ax,) = _figure(1, height=3.0)
+    for i, (name, gate) in enumerate(mean_gates.items()):
+        gate = np.asarray(gate)
+        ax.plot(np.arange(1, gate.size + 1), gate, lw=0.8, color=f"C{i}", label=name)
+    ax.set_xlabel("sample")
+    ax.set_ylabel("mean gate / P(high-noise mode)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    if path is not None:
+        fig.savefig(path, dpi=120)
     return fig
 
 

@@ -3,7 +3,7 @@
 A :class:`Scenario` is a NamedTuple of array parameters (SI units, radians), so it is a pytree
 that ``vmap`` maps over; the run length is a static argument of :func:`simulate`.
 
-Conventions and choices (``shared/spec.md`` and decisions where it is silent):
+Conventions and choices (README, "Conventions"; decisions where the paper is silent):
 
 * Sample numbers count from 1 (the first measurement); array index ``i`` holds sample ``i+1``.
 * Motion between samples ``k`` and ``k+1`` uses the velocity at sample ``k`` (eqs. 34-39).
@@ -18,7 +18,9 @@ Conventions and choices (``shared/spec.md`` and decisions where it is silent):
 * ``sigma_accel > 0`` adds random white acceleration to the target, drawn from the filter's own
   model ``v += dt w``, ``r += dt v + dt^2/2 w`` with ``w ~ N(0, sigma_accel^2 I3)``: the "matched"
   truth used for consistency tests.
-* Measurement interval ``dt = 1 s`` by default (spec). Measurements are
+* Measurement interval ``dt = 1 s`` by default (the paper does not give it; a least-squares
+  velocity from N samples of ~17 m cross-range noise has sigma ~ 17 sqrt(12 / N^3) m/s, about
+  0.4 m/s at N = 28, which fits Table 3). Measurements are
   ``[R, B, E] + N(0, diag(sR^2, sB^2, sE^2))``; the measured bearing is wrapped to (-pi, pi].
 * The simulator does not reject geometries: a caller that needs a minimum true range (the
   scenario families do, at :data:`MIN_RANGE_M`) checks :func:`min_range` of the truth.

@@ -1,15 +1,19 @@
 """Per-trajectory summaries: the contract between the Monte Carlo engine and the filter kernels.
 
 :func:`summarise` is the readable reference, computed from full histories of one trajectory.
-The batch-last fast kernels (``jaxtma.fast``) compute the same :class:`TrajectorySummary`
-online, inside their scan, and are tested against this function.
+The UKF's batch-last kernel (:mod:`jaxtma.filters.fast_ukf`) computes the same
+:class:`TrajectorySummary` online, inside its scan, and is tested against this function.
 
-Definitions (``shared/spec.md``):
+Definitions (README, "Conventions"):
 
 * Convergence per quantity and total, counted from ``k0`` (3, or the manoeuvre onset); censored
   runs have ``converged`` False and ``convergence_sample = K + 1`` (never report that number).
 * Soft convergence sample with violation temperatures ``temperatures`` (course rad, speed m/s,
-  elevation rad): see :func:`jaxtma.metrics.soft_convergence`.
+  elevation rad): see :func:`jaxtma.metrics.soft_convergence`. The one default everywhere,
+  :data:`DEFAULT_TEMPERATURES`, is a fiftieth of each bound: measured on 128 runs of each
+  paper scenario, its upward bias against the hard metric is 0.6 samples (scenario 1) and 0.5
+  (scenario 2) with Spearman 0.97 and 0.99 over runs, where a tenth of each bound was biased by
+  170 and 43 samples (table in :mod:`jaxtma.tune`).
 * RMSE of position and velocity over initialised samples ``k >= 3``.
 * Mean NIS over fused samples.
 * Gate fraction over all samples.
@@ -36,6 +40,8 @@ __all__ = [
     "FALSE_ALARM_START",
     "FALSE_ALARM_SETTLE",
     "DEFAULT_TEMPERATURES",
+    "DEFAULT_TEMPERATURE_SCALE",
+    "FIRST_UPDATE_SAMPLE",
     "first_counted_sample",
     "false_alarm_mask",
     "summarise",
@@ -44,8 +50,10 @@ __all__ = [
 FIRST_UPDATE_SAMPLE = 3
 FALSE_ALARM_START = 21
 FALSE_ALARM_SETTLE = 50
-#: Soft-violation temperatures (course rad, speed m/s, elevation rad): a tenth of each bound.
-DEFAULT_TEMPERATURES = tuple(b / 10.0 for b in metrics.BOUNDS)
+#: Divisor of the bounds that gives the default soft-violation temperatures.
+DEFAULT_TEMPERATURE_SCALE = 50.0
+#: Soft-violation temperatures (course rad, speed m/s, elevation rad): a fiftieth of each bound.
+DEFAULT_TEMPERATURES = tuple(b / DEFAULT_TEMPERATURE_SCALE for b in metrics.BOUNDS)
 
 
 class TrajectorySummary(NamedTuple):
@@ -103,8 +111,8 @@ def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES, h
 
     Args:
         truth: :class:`jaxtma.scenario.Truth` ``(T, ...)``.
-        estimates: :class:`jaxtma.ukf.Estimates` ``(T, ...)``.
-        info: :class:`jaxtma.ukf.StepInfo` ``(T, ...)``.
+        estimates: :class:`jaxtma.filters.Estimates` ``(T, ...)``.
+        info: :class:`jaxtma.filters.StepInfo` ``(T, ...)``.
         scen: the trajectory's :class:`jaxtma.scenario.Scenario`.
         temperatures: 3 soft-violation temperatures (traced array is fine).
         horizon: optional bound on the samples counted by the soft convergence (from k0).

@@ -1,28 +1,31 @@
-"""Gradient-based tuning of the manoeuvre detector (fudge factor, threshold; optionally sigma_w
-and alpha) with optax, and its evaluation with the hard filter and the hard metric.
+"""Gradient-based tuning of any filter's parameters with optax: losses, gradients, the loop.
 
-Pipeline: unconstrained parameters ``theta`` -> :class:`jaxtma.params.FilterParams` -> a batch
-of simulated trajectories from a scenario family, filtered with the *soft* (or
-straight-through) gate -> soft convergence delays -> a scalar loss -> its gradient (forward or
-reverse mode) -> optax. The tuned settings are then judged on held-out seeds with the hard gate
-and the hard convergence metric, against the paper's defaults and a grid search run as a filter
-bank.
+Pipeline: unconstrained parameters ``theta`` -> the filter's params container -> a batch of
+simulated trajectories from a scenario family, run through the *relaxed* filter
+(``filter.with_gate("soft")`` or ``"straight_through"``; the IMM's mode probabilities are smooth
+already) -> soft convergence delays -> a scalar loss -> its gradient (forward or reverse mode)
+-> an optax ``GradientTransformation``. The filter is a value the functions receive
+(:mod:`jaxtma.filters`); the study that evaluates tuned settings on held-out runs is
+:mod:`jaxtma.tuning_study`.
 
-Choices made where the spec is silent:
+Choices made where the paper is silent:
 
-* **Parametrisation** (``theta``, one entry per tuned name, in this order):
-  ``log(fudge - 1)`` (keeps ``f > 1``; ``f -> 1`` switches inflation off smoothly),
-  ``log(threshold)``, ``log(sigma_w)``, and ``logit(alpha / sqrt(beta))`` (keeps
-  ``0 < alpha < sqrt(beta)``, i.e. ``beta >= alpha^2``, so the centred innovation covariance of
-  :mod:`jaxtma.ukf` stays positive definite).
+* **Parametrisation** (``theta``, one entry per tuned key of the filter's schema, in the given
+  order), derived from each :class:`jaxtma.params.Field`: a ``"log"``-scale field with lower
+  bound ``low`` is tuned as ``log(x - low)`` (``log(fudge - 1)`` keeps ``f > 1`` and switches
+  inflation off smoothly as ``f -> 1``; ``log(threshold)``, ``log(sigma_w)``, the IMM's
+  ``log(rate_up)`` and ``log(rate_down)``, so a gradient can reach ``1e-4`` from ``0.02``); a
+  linear field bounded on both sides as the logit of its position in the range (the IMM's
+  initial probability); ``alpha`` as ``logit(alpha / sqrt(beta))``, which keeps
+  ``beta >= alpha^2`` so the centred innovation covariance stays positive definite.
 * **Loss** (``LossSettings.kind``): ``"mean"`` the batch mean of the soft total convergence
   delay (soft convergence sample - k0); ``"quantile"`` a quantile of it (``jnp.quantile``,
   linear interpolation: differentiable almost everywhere); ``"post_maneuver"`` the mean over
   the manoeuvring trajectories only. ``censor_penalty`` adds ``penalty * mean(sigmoid((d -
   0.9 H) / 5))``, a soft count of delays near the counted span ``H`` (censored runs).
 * **Surrogate bias.** The soft delay is biased upwards by the residual violation probability
-  in the converged tail (spec). Measured on 128 runs each of the paper's scenarios (default
-  settings, float64), soft mean vs hard mean delay and Spearman over runs:
+  in the converged tail (see :mod:`jaxtma.metrics`). Measured on 128 runs each of the paper's
+  scenarios (default settings, float64), soft mean vs hard mean delay and Spearman over runs:
 
   ============================  ======================  ======================
   temperatures, horizon         scenario 1              scenario 2
@@ -34,86 +37,67 @@ Choices made where the spec is silent:
   bound/100, none               17.4 vs 17.3, 0.99      80.0 vs 79.8, 0.99
   ============================  ======================  ======================
 
-  Defaults: ``temperature_scale = 50`` (temperatures = bounds / 50) and **no horizon**: the
-  hard metric counts a late excursion up to the last sample, and a horizon hides it from the
-  loss. Measured: with bound/30 and a horizon of 200 the optimiser drove the threshold to 16
-  (below the chi-square 90 % quantile) and the tuned settings were 22 % *worse* on held-out
-  data (false-alarm rate 0.37); with bound/50 and no horizon they were 8.5 % better.
+  Default: bound/50 (:data:`jaxtma.summary.DEFAULT_TEMPERATURE_SCALE`, used everywhere) and
+  **no horizon**: the hard metric counts a late excursion up to the last sample, and a horizon
+  hides it from the loss. Measured: with bound/30 and a horizon of 200 the optimiser drove the
+  threshold to 16 (below the chi-square 90 % quantile) and the tuned settings were 22 % *worse*
+  on held-out data (false-alarm rate 0.37); with bound/50 and no horizon they were 8.5 % better.
 * **Soft gate temperature** ``tau = 1`` (statistic units; the 15-dof statistic has standard
   deviation 5.5) by default. Optional annealing (geometric, from ``anneal_from`` to the final
   values over the run) of both the violation temperatures and ``tau``.
 * **Gradients**: ``mode="forward"`` pushes the identity basis through ``jax.jvp`` under
   ``vmap`` (one primal pass, ``n`` tangents, nothing stored per step); ``mode="reverse"`` is
-  ``jax.value_and_grad`` through the scan (stores the step history). Measured (reference
-  kernel, 32 runs x 600 samples, float64, 2-core CPU, best of 5): forward pass 0.16 s;
-  2 parameters forward mode 1.6x, reverse 3.1x; 4 parameters forward 3.1x, reverse 2.5x.
-  Forward is the default (faster for the default two parameters, memory flat in run length).
-  The tuning loop differentiates the reference kernel by default: compiling the derivative of
-  the unrolled batch-last fast kernel took minutes on this machine (its run-time ratios were
-  forward 3.8x, reverse 3.3x for 2 parameters, forward 7.0x for 4).
+  ``jax.value_and_grad`` through the scan (stores the step history). Forward is the default.
+  The loss differentiates whatever filter it is given; ``jaxtma tune`` passes
+  ``Vmapped(UKF())`` (the reference kernel) for the UKF.
 * **Key convention** of a trajectory as :mod:`jaxtma.montecarlo`: the scenario is
   ``family(fold_in(key, SCENARIO_SALT))``, the noise ``simulate(key, ...)``; so a training
   batch and :func:`jaxtma.montecarlo.run` over the same keys see the same trajectories.
-* **Evaluation**: means of the total delay count a censored run at its censoring bound
-  (``K + 1 - k0``, a lower bound; the fraction converged is reported beside it); percentiles
-  are censored percentiles (``None`` when more than ``1 - q`` of the runs are censored);
-  standard errors are ``std / sqrt(n)`` for means and bootstrap (200 resamples, fixed seed)
-  for percentiles. All settings are evaluated on the *same* held-out keys, so differences
-  are paired and quoted with their paired standard errors.
 * **Compute** is counted in trajectory-steps (trajectories x samples) of filtering; a gradient
-  evaluation counts at its measured cost in forward passes (``grad_cost``). The grid search
-  costs ``cells x runs x samples``; the soft-loss grid (for the rank correlation) is a
-  diagnostic and is not charged to either method.
+  evaluation counts at its measured cost in forward passes (``grad_cost``).
 """
 
 from __future__ import annotations
 
 import math
-import sys
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxtma import detect, metrics, montecarlo, summary
+from jaxtma import metrics, montecarlo
+from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
-from jaxtma.params import FilterConfig, FilterParams, make_params
+from jaxtma.params import Field, Schema
 
 __all__ = [
-    "TUNABLE",
     "DEFAULT_TUNED",
     "LossSettings",
     "DEFAULT_LOSS",
     "TuneResult",
-    "GridResult",
-    "family_by_name",
+    "check_names",
     "to_unconstrained",
     "from_unconstrained",
     "violation_temperatures",
-    "simulate_summaries",
+    "batch_summaries",
     "make_loss",
     "value_and_grad",
     "measure_gradient_cost",
+    "default_optimizer",
     "optimise",
-    "grid_axes",
-    "grid_search",
-    "evaluate",
-    "compare",
-    "spearman",
-    "format_table",
-    "Study",
-    "study",
-    "HELD_OUT_SALT",
 ]
 
-TUNABLE = ("fudge", "threshold", "sigma_w", "alpha")
-DEFAULT_TUNED = ("fudge", "threshold")
+#: Parameters tuned by default, per filter kind.
+DEFAULT_TUNED = {
+    "ukf": ("fudge", "threshold"),
+    "ekf": ("fudge", "threshold"),
+    "imm": ("sigma_w_high", "rate_up"),
+}
 LOSS_KINDS = ("mean", "quantile", "post_maneuver")
 MODES = ("forward", "reverse")
-BACKENDS = ("auto", "reference", "fast")
 
 
 # --------------------------------------------------------------------------------------------
@@ -166,46 +150,64 @@ class LossSettings(NamedTuple):
         return self
 
 
-#: ``fold_in`` constant deriving the held-out evaluation key from the training key.
-HELD_OUT_SALT = 0x0E7A1
-
 #: The default relaxed-loss settings.
 DEFAULT_LOSS = LossSettings()
 
 
-def _check_names(names) -> tuple:
+def check_names(schema: Schema, names) -> tuple[Field, ...]:
+    """The schema fields of the tuned ``names`` (user keys), validated."""
     names = tuple(names)
-    bad = [n for n in names if n not in TUNABLE]
-    if bad or not names or len(set(names)) != len(names):
-        raise ValueError(f"tuned names = {names!r}: allowed a non-empty subset of {TUNABLE}")
-    return names
-
-
-def to_unconstrained(params: FilterParams, names=DEFAULT_TUNED) -> jax.Array:
-    """``(n,)`` unconstrained ``theta`` of the tuned ``names`` (see the module docstring)."""
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"tuned names = {names!r}: allowed a non-empty subset of {schema.keys()}")
     out = []
-    for n in _check_names(names):
-        if n == "fudge":
-            out.append(jnp.log(jnp.maximum(params.fudge - 1.0, 1e-12)))
-        elif n == "alpha":
-            u = params.alpha / jnp.sqrt(params.beta)
-            out.append(jnp.log(u) - jnp.log1p(-u))
-        else:
-            out.append(jnp.log(getattr(params, n)))
-    return jnp.stack(out)
+    for n in names:
+        if n not in schema.keys():
+            raise ValueError(f"tuned name {n!r}: allowed a subset of {schema.keys()}")
+        out.append(schema.field(n))
+    return tuple(out)
 
 
-def from_unconstrained(theta, base: FilterParams, names=DEFAULT_TUNED) -> FilterParams:
-    """:class:`FilterParams` with the tuned ``names`` replaced from ``theta`` ``(n,)``."""
-    repl = {}
-    for i, n in enumerate(_check_names(names)):
-        if n == "fudge":
-            repl[n] = 1.0 + jnp.exp(theta[i])
-        elif n == "alpha":
-            repl[n] = jnp.sqrt(base.beta) * jax.nn.sigmoid(theta[i])
-        else:
-            repl[n] = jnp.exp(theta[i])
-    return base._replace(**{k: jnp.asarray(v, base.fudge.dtype) for k, v in repl.items()})
+def _bounds(field: Field) -> tuple[float, float]:
+    return field.to_internal(field.low), field.to_internal(field.high)
+
+
+def _forward(field: Field, value, base):
+    low, high = _bounds(field)
+    if field.name == "alpha":
+        u = value / jnp.sqrt(base.beta)
+        return jnp.log(u) - jnp.log1p(-u)
+    if field.scale == "log":
+        return jnp.log(jnp.maximum(value - low, 1e-12))
+    if math.isfinite(low) and math.isfinite(high):
+        u = (value - low) / (high - low)
+        return jnp.log(u) - jnp.log1p(-u)
+    return value
+
+
+def _inverse(field: Field, u, base):
+    low, high = _bounds(field)
+    if field.name == "alpha":
+        return jnp.sqrt(base.beta) * jax.nn.sigmoid(u)
+    if field.scale == "log":
+        return low + jnp.exp(u)
+    if math.isfinite(low) and math.isfinite(high):
+        return low + (high - low) * jax.nn.sigmoid(u)
+    return u
+
+
+def to_unconstrained(schema: Schema, params, names) -> jax.Array:
+    """``(n,)`` unconstrained ``theta`` of the tuned ``names`` (see the module docstring)."""
+    fields = check_names(schema, names)
+    return jnp.stack([_forward(f, getattr(params, f.name), params) for f in fields])
+
+
+def from_unconstrained(schema: Schema, theta, base, names):
+    """``base`` with the tuned ``names`` replaced from ``theta`` ``(n,)``."""
+    fields = check_names(schema, names)
+    dtype = jnp.asarray(getattr(base, schema.fields[0].name)).dtype
+    return base._replace(
+        **{f.name: jnp.asarray(_inverse(f, theta[i], base), dtype) for i, f in enumerate(fields)}
+    )
 
 
 def violation_temperatures(scale, dtype=None):
@@ -214,121 +216,85 @@ def violation_temperatures(scale, dtype=None):
 
 
 # --------------------------------------------------------------------------------------------
-# Scenario family and the batched forward pass
+# The batched forward pass and the loss
 
 
-def family_by_name(
-    name: str = "mixed", maneuver_fraction: float = 0.5, num_samples: int = 600, dtype=None
-):
-    """Scenario family ``key -> Scenario`` by name: ``mixed`` (:func:`jaxtma.families.mixed`
-    with ``maneuver_fraction``) or any name of :func:`jaxtma.families.get_family`.
-
-    Raises:
-        ValueError: unknown name or a fraction outside [0, 1].
-    """
-    from jaxtma import families  # noqa: PLC0415 - keeps the import graph flat
-
-    if name == "mixed":
-        return families.mixed(maneuver_fraction, num_samples, dtype)
-    return families.get_family(name, num_samples, dtype)
-
-
-def _fast_module():
-    try:
-        from jaxtma import fast  # noqa: PLC0415 - optional sibling module
-    except ImportError:
-        return None
-    return fast if hasattr(fast, "run_summaries") else None
-
-
-def simulate_summaries(
-    keys,
-    family,
-    params: FilterParams,
-    config: FilterConfig,
-    num_samples: int,
-    temperatures,
-    horizon=None,
-    backend: str = "auto",
-):
+def batch_summaries(filter, keys, family, params, num_samples: int, temperatures, horizon=None):
     """Simulate and filter a batch; per-trajectory summaries and the manoeuvre mask.
 
     Args:
+        filter: the filter value (its batched ``summaries`` runs).
         keys: ``(B,)`` trajectory keys.
         family: ``key -> Scenario``.
-        params, config: the filter (``config.gate`` decides hard/soft).
+        params: the filter's params (scalar leaves).
         num_samples: run length ``T`` (static).
         temperatures: ``(3,)`` soft-violation temperatures.
         horizon: soft-convergence horizon (static) or None.
-        backend: ``"fast"`` (:func:`jaxtma.fast.run_summaries`), ``"reference"`` (vmap of
-            :func:`jaxtma.montecarlo.run_one`) or ``"auto"`` (fast where present).
 
     Returns:
         ``(summary, maneuvering)``: :class:`jaxtma.summary.TrajectorySummary` with leading
         axis ``B`` and a ``(B,)`` bool mask.
     """
-    k_sim = keys
-    k_scen = jax.vmap(lambda k: jax.random.fold_in(k, montecarlo.SCENARIO_SALT))(keys)
-    scens = jax.vmap(family)(k_scen)
+    scens = jax.vmap(family)(montecarlo.scenario_keys(keys))
     maneuvering = jax.vmap(scenario_lib.has_maneuver)(scens)
-    fast = _fast_module() if backend in ("auto", "fast") else None
-    if backend == "fast" and fast is None:
-        raise ValueError("backend = 'fast' but jaxtma.fast.run_summaries is not available")
-    if fast is not None:
-        s = fast.run_summaries(k_sim, scens, params, config, num_samples, temperatures, horizon)
+    return filter.summaries(keys, scens, params, num_samples, temperatures, horizon), maneuvering
+
+
+def reduce_delays(delay, maneuvering, settings: LossSettings, span, xp=jnp):
+    """The loss of soft delays ``(B,)`` (``xp`` = ``jnp`` or ``numpy``)."""
+    if settings.kind == "mean":
+        value = xp.mean(delay)
+    elif settings.kind == "quantile":
+        value = xp.quantile(delay, settings.quantile)
     else:
-        s = jax.vmap(
-            lambda k, sc: montecarlo.run_one(
-                k, sc, params, config, num_samples, temperatures, horizon=horizon
-            )
-        )(k_sim, scens)
-    return s, maneuvering
-
-
-# --------------------------------------------------------------------------------------------
-# Loss and gradients
+        w = maneuvering.astype(delay.dtype)
+        value = xp.sum(w * delay) / xp.maximum(xp.sum(w), 1.0)
+    if settings.censor_penalty:
+        value = value + settings.censor_penalty * xp.mean(
+            1.0 / (1.0 + xp.exp(-(delay - 0.9 * span) / 5.0))
+        )
+    return value
 
 
 def make_loss(
+    filter,
     family,
-    base: FilterParams,
+    base,
     *,
-    names=DEFAULT_TUNED,
-    config: FilterConfig | None = None,
+    names=None,
     num_samples: int = 600,
     settings: LossSettings = DEFAULT_LOSS,
-    backend: str = "auto",
 ):
     """The relaxed loss ``loss(theta, keys, temperatures, gate_temperature) -> scalar``.
 
-    ``temperatures`` (3,) and ``gate_temperature`` are traced (annealing does not recompile);
-    everything else is fixed here. The filter runs with ``settings.gate``.
+    Args:
+        filter: the filter value; the loss runs ``filter.with_gate(settings.gate)``.
+        family: scenario family.
+        base: the filter's params (untuned values, and the start).
+        names: tuned user keys (default :data:`DEFAULT_TUNED` of the filter's kind).
+        num_samples: run length.
+        settings: :class:`LossSettings`.
+
+    ``temperatures`` (3,) and ``gate_temperature`` are traced (annealing does not recompile).
     """
-    names = _check_names(names)
+    names = tuple(names or DEFAULT_TUNED[filter.kind])
+    check_names(filter.schema, names)
     settings = settings.validate()
-    config = (config or FilterConfig())._replace(gate=settings.gate).validate()
+    relaxed = filter.with_gate(settings.gate).validate()
     span = settings.horizon or num_samples
+    has_tau = "gate_temperature" in base._fields
 
     def loss(theta, keys, temperatures, gate_temperature):
-        params = from_unconstrained(theta, base, names)._replace(
-            gate_temperature=jnp.asarray(gate_temperature, base.fudge.dtype)
-        )
-        s, maneuvering = simulate_summaries(
-            keys, family, params, config, num_samples, temperatures, settings.horizon, backend
+        params = from_unconstrained(filter.schema, theta, base, names)
+        if has_tau:
+            params = params._replace(
+                gate_temperature=jnp.asarray(gate_temperature, params.gate_temperature.dtype)
+            )
+        s, maneuvering = batch_summaries(
+            relaxed, keys, family, params, num_samples, temperatures, settings.horizon
         )
         delay = s.soft_convergence[:, 3] - s.k0.astype(theta.dtype)
-        if settings.kind == "mean":
-            value = jnp.mean(delay)
-        elif settings.kind == "quantile":
-            value = jnp.quantile(delay, settings.quantile)
-        else:
-            w = maneuvering.astype(delay.dtype)
-            value = jnp.sum(w * delay) / jnp.maximum(jnp.sum(w), 1.0)
-        if settings.censor_penalty:
-            value = value + settings.censor_penalty * jnp.mean(
-                jax.nn.sigmoid((delay - 0.9 * span) / 5.0)
-            )
-        return value
+        return reduce_delays(delay, maneuvering, settings, span)
 
     return loss
 
@@ -387,10 +353,11 @@ class TuneResult(NamedTuple):
     """Result of :func:`optimise`.
 
     Attributes:
-        params: tuned :class:`FilterParams` (use with the hard gate).
-        names: tuned parameter names.
+        filter: the filter value that was tuned (evaluate it with its hard gate).
+        params: tuned params.
+        names: tuned user keys.
         theta_path: ``(S + 1, n)`` unconstrained parameters, start first.
-        path: ``{name: (S + 1,)}`` the path in user units (threshold as is, alpha, ...).
+        path: ``{key: (S + 1,)}`` the path in user units.
         loss: ``(S,)`` loss at each step (on that step's batch, before the update).
         grad_norm: ``(S,)`` gradient norm at each step.
         trajectory_steps: compute spent, trajectory-steps with gradients at ``grad_cost``.
@@ -398,7 +365,8 @@ class TuneResult(NamedTuple):
         seconds: wall time of the loop.
     """
 
-    params: FilterParams
+    filter: Any
+    params: Any
     names: tuple
     theta_path: np.ndarray
     path: dict
@@ -413,88 +381,75 @@ def _geometric(start, end, frac):
     return start * (end / start) ** frac
 
 
+def default_optimizer(
+    learning_rate: float = 0.15, steps: int = 30, clip: float = 1.0
+) -> optax.GradientTransformation:
+    """The default chain: ``clip_by_global_norm(clip)`` then Adam with a cosine decay of the
+    learning rate to 10 % over ``steps``."""
+    if not (learning_rate > 0 and math.isfinite(learning_rate)):
+        raise ValueError(f"learning_rate = {learning_rate!r}: allowed (0, inf)")
+    opt = optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=0.1))
+    return optax.chain(optax.clip_by_global_norm(clip), opt) if clip > 0 else opt
+
+
 def optimise(
-    base: FilterParams,
+    filter,
     family,
+    base=None,
     *,
-    names=DEFAULT_TUNED,
-    config: FilterConfig | None = None,
+    names=None,
     num_samples: int = 600,
     runs: int = 32,
     steps: int = 30,
     key=None,
+    optimizer: optax.GradientTransformation | None = None,
     learning_rate: float = 0.15,
-    schedule: str = "cosine",
-    clip: float = 1.0,
-    optimizer: str = "adam",
     fresh_batches: bool = True,
     settings: LossSettings = DEFAULT_LOSS,
     mode: str = "forward",
     average_last: int | None = None,
     grad_cost: float | None = None,
-    backend: str = "reference",
     progress: bool = True,
 ) -> TuneResult:
     """Tune ``names`` of ``base`` by gradient descent on the relaxed loss.
 
     Args:
-        base: starting parameters (also supplies the untuned values).
+        filter: the filter value to tune (e.g. ``Vmapped(UKF())``, ``IMM()``).
         family: scenario family ``key -> Scenario``.
+        base: starting params (also supplies the untuned values); default the filter's.
+        names: tuned user keys (default :data:`DEFAULT_TUNED` of the filter's kind).
         runs: trajectories per step (batch).
         steps: optimiser steps.
         key: PRNG key of the training batches (seed 0 if None).
-        learning_rate: peak learning rate (unconstrained units).
-        schedule: ``"cosine"`` (decay to 10 %), ``"constant"`` or ``"warmup_cosine"``.
-        clip: ``clip_by_global_norm`` bound (<= 0 disables).
-        optimizer: ``"adam"`` or ``"sgd"``.
+        optimizer: an optax ``GradientTransformation`` on ``theta``; default
+            :func:`default_optimizer` ``(learning_rate, steps)``.
+        learning_rate: peak learning rate of the default optimizer (unconstrained units).
         fresh_batches: new trajectories every step (True) or one fixed batch (common random
             numbers).
         settings: :class:`LossSettings`.
         mode: ``"forward"`` or ``"reverse"`` gradients.
         average_last: return the mean of the last this many iterates (default: a quarter).
-        grad_cost: cost of a gradient in forward passes; measured on the first batch if None.
-        backend: kernel differentiated (default "reference", see the module docstring).
-        progress: print progress on stderr.
+        grad_cost: cost of a gradient in forward passes; measured on the second step if None.
+        progress: a progress bar (tqdm) on stderr.
 
     Raises:
         ValueError: on bad settings, before anything is traced.
     """
-    names = _check_names(names)
+    filter.validate()
+    names = tuple(names or DEFAULT_TUNED[filter.kind])
+    check_names(filter.schema, names)
     settings = settings.validate()
     for nm, v, lo in (("runs", runs, 1), ("steps", steps, 1), ("num_samples", num_samples, 10)):
-        if not (isinstance(v, int) and v >= lo):
-            raise ValueError(f"{nm} = {v!r} is out of range: allowed integer >= {lo}")
-    if schedule not in ("cosine", "constant", "warmup_cosine"):
-        raise ValueError(f"schedule = {schedule!r}: allowed cosine, constant, warmup_cosine")
-    if optimizer not in ("adam", "sgd"):
-        raise ValueError(f"optimizer = {optimizer!r}: allowed adam, sgd")
-    if not (learning_rate > 0 and math.isfinite(learning_rate)):
-        raise ValueError(f"learning_rate = {learning_rate!r}: allowed (0, inf)")
+        params_lib.check_int(nm, v, lo)
     if mode not in MODES:
         raise ValueError(f"mode = {mode!r}: allowed {MODES}")
+    base = filter.default_params() if base is None else base
+    params_lib.check(filter.schema, base)
     key = jax.random.PRNGKey(0) if key is None else key
-    dtype = base.fudge.dtype
+    dtype = jnp.asarray(getattr(base, filter.schema.fields[0].name)).dtype
+    tx = default_optimizer(learning_rate, steps) if optimizer is None else optimizer
 
-    if schedule == "cosine":
-        lr = optax.cosine_decay_schedule(learning_rate, steps, alpha=0.1)
-    elif schedule == "warmup_cosine":
-        lr = optax.warmup_cosine_decay_schedule(
-            0.0, learning_rate, max(1, steps // 10), steps, end_value=0.1 * learning_rate
-        )
-    else:
-        lr = optax.constant_schedule(learning_rate)
-    opt = optax.adam(lr) if optimizer == "adam" else optax.sgd(lr)
-    tx = optax.chain(optax.clip_by_global_norm(clip), opt) if clip > 0 else opt
-
-    loss = make_loss(
-        family,
-        base,
-        names=names,
-        config=config,
-        num_samples=num_samples,
-        settings=settings,
-        backend=backend,
-    )
+    loss = make_loss(filter, family, base, names=names, num_samples=num_samples, settings=settings)
     vg = value_and_grad(loss, mode)
 
     @jax.jit
@@ -503,58 +458,66 @@ def optimise(
         updates, opt_state = tx.update(grad, opt_state, theta)
         return optax.apply_updates(theta, updates), opt_state, value, grad
 
-    theta = to_unconstrained(base, names).astype(dtype)
+    theta = to_unconstrained(filter.schema, base, names).astype(dtype)
     opt_state = tx.init(theta)
     final_scale, final_tau = settings.temperature_scale, settings.gate_temperature
     start_scale, start_tau = settings.anneal_from or (final_scale, final_tau)
 
+    from tqdm.auto import tqdm
+
     loss_jit = jax.jit(loss)
     step_times = []
     path, losses, norms = [np.asarray(theta)], [], []
+    forward_s = None
     t0 = time.perf_counter()
-    for i in range(steps):
-        frac = i / max(steps - 1, 1)
-        scale = _geometric(start_scale, final_scale, frac)
-        tau = _geometric(start_tau, final_tau, frac)
-        start = i * runs if fresh_batches else 0
-        keys = montecarlo.trajectory_keys(key, start, runs)
-        temps, tau = violation_temperatures(scale, dtype), jnp.asarray(tau, dtype)
-        ts = time.perf_counter()
-        theta, opt_state, value, grad = step(theta, opt_state, keys, temps, tau)
-        value = float(value)
-        step_times.append(time.perf_counter() - ts)
-        if grad_cost is None and i == min(1, steps - 1):
-            # Cost of one gradient in forward passes, on this machine, after compiling.
-            jax.block_until_ready(loss_jit(theta, keys, temps, tau))
-            tf = time.perf_counter()
-            jax.block_until_ready(loss_jit(theta, keys, temps, tau))
-            forward_s = time.perf_counter() - tf
-        if not math.isfinite(value) or not bool(jnp.all(jnp.isfinite(theta))):
-            raise FloatingPointError(f"non-finite loss or parameters at step {i}")
-        path.append(np.asarray(theta))
-        losses.append(value)
-        norms.append(float(jnp.linalg.norm(grad)))
-        if progress:
-            shown = from_unconstrained(theta, base, names)
-            desc = " ".join(f"{n}={float(getattr(shown, n)):.4g}" for n in names)
-            print(
-                f"tune step {i + 1}/{steps} loss {value:8.3f} |g| {norms[-1]:.3g} {desc}",
-                file=sys.stderr,
-                flush=True,
+    with tqdm(total=steps, desc=f"tune {filter.kind}", disable=not progress) as bar:
+        for i in range(steps):
+            frac = i / max(steps - 1, 1)
+            scale = _geometric(start_scale, final_scale, frac)
+            tau = _geometric(start_tau, final_tau, frac)
+            start = i * runs if fresh_batches else 0
+            keys = montecarlo.trajectory_keys(key, start, runs)
+            temps, tau = violation_temperatures(scale, dtype), jnp.asarray(tau, dtype)
+            ts = time.perf_counter()
+            theta, opt_state, value, grad = step(theta, opt_state, keys, temps, tau)
+            value = float(value)
+            step_times.append(time.perf_counter() - ts)
+            if grad_cost is None and i == min(1, steps - 1):
+                # Cost of one gradient in forward passes, on this machine, after compiling.
+                jax.block_until_ready(loss_jit(theta, keys, temps, tau))
+                tf = time.perf_counter()
+                jax.block_until_ready(loss_jit(theta, keys, temps, tau))
+                forward_s = time.perf_counter() - tf
+            if not math.isfinite(value) or not bool(jnp.all(jnp.isfinite(theta))):
+                raise FloatingPointError(f"non-finite loss or parameters at step {i}")
+            path.append(np.asarray(theta))
+            losses.append(value)
+            norms.append(float(jnp.linalg.norm(grad)))
+            shown = from_unconstrained(filter.schema, theta, base, names)
+            bar.set_postfix_str(
+                f"loss {value:.3f} "
+                + " ".join(
+                    f"{f.key}={f.to_user(float(getattr(shown, f.name))):.4g}"
+                    for f in check_names(filter.schema, names)
+                )
             )
+            bar.update(1)
     seconds = time.perf_counter() - t0
     if grad_cost is None:
         grad_cost = float(np.median(step_times[1:] if steps > 1 else step_times) / forward_s)
     theta_path = np.stack(path)
     avg = max(1, steps // 4) if average_last is None else max(1, int(average_last))
-    theta_final = jnp.asarray(theta_path[-avg:].mean(axis=0), dtype)
-    params = from_unconstrained(theta_final, base, names)
-    user = {n: [] for n in names}
+    params = from_unconstrained(
+        filter.schema, jnp.asarray(theta_path[-avg:].mean(axis=0), dtype), base, names
+    )
+    fields = check_names(filter.schema, names)
+    user = {f.key: [] for f in fields}
     for th in theta_path:
-        p = from_unconstrained(jnp.asarray(th, dtype), base, names)
-        for n in names:
-            user[n].append(float(getattr(p, n)))
+        p = from_unconstrained(filter.schema, jnp.asarray(th, dtype), base, names)
+        for f in fields:
+            user[f.key].append(f.to_user(float(getattr(p, f.name))))
     return TuneResult(
+        filter=filter,
         params=params,
         names=names,
         theta_path=theta_path,
@@ -565,501 +528,3 @@ def optimise(
         grad_cost=float(grad_cost),
         seconds=seconds,
     )
-
-
-# --------------------------------------------------------------------------------------------
-# Grid search (a filter bank) and evaluation with the hard metric
-
-
-class GridResult(NamedTuple):
-    """Grid over fudge x threshold.
-
-    Attributes:
-        fudge: ``(F,)``; threshold: ``(C,)``.
-        hard: ``(F, C)`` mean hard total delay (censored at the bound) with the hard gate.
-        soft: ``(F, C)`` relaxed loss with the soft gate (NaN where not computed).
-        best: ``(fudge, threshold)`` of the cell with the smallest ``hard``.
-        spearman: rank correlation of ``soft`` and ``hard`` over the cells (NaN if no soft).
-        trajectory_steps: compute of the hard grid (cells x runs x samples).
-    """
-
-    fudge: np.ndarray
-    threshold: np.ndarray
-    hard: np.ndarray
-    soft: np.ndarray
-    best: tuple
-    spearman: float
-    trajectory_steps: float
-
-
-def grid_axes(size: int = 16, detector: str = "full", window: int = 5):
-    """Default grid: fudge 1-1000 (log), threshold from 0.9x the chi2 90 % quantile to 1.1x
-    the 99.99 % quantile of the detector in use (log); returns ``(fudge, threshold)``."""
-    if not (isinstance(size, int) and size >= 2):
-        raise ValueError(f"grid size = {size!r}: allowed integer >= 2")
-    lo = 0.9 * detect.default_threshold(detector, 0.90, window)
-    hi = 1.1 * detect.default_threshold(detector, 0.9999, window)
-    return np.geomspace(1.0, 1000.0, size), np.geomspace(lo, hi, size)
-
-
-def _run_bank(
-    base_key,
-    family,
-    bank,
-    config,
-    num_samples,
-    num_runs,
-    *,
-    temperatures=None,
-    horizon=None,
-    backend="auto",
-    progress=True,
-):
-    return montecarlo.run(
-        base_key,
-        family,
-        bank,
-        config,
-        num_samples,
-        num_runs,
-        backend=None if backend == "auto" else backend,
-        temperatures=(
-            summary.DEFAULT_TEMPERATURES
-            if temperatures is None
-            else tuple(float(t) for t in temperatures)
-        ),
-        horizon=horizon,
-        progress=progress,
-    )
-
-
-def _relaxed_loss_np(delay, maneuvering, settings: LossSettings, span):
-    # numpy twin of make_loss's reduction, for the soft grid computed by the bank engine.
-    if settings.kind == "mean":
-        value = float(np.mean(delay))
-    elif settings.kind == "quantile":
-        value = float(np.quantile(delay, settings.quantile))
-    else:
-        value = float(np.mean(delay[maneuvering])) if maneuvering.any() else 0.0
-    if settings.censor_penalty:
-        value += settings.censor_penalty * float(
-            np.mean(1.0 / (1.0 + np.exp(-(delay - 0.9 * span) / 5.0)))
-        )
-    return value
-
-
-def grid_search(
-    base_key,
-    family,
-    base: FilterParams,
-    fudge,
-    threshold,
-    *,
-    num_runs: int = 32,
-    config: FilterConfig | None = None,
-    num_samples: int = 600,
-    settings: LossSettings | None = DEFAULT_LOSS,
-    backend: str = "auto",
-    progress: bool = True,
-) -> GridResult:
-    """Hard (and optionally relaxed) loss over every fudge x threshold cell, run as a filter
-    bank over the same ``num_runs`` trajectories (:func:`jaxtma.montecarlo.run`).
-
-    ``settings=None`` skips the relaxed grid (the soft-gate filter and the soft metric).
-    """
-    config = (config or FilterConfig()).validate()
-    fudge, threshold = np.asarray(fudge, float), np.asarray(threshold, float)
-    grid = {"fudge": list(fudge), "threshold": list(threshold)}
-    bank = montecarlo.make_bank(
-        grid, base=base, detector=config.detector, window=config.window, dtype=base.fudge.dtype
-    )
-    res = _run_bank(
-        base_key,
-        family,
-        bank,
-        config._replace(gate="hard"),
-        num_samples,
-        num_runs,
-        backend=backend,
-        progress=progress,
-    )
-    delay = (res.summary.convergence_sample[..., 3] - res.summary.k0).astype(float)
-    hard = delay.mean(axis=1).reshape(fudge.size, threshold.size)
-    soft = np.full_like(hard, np.nan)
-    rho = float("nan")
-    if settings is not None:
-        settings = settings.validate()
-        sbank = bank._replace(gate_temperature=jnp.full_like(bank.fudge, settings.gate_temperature))
-        sres = _run_bank(
-            base_key,
-            family,
-            sbank,
-            config._replace(gate=settings.gate),
-            num_samples,
-            num_runs,
-            temperatures=np.asarray(metrics.BOUNDS) / settings.temperature_scale,
-            horizon=settings.horizon,
-            backend=backend,
-            progress=progress,
-        )
-        sdelay = sres.summary.soft_convergence[..., 3] - sres.summary.k0
-        span = settings.horizon or num_samples
-        soft = np.asarray(
-            [_relaxed_loss_np(d, sres.maneuvering, settings, span) for d in sdelay]
-        ).reshape(hard.shape)
-        rho = spearman(soft.ravel(), hard.ravel())
-    i, j = np.unravel_index(np.argmin(hard), hard.shape)
-    return GridResult(
-        fudge,
-        threshold,
-        hard,
-        soft,
-        (float(fudge[i]), float(threshold[j])),
-        rho,
-        float(hard.size * num_runs * num_samples),
-    )
-
-
-def spearman(a, b) -> float:
-    """Spearman rank correlation (average ranks for ties)."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-
-    def rank(x):
-        order = np.argsort(x, kind="mergesort")
-        r = np.empty(len(x))
-        r[order] = np.arange(len(x), dtype=float)
-        xs = x[order]
-        i = 0
-        while i < len(x):
-            j = i
-            while j + 1 < len(x) and xs[j + 1] == xs[i]:
-                j += 1
-            r[order[i : j + 1]] = 0.5 * (i + j)
-            i = j + 1
-        return r
-
-    ra, rb = rank(a), rank(b)
-    ra, rb = ra - ra.mean(), rb - rb.mean()
-    den = math.sqrt(float(np.sum(ra**2) * np.sum(rb**2)))
-    return float(np.sum(ra * rb) / den) if den > 0 else float("nan")
-
-
-def _percentile(values, converged, q):
-    return montecarlo.censored_percentile(values, converged, 100.0 * q)
-
-
-def _bootstrap_se(values, converged, q, rng, n=200):
-    out = []
-    for _ in range(n):
-        idx = rng.integers(0, len(values), len(values))
-        r = _percentile(values[idx], converged[idx], q)
-        if r is not None:
-            out.append(r)
-    return float(np.std(out)) if len(out) > 1 else None
-
-
-def _stats(delay, converged, rng):
-    n = len(delay)
-    if n == 0:
-        return {"n": 0}
-    return {
-        "n": int(n),
-        "mean": float(delay.mean()),
-        "mean_se": float(delay.std(ddof=1) / math.sqrt(n)) if n > 1 else None,
-        "median": _percentile(delay, converged, 0.5),
-        "median_se": _bootstrap_se(delay, converged, 0.5, rng),
-        "p90": _percentile(delay, converged, 0.9),
-        "p90_se": _bootstrap_se(delay, converged, 0.9, rng),
-        "fraction_converged": float(converged.mean()),
-    }
-
-
-def evaluate(
-    base_key,
-    family,
-    settings: dict,
-    *,
-    num_runs: int = 256,
-    config: FilterConfig | None = None,
-    num_samples: int = 600,
-    backend: str = "auto",
-    progress: bool = True,
-) -> dict:
-    """Hard filter, hard metric, the same held-out trajectories for every labelled setting
-    (one filter bank through :func:`jaxtma.montecarlo.run`).
-
-    Args:
-        base_key: held-out key (trajectory ``i`` is ``fold_in(base_key, i)``).
-        family: scenario family.
-        settings: ``{label: FilterParams}`` (scalar leaves).
-        num_runs: held-out trajectories.
-
-    Returns:
-        ``{label: {"all"|"straight"|"maneuvering": stats, "false_alarm_rate",
-        "fraction_detected", "detection_delay_median", "delays", "converged",
-        "maneuvering_mask", "params"}}``; stats hold n, mean, mean_se, median(_se), p90(_se),
-        fraction_converged (delays in samples; censored runs at their bound in the mean).
-    """
-    config = (config or FilterConfig()).validate()
-    labels = list(settings)
-    bank = jax.tree_util.tree_map(
-        lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *[settings[k] for k in labels]
-    )
-    res = _run_bank(
-        base_key,
-        family,
-        bank,
-        config._replace(gate="hard"),
-        num_samples,
-        num_runs,
-        backend=backend,
-        progress=progress,
-    )
-    s, man = res.summary, np.asarray(res.maneuvering, bool)
-    out = {}
-    for f, label in enumerate(labels):
-        delay = (s.convergence_sample[f, :, 3] - s.k0[f]).astype(float)
-        conv = np.asarray(s.converged[f, :, 3], bool)
-        rng = np.random.default_rng(0)
-        det = np.asarray(s.detected[f], bool) & man
-        fa_n = int(np.sum(s.false_alarm_samples[f]))
-        out[label] = {
-            "all": _stats(delay, conv, rng),
-            "straight": _stats(delay[~man], conv[~man], rng),
-            "maneuvering": _stats(delay[man], conv[man], rng),
-            "false_alarm_rate": float(np.sum(s.false_alarms[f]) / fa_n) if fa_n else None,
-            "fraction_detected": float(det.sum() / man.sum()) if man.any() else None,
-            "detection_delay_median": (
-                float(np.median(s.detection_delay[f][det])) if det.any() else None
-            ),
-            "delays": delay.tolist(),
-            "converged": conv.tolist(),
-            "maneuvering_mask": man.tolist(),
-            "params": {n: float(getattr(settings[label], n)) for n in TUNABLE},
-        }
-    return out
-
-
-def compare(evaluation: dict, label: str, reference: str) -> dict:
-    """Paired differences ``label - reference`` of the total delay (same held-out keys).
-
-    Returns:
-        ``{"mean_diff", "mean_diff_se", "relative", "straight_p90_relative"}``.
-    """
-    a = np.asarray(evaluation[label]["delays"])
-    b = np.asarray(evaluation[reference]["delays"])
-    d = a - b
-    ref_mean = float(b.mean())
-    p90a = evaluation[label]["straight"].get("p90")
-    p90b = evaluation[reference]["straight"].get("p90")
-    return {
-        "mean_diff": float(d.mean()),
-        "mean_diff_se": float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None,
-        "relative": float(d.mean() / ref_mean) if ref_mean else None,
-        "straight_p90_relative": (float(p90a / p90b - 1.0) if p90a is not None and p90b else None),
-    }
-
-
-def _fmt(v, se=None, width=7):
-    if v is None:
-        return "censored".rjust(width)
-    s = f"{v:{width}.1f}"
-    return s + (f" ±{se:4.1f}" if se is not None else "      ")
-
-
-def _opt(v, width, prec):
-    return f"{v:{width}.{prec}f}" if v is not None else "-".rjust(width)
-
-
-def format_table(evaluation: dict, compute: dict | None = None) -> str:
-    """Plain-text table of an :func:`evaluate` result (delays in samples)."""
-    head = (
-        f"{'setting':<10} {'fudge':>8} {'thresh':>7} {'mean delay':>13} {'median':>13} "
-        f"{'p90':>13} {'conv':>5} {'str p90':>13} {'man mean':>13} {'FA rate':>8} "
-        f"{'det':>5} {'det med':>7} {'compute':>10}"
-    )
-    lines = [head, "-" * len(head)]
-    for label, r in evaluation.items():
-        a, st, mn = r["all"], r["straight"], r["maneuvering"]
-        comp = (compute or {}).get(label)
-        dd = r["detection_delay_median"]
-        lines.append(
-            f"{label:<10} {r['params']['fudge']:8.3g} {r['params']['threshold']:7.2f} "
-            f"{_fmt(a['mean'], a['mean_se'])} {_fmt(a['median'], a['median_se'])} "
-            f"{_fmt(a['p90'], a['p90_se'])} {a['fraction_converged']:5.3f} "
-            f"{_fmt(st.get('p90'), st.get('p90_se'))} {_fmt(mn.get('mean'), mn.get('mean_se'))} "
-            f"{_opt(r['false_alarm_rate'], 8, 4)} {_opt(r['fraction_detected'], 5, 2)} "
-            f"{(f'{dd:7.1f}' if dd is not None else '      -')} "
-            f"{(f'{comp:10.3g}' if comp is not None else '         -')}"
-        )
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------------------------
-# The whole study (what ``jaxtma tune`` and the notebook run)
-
-
-class Study(NamedTuple):
-    """Result of :func:`study`.
-
-    Attributes:
-        tuned: :class:`TuneResult` of the two-parameter tuning.
-        tuned_extra: :class:`TuneResult` tuning also ``extra`` names, or None.
-        grid: :class:`GridResult` (None if ``grid_size`` is 0).
-        evaluation: :func:`evaluate` result with labels ``default``, ``tuned``, ``grid`` and
-            ``tuned+`` (where run).
-        comparisons: paired differences, ``{"tuned-default": ..., ...}``.
-        compute: trajectory-steps spent by each method (``default``: 0).
-        report: JSON-ready summary (no per-run lists).
-    """
-
-    tuned: TuneResult
-    tuned_extra: TuneResult | None
-    grid: GridResult | None
-    evaluation: dict
-    comparisons: dict
-    compute: dict
-    report: dict
-
-
-def study(
-    *,
-    family,
-    base: FilterParams | None = None,
-    config: FilterConfig | None = None,
-    num_samples: int = 600,
-    runs: int = 32,
-    steps: int = 30,
-    grid_size: int = 8,
-    grid_runs: int | None = None,
-    eval_runs: int = 256,
-    seed: int = 0,
-    extra=(),
-    mode: str = "forward",
-    settings: LossSettings = DEFAULT_LOSS,
-    learning_rate: float = 0.15,
-    fresh_batches: bool = True,
-    soft_grid: bool = True,
-    backend: str = "auto",
-    grad_backend: str = "reference",
-    progress: bool = True,
-) -> Study:
-    """Tune, grid-search and evaluate on held-out seeds (hard filter, hard metric).
-
-    Training batches and the grid use trajectories ``fold_in(PRNGKey(seed), i)``; the
-    held-out evaluation uses ``fold_in(fold_in(PRNGKey(seed), HELD_OUT_SALT), i)``.
-    ``grad_backend`` runs the gradients (default ``"reference"``: on a 2-core CPU, compiling
-    the forward-mode derivative of the unrolled fast kernel took over 2 minutes, against
-    seconds for the reference), ``backend`` the grid and the evaluation (fast where present).
-    """
-    config = (config or FilterConfig()).validate()
-    base = base if base is not None else make_params(detector=config.detector, window=config.window)
-    extra = tuple(n for n in extra if n not in DEFAULT_TUNED)
-    _check_names(DEFAULT_TUNED + extra)
-    if not (isinstance(eval_runs, int) and eval_runs >= 2):
-        raise ValueError(f"eval_runs = {eval_runs!r} is out of range: allowed integer >= 2")
-    key = jax.random.PRNGKey(seed)
-    held_out = jax.random.fold_in(key, HELD_OUT_SALT)
-    common = dict(
-        config=config,
-        num_samples=num_samples,
-        runs=runs,
-        steps=steps,
-        key=key,
-        learning_rate=learning_rate,
-        fresh_batches=fresh_batches,
-        settings=settings,
-        mode=mode,
-        backend=grad_backend,
-        progress=progress,
-    )
-    tuned = optimise(base, family, names=DEFAULT_TUNED, **common)
-    tuned_extra = optimise(base, family, names=DEFAULT_TUNED + extra, **common) if extra else None
-    grid = None
-    if grid_size:
-        fudges, thresholds = grid_axes(grid_size, config.detector, config.window)
-        grid = grid_search(
-            key,
-            family,
-            base,
-            fudges,
-            thresholds,
-            num_runs=grid_runs or runs,
-            config=config,
-            num_samples=num_samples,
-            settings=settings if soft_grid else None,
-            backend=backend,
-            progress=progress,
-        )
-    labelled = {"default": base, "tuned": tuned.params}
-    if grid is not None:
-        labelled["grid"] = base._replace(
-            fudge=jnp.asarray(grid.best[0], base.fudge.dtype),
-            threshold=jnp.asarray(grid.best[1], base.fudge.dtype),
-        )
-    if tuned_extra is not None:
-        labelled["tuned+"] = tuned_extra.params
-    ev = evaluate(
-        held_out,
-        family,
-        labelled,
-        num_runs=eval_runs,
-        config=config,
-        num_samples=num_samples,
-        backend=backend,
-        progress=progress,
-    )
-    comparisons = {
-        f"{a}-{b}": compare(ev, a, b)
-        for a in labelled
-        for b in labelled
-        if a != b and (b == "default" or (a != "default" and b == "grid"))
-    }
-    compute = {"default": 0.0, "tuned": tuned.trajectory_steps}
-    if grid is not None:
-        compute["grid"] = grid.trajectory_steps
-    if tuned_extra is not None:
-        compute["tuned+"] = tuned_extra.trajectory_steps
-
-    def lean(e):
-        return {k: v for k, v in e.items() if k not in ("delays", "converged", "maneuvering_mask")}
-
-    report = {
-        "settings": {
-            "num_samples": num_samples,
-            "runs": runs,
-            "steps": steps,
-            "grid_size": grid_size,
-            "grid_runs": grid_runs or runs,
-            "eval_runs": eval_runs,
-            "seed": seed,
-            "mode": mode,
-            "learning_rate": learning_rate,
-            "fresh_batches": fresh_batches,
-            "loss": settings._asdict(),
-        },
-        "evaluation": {k: lean(v) for k, v in ev.items()},
-        "comparisons": comparisons,
-        "compute_trajectory_steps": compute,
-        "tuning": {
-            label: {
-                "names": list(r.names),
-                "loss": r.loss.tolist(),
-                "path": {n: v.tolist() for n, v in r.path.items()},
-                "grad_cost_forward_passes": r.grad_cost,
-                "seconds": r.seconds,
-            }
-            for label, r in (("tuned", tuned), ("tuned+", tuned_extra))
-            if r is not None
-        },
-    }
-    if grid is not None:
-        report["grid"] = {
-            "fudge": grid.fudge.tolist(),
-            "threshold": grid.threshold.tolist(),
-            "hard_mean_delay": grid.hard.tolist(),
-            "soft_loss": (grid.soft.tolist() if soft_grid else None),
-            "best": list(grid.best),
-            "spearman_soft_vs_hard": grid.spearman if soft_grid else None,
-        }
-    return Study(tuned, tuned_extra, grid, ev, comparisons, compute, report)

@@ -32,21 +32,22 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
-from jaxtma import metrics, montecarlo, scenario, tune
-from jaxtma.params import FilterConfig, make_params
+from jaxtma import families, metrics, scenario, tune, tuning_study
+from jaxtma.filters import UKF, Vmapped, base
+from jaxtma.params import make_params
 
 SIZE = os.environ.get("JAXTMA_NB_SIZE", "full")
 SIZES = {
     "small": dict(num_samples=60, runs=2, steps=2, grid_size=2, grid_runs=2, eval_runs=4,
-                  extra=(), backend="reference"),
+                  extra=()),
     "medium": dict(num_samples=600, runs=16, steps=20, grid_size=8, grid_runs=16,
-                   eval_runs=256, extra=("sigma_w", "alpha"), backend="auto"),
+                   eval_runs=256, extra=("sigma_w", "alpha")),
     "full": dict(num_samples=600, runs=32, steps=40, grid_size=16, grid_runs=32,
-                 eval_runs=1000, extra=("sigma_w", "alpha"), backend="auto"),
+                 eval_runs=1000, extra=("sigma_w", "alpha")),
 }
 cfg = SIZES[SIZE]
 T = cfg["num_samples"]
-family = tune.family_by_name("mixed", 0.5, T)
+family = families.mixed(0.5, T)
 settings = tune.LossSettings(temperature_scale=50.0, horizon=None)
 print("size:", SIZE, cfg)""",
     ),
@@ -60,8 +61,9 @@ the soft loss on the same cells for the rank correlation) and the held-out evalu
     ),
     (
         "code",
-        """res = tune.study(family=family, settings=settings, progress=False, **cfg)
-print(tune.format_table(res.evaluation, res.compute))
+        """res = tuning_study.study(UKF(), grad_filter=Vmapped(UKF()), family=family,
+                         settings=settings, progress=False, **cfg)
+print(tuning_study.format_table(res.evaluation, res.compute))
 for name, c in res.comparisons.items():
     print(f"{name:<15} {c['mean_diff']:+7.2f} ± {c['mean_diff_se']:.2f} samples "
           f"({100 * c['relative']:+.1f} %)")
@@ -75,14 +77,14 @@ print("gradient cost (forward passes):", round(res.tuned.grad_cost, 2))""",
 fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
 for ax, data, title in ((axes[0], g.hard, "hard mean total delay (hard gate)"),
                         (axes[1], g.soft, "soft loss (soft gate, soft delay)")):
-    m = ax.pcolormesh(g.threshold, g.fudge, data, shading="nearest", cmap="viridis",
+    m = ax.pcolormesh(g.axes[1], g.axes[0], data, shading="nearest", cmap="viridis",
                       norm=plt.matplotlib.colors.LogNorm())
     fig.colorbar(m, ax=ax, label="samples")
     ax.set_yscale("log")
     ax.plot(res.tuned.path["threshold"], res.tuned.path["fudge"], "w.-", lw=1, ms=3,
             label="optimiser path")
     ax.plot(res.tuned.path["threshold"][0], res.tuned.path["fudge"][0], "wo", label="start")
-    ax.plot(*g.best[::-1], "r*", ms=12, label="grid best")
+    ax.plot(g.best["threshold"], g.best["fudge"], "r*", ms=12, label="grid best")
     ax.set_xlabel("threshold c"); ax.set_ylabel("fudge f"); ax.set_title(title)
 axes[0].legend(loc="lower right", fontsize=8)""",
     ),
@@ -119,8 +121,8 @@ fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True, constrained_layout=T
 names = ("course (deg)", "speed (m/s)", "elevation (deg)")
 bounds = (3.0, 1.0, 1.0)
 for label, params in (("default", make_params()), ("tuned", res.tuned.params)):
-    out, (truth, meas, est, info) = montecarlo.run_one(key, scen, params, FilterConfig(), T,
-                                                       return_history=True)
+    out, (truth, meas, est, info) = base.simulate_and_summarise(UKF(), key, scen, params, T,
+                                                                return_history=True)
     err = metrics.errors(truth.state, est.x)
     series = (np.degrees(err.course), np.asarray(err.speed), np.degrees(err.elevation))
     k = np.arange(1, T + 1)

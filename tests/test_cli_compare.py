@@ -3,10 +3,8 @@
 import argparse
 import json
 
-import numpy as np
-import pytest
-
-from jaxtma import cli, cli_compare
+from jaxtma import cli
+from jaxtma.cli import compare as cli_compare
 
 
 def _args(**kw):
@@ -64,27 +62,8 @@ def test_bad_arguments_return_2(capsys):
     assert cli_compare.main(_args(cases="scenario9")) == 2
 
 
-def test_scenario2_verdict_paired():
-    conv = np.ones(4, bool)
-
-    def res(samples, converged=conv):
-        return dict(
-            convergence_measure="sample",
-            _values=np.asarray(samples, float),
-            _conv=np.asarray(converged),
-        )
-
-    v = cli_compare._scenario2_verdict(
-        {
-            "a": res([340, 350, 360, 370]),
-            "b": res([320, 330, 335, 345]),
-            "c": res([400, 400, 400, 400], np.zeros(4, bool)),
-        },
-        300,
-    )
-    assert v["first"] == "b"
-    assert v["median_delay"] == pytest.approx(32.5)
-    assert v["others"]["a"]["paired_median_difference"] == pytest.approx(22.5)
-    assert v["others"]["a"]["fraction_best_earlier"] == 1.0
-    assert v["others"]["c"]["median_delay"] is None
-    assert "b converges first" in v["text"]
+def test_tuned_row_needs_its_settings(capsys):
+    assert cli_compare.main(_args(filters="ukf-full,tuned")) == 2
+    assert "--params FILE or --preset NAME" in capsys.readouterr().err
+    assert cli_compare.main(_args(filters="imm,tuned", preset="nope")) == 2
+    assert "preset" in capsys.readouterr().err

@@ -13,8 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import cli, cli_track, geometry, io, scenario, ukf
+from jaxtma import cli, geometry, io, scenario
 from jaxtma import params as params_lib
+from jaxtma.cli import track as cli_track
+from jaxtma.filters import UKF, ukf
 from jaxtma.params import FilterConfig
 from jaxtma.scenario import Measurements
 
@@ -165,9 +167,7 @@ def test_params_file_and_flags(tmp_path, sim, monkeypatch):
     log = tmp_path / "log.csv"
     io.write_log(log, m)
     pfile = tmp_path / "p.json"
-    io.save_params(
-        pfile, params_lib.make_params(fudge=20.0, sigma_w=0.06, threshold=28.0), FilterConfig()
-    )
+    io.save_params(pfile, UKF(), params_lib.make_params(fudge=20.0, sigma_w=0.06, threshold=28.0))
     rc, out = _track(
         tmp_path, log, "--params", str(pfile), "--fudge", "5", "--sigma-bearing-deg", "0.4"
     )
@@ -184,11 +184,11 @@ def test_params_file_and_flags(tmp_path, sim, monkeypatch):
     class Stop(Exception):
         pass
 
-    def spy(params, measurements, config):
-        seen.update(params=params, config=config, dtype=measurements.z.dtype)
+    def spy(filt, params, measurements):
+        seen.update(params=params, config=filt, dtype=measurements.z.dtype)
         raise Stop
 
-    monkeypatch.setattr(cli_track, "_jitted_filter", lambda: spy)
+    monkeypatch.setattr(cli_track, "_jitted_run", lambda: spy)
     out2 = tmp_path / "never.csv"
     with pytest.raises(Stop):
         cli.main(
@@ -217,7 +217,7 @@ def test_params_file_and_flags(tmp_path, sim, monkeypatch):
                 "0.5",
             ]
         )
-    assert seen["config"] == FilterConfig(detector="bearing", gate="soft", min_on=4)
+    assert seen["config"] == UKF(detector="bearing", gate="soft", min_on=4)
     p = seen["params"]
     assert float(p.fudge) == 20.0 and float(p.threshold) == 12.0
     assert float(p.sigma_w) == 0.02 and float(p.sigma_range) == 8.0

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from jaxtma import consistency, ukf
+from jaxtma import consistency
+from jaxtma.filters import ukf
 
 
 def _linear_kf_monte_carlo(num_runs, num_samples, seed, cov_scale=1.0):
@@ -122,22 +123,3 @@ def test_float32_histories():
     out = consistency.nees_history(jnp.zeros((4, 6), jnp.float32), est, jnp.ones(4, bool))
     assert out.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(out), 6.0, rtol=1e-6)
-
-
-def test_plots_write_files(tmp_path):
-    nees, nis = _linear_kf_monte_carlo(10, 30, seed=3)
-    mask = np.ones_like(nees, dtype=bool)
-    c = consistency.summarise(nees, mask, nis, mask)
-    fig = consistency.plot_consistency(c, "linear KF", tmp_path / "c.png")
-    assert (tmp_path / "c.png").stat().st_size > 1000
-    assert len(fig.axes) == 2
-
-    class B:  # duck-typed Bound
-        position = np.linspace(10, 1, 30)
-        velocity = np.linspace(1, 0.1, 30)
-        defined = np.arange(30) >= 1
-
-    consistency.plot_rmse_vs_bound(
-        {"a": (np.linspace(12, 2, 30), np.linspace(2, 0.2, 30))}, B, "rmse", tmp_path / "r.png"
-    )
-    assert (tmp_path / "r.png").stat().st_size > 1000

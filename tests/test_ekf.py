@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import ekf, metrics, models, montecarlo, scenario, ukf
+from jaxtma import metrics, models, montecarlo, scenario
+from jaxtma.filters import ekf, ukf
 from jaxtma.params import FilterConfig, make_params
 
 C = np.array(

@@ -14,9 +14,10 @@ import pytest
 
 from jaxtma import geometry, io, scenario
 from jaxtma import params as params_lib
+from jaxtma.filters import IMM, UKF
+from jaxtma.filters.base import Estimates, StepInfo
 from jaxtma.params import FilterConfig
 from jaxtma.scenario import Measurements
-from jaxtma.ukf import Estimates, StepInfo
 
 HEADER = "time_s,range_m,bearing_deg,elevation_deg,observer_x_m,observer_y_m,observer_z_m"
 GOOD_ROWS = [
@@ -349,17 +350,73 @@ def test_params_json_round_trip(tmp_path):
         sigma_bearing_deg=0.5,
         sigma_elevation_deg=0.25,
     )
-    c = FilterConfig(detector="bearing", gate="soft", window=7, min_on=3)
+    c = UKF(detector="bearing", gate="soft", window=7, min_on=3)
     path = tmp_path / "p.json"
-    io.save_params(path, p, c, extra={"seed": np.int64(3), "loss": jnp.asarray(np.nan)})
+    io.save_params(path, c, p, extra={"seed": np.int64(3), "loss": jnp.asarray(np.nan)})
     data = json.loads(path.read_text())
-    assert set(data["params"]) == set(io.PARAM_KEYS)
-    assert set(data["config"]) == set(io.CONFIG_KEYS)
+    assert data["filter"] == "ukf"
+    assert set(data["params"]) == set(params_lib.UKF_SCHEMA.keys())
+    assert set(data["config"]) == set(FilterConfig._fields)
     assert data["params"]["sigma_bearing_deg"] == pytest.approx(0.5, rel=1e-15)
     assert data["seed"] == 3 and data["loss"] is None
-    p2, c2 = io.load_params(path)
-    assert c2 == c
+    c2, p2 = io.load_params(path)
+    assert c2 == c and type(c2) is UKF
     chex.assert_trees_all_close(p2, p, rtol=1e-15)
+
+
+def test_imm_params_round_trip_and_wrong_filter(tmp_path):
+    filt = IMM(window=4, update="ekf")
+    p = filt.make_params(sigma_w=0.02, sigma_w_high=1.5, rate_up=1e-4, rate_down=0.2)
+    path = tmp_path / "imm.json"
+    io.save_params(path, filt, p)
+    f2, p2 = io.load_params(path)
+    assert f2 == filt and type(f2) is IMM
+    chex.assert_trees_all_close(p2, p, rtol=1e-15)
+    f3, _ = io.load_params(path, expect=IMM)
+    assert f3 == filt
+    with pytest.raises(ValueError, match="holds 'imm' parameters.*expected 'ukf'"):
+        io.load_params(path, expect=UKF())
+    with pytest.raises(ValueError, match="fudge does not apply to the IMM"):
+        io.load_params(path, overrides={"fudge": 3.0})
+
+
+def test_legacy_files_without_filter_are_ukf_files(tmp_path):
+    # The format written by save_params before filters became values: no "filter" key.
+    path = tmp_path / "old.json"
+    path.write_text(
+        json.dumps(
+            {
+                "params": {"fudge": 3.62, "threshold": 29.66, "sigma_w": 0.04,
+                           "gate_temperature": 1.0, "alpha": 0.5, "beta": 2.0, "kappa": 0.0,
+                           "sigma_range_m": 10.0, "sigma_bearing_deg": 0.33,
+                           "sigma_elevation_deg": 0.33},
+                "config": {"detector": "full", "gate": "hard", "window": 5, "min_on": 0},
+                "evaluation": {"table": {}},
+            }
+        )
+    )  # fmt: skip
+    f, p = io.load_params(path)
+    assert f == UKF() and float(p.fudge) == 3.62 and float(p.threshold) == 29.66
+
+
+def test_flat_file_is_refused(tmp_path):
+    path = tmp_path / "flat.json"
+    path.write_text(json.dumps({"fudge": 5}))
+    with pytest.raises(ValueError, match="fudge is at the top level"):
+        io.load_params(path)
+
+
+def test_presets_load_by_name():
+    names = io.preset_names()
+    assert "paper-defaults" in names
+    for name in names:
+        f, p = io.load_preset(name)
+        params_lib.check(f.schema, p)
+    f, p = io.load_preset("paper-defaults")
+    assert f == UKF()
+    chex.assert_trees_all_close(p, UKF().default_params())
+    with pytest.raises(ValueError, match="allowed"):
+        io.load_preset("no-such-preset")
 
 
 def test_params_missing_keys_take_defaults(tmp_path):
@@ -373,14 +430,14 @@ def test_params_missing_keys_take_defaults(tmp_path):
             }
         )
     )
-    p, c = io.load_params(path)
-    assert c == FilterConfig(detector="bearing")
+    c, p = io.load_params(path)
+    assert c == UKF(detector="bearing")
     assert float(p.fudge) == 4.0
     assert float(p.threshold) == pytest.approx(15.086, abs=1e-3)  # chi2 99 % of 5 dof
     assert float(p.sigma_w) == params_lib.DEFAULT_SIGMA_W
-    p0, c0 = io.params_from_dict({})
+    c0, p0 = io.params_from_dict({})
     chex.assert_trees_all_close(p0, params_lib.make_params())
-    assert c0 == FilterConfig()
+    assert c0 == UKF()
 
 
 def test_params_overrides_win_over_file(tmp_path):
@@ -390,9 +447,9 @@ def test_params_overrides_win_over_file(tmp_path):
             {"params": {"fudge": 20, "sigma_w": 0.1}, "config": {"min_on": 4, "gate": "soft"}}
         )
     )
-    p, c = io.load_params(path, overrides={"fudge": 5.0, "sigma_w": None, "gate": "hard"})
+    c, p = io.load_params(path, overrides={"fudge": 5.0, "sigma_w": None, "gate": "hard"})
     assert float(p.fudge) == 5.0 and float(p.sigma_w) == 0.1
-    assert c == FilterConfig(gate="hard", min_on=4)
+    assert c == UKF(gate="hard", min_on=4)
 
 
 @pytest.mark.parametrize(
@@ -402,6 +459,7 @@ def test_params_overrides_win_over_file(tmp_path):
         ({"params": {"sigma_bearing_deg": -1}}, r"params\.sigma_bearing_deg"),
         ({"params": {"sigma_w": "big"}}, r"params\.sigma_w = 'big': must be a number"),
         ({"params": {"fudge_factor": 3}}, r"params\.fudge_factor: unknown field"),
+        ({"filter": "kf"}, r"filter = 'kf': allowed 'ukf', 'ekf', 'imm'"),
         ({"config": {"detector": "nis"}}, r"config\.detector = 'nis'"),
         ({"config": {"window": 2.5}}, r"config\.window = 2.5: must be an integer"),
         ({"config": {"min_on": -1}}, r"config\.min_on"),

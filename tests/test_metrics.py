@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import metrics, scenario, ukf
+from jaxtma import metrics, scenario
+from jaxtma.filters import ukf
 from jaxtma.params import FilterConfig, make_params
 
 DEG = math.pi / 180.0

@@ -1,11 +1,11 @@
 """Monte Carlo engine: bank shapes, blocking, sharding, keys, censoring, the ``mc`` command.
 
 Compilation dominates the cost here, so most tests share one compiled configuration
-(:func:`base`): the default backend (fast if importable), paper family with T = 40, a 2-member
+(:func:`base`): the UKF (its batch-last kernel), paper family with T = 40, a 2-member
 bank, 4 trajectories per block. The 2-device run happens in a subprocess started first, in
-parallel. Histories are recomputed with the reference path, so comparing them with the
-blocked results also checks fast against reference. Tests that need more compilations
-(another block shape, an explicit reference-backend bank) or many trajectories are ``slow``.
+parallel. Histories are recomputed by another program (the filter's batched histories), so
+comparing them with the blocked results also checks the online summaries. Tests that need
+more compilations (another block shape, the vmapped reference) or many trajectories are ``slow``.
 """
 
 import json
@@ -20,9 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import cli, families, scenario, summary
+from jaxtma import cli, families, scenario, stats, summary
 from jaxtma import montecarlo as mc
-from jaxtma.params import FilterConfig, make_params
+from jaxtma.filters import UKF, Vmapped
+from jaxtma.params import make_bank
 
 T = 40
 N = 10
@@ -30,9 +31,9 @@ BLOCK = 4
 SEED = 3
 FAMILY = families.Paper(0.5, T, jnp.float64)
 GRID = {"fudge": [1.0, 10.0]}
-BACKEND = "fast" if mc.fast_available() else "reference"
-# Fast vs reference: equal to 1e-9 (issue 3); the same program on other shapes: 1e-12.
-CROSS_RTOL = 1e-9 if BACKEND == "fast" else 1e-12
+FILTER = UKF()
+# Fast kernel vs vmapped reference: equal to 1e-9; the same program on other shapes: 1e-12.
+CROSS_RTOL = 1e-9
 
 _SHARDED_SCRIPT = textwrap.dedent(
     f"""
@@ -42,10 +43,12 @@ _SHARDED_SCRIPT = textwrap.dedent(
     import jax.numpy as jnp
     import numpy as np
     from jaxtma import families, montecarlo as mc
+    from jaxtma.filters import UKF
+    from jaxtma.params import make_bank
     assert len(jax.devices()) == 2, jax.devices()
-    res = mc.run(jax.random.PRNGKey({SEED}), families.Paper(0.5, {T}, jnp.float64),
-                 mc.make_bank({GRID!r}), num_samples={T}, num_runs={N}, block_size={BLOCK},
-                 backend={BACKEND!r}, progress=False)
+    res = mc.run(jax.random.PRNGKey({SEED}), families.Paper(0.5, {T}, jnp.float64), UKF(),
+                 make_bank(UKF(), {GRID!r}), num_samples={T}, num_runs={N}, block_size={BLOCK},
+                 progress=False)
     assert res.num_devices == 2
     np.savez(sys.argv[1], maneuvering=res.maneuvering,
              **{{f: np.asarray(getattr(res.summary, f)) for f in res.summary._fields}})
@@ -85,11 +88,11 @@ def base(sharded):
     return mc.run(
         jax.random.PRNGKey(SEED),
         FAMILY,
-        mc.make_bank(GRID),
+        FILTER,
+        make_bank(FILTER, GRID),
         num_samples=T,
         num_runs=N,
         block_size=BLOCK,
-        backend=BACKEND,
         progress=False,
         devices=jax.local_devices()[:1],
     )
@@ -100,11 +103,11 @@ def with_histories(base):
     return mc.run(
         jax.random.PRNGKey(SEED),
         FAMILY,
-        mc.make_bank(GRID),
+        FILTER,
+        make_bank(FILTER, GRID),
         num_samples=T,
         num_runs=N,
         block_size=BLOCK,
-        backend=BACKEND,
         progress=False,
         history_indices=(1, 6),
         devices=jax.local_devices()[:1],
@@ -121,7 +124,7 @@ def test_bank_output_shapes(base):
         chex.assert_shape(getattr(s, field), (F, N))
     chex.assert_shape(base.maneuvering, (N,))
     assert base.num_blocks == 3 and base.block_size == BLOCK and base.num_devices == 1
-    assert base.backend == BACKEND and base.dtype == "float64"
+    assert base.filter == FILTER and base.dtype == "float64"
     assert s.position_rmse.dtype == np.float64
     np.testing.assert_array_equal(np.asarray(base.bank.fudge), [1.0, 10.0])
     # The two members differ where the gate was ever on (fudge 1 vs 10), equal elsewhere.
@@ -137,12 +140,12 @@ def test_trajectory_result_independent_of_batch_cut(base):
     r = mc.run(
         jax.random.PRNGKey(SEED),
         FAMILY,
-        mc.make_bank(GRID),
+        FILTER,
+        make_bank(FILTER, GRID),
         num_samples=T,
         num_runs=N - 1,
         first_index=1,
         block_size=BLOCK,
-        backend=BACKEND,
         progress=False,
         devices=jax.local_devices()[:1],
     )
@@ -166,7 +169,7 @@ def test_histories_follow_the_global_index(base, with_histories):
     chex.assert_shape(h.truth.state, (2, T, 6))
     chex.assert_shape(h.estimates.x, (2, 2, T, 6))
     chex.assert_shape(h.info.gate, (2, 2, T))
-    # Histories are recomputed by another program (the reference UKF) from
+    # Histories are recomputed by another program (the filter's batched histories) from
     # fold_in(base_key, i) alone; their summaries must equal the blocked results there.
     h = base.histories
     per_member = jax.vmap(summary.summarise, in_axes=(0, 0, 0, 0))
@@ -174,7 +177,7 @@ def test_histories_follow_the_global_index(base, with_histories):
         h.truth, h.estimates, h.info, h.scenarios
     )
     got = jax.tree_util.tree_map(lambda a: a[:, h.indices], base.summary)
-    cmp = mc.compare_summaries(ref, got)
+    cmp = stats.compare_summaries(ref, got)
     assert cmp["gate_differences"] == 0 and cmp["discrete_differences"] == 0, cmp
     assert cmp["max_rel_diff"] <= CROSS_RTOL, cmp
     # Scenario key = fold_in(fold_in(base, i), SCENARIO_SALT), noise key = fold_in(base, i).
@@ -192,16 +195,16 @@ def test_histories_follow_the_global_index(base, with_histories):
 
 def test_fixed_block_shape_any_number_of_blocks_bitwise_and_no_retrace(base):
     traces = mc.trace_count()
-    bank = mc.make_bank(GRID)
+    bank = make_bank(FILTER, GRID)
     for n in (4, 7, 9):  # 1, 2 and 3 blocks, padded to the same compiled shape
         r = mc.run(
             jax.random.PRNGKey(SEED),
             FAMILY,
+            FILTER,
             bank,
             num_samples=T,
             num_runs=n,
             block_size=BLOCK,
-            backend=BACKEND,
             progress=False,
             devices=jax.local_devices()[:1],
         )
@@ -220,16 +223,16 @@ def test_other_block_shape_equal_within_rounding(base):
     r = mc.run(
         jax.random.PRNGKey(SEED),
         FAMILY,
-        mc.make_bank(GRID),
+        FILTER,
+        make_bank(FILTER, GRID),
         num_samples=T,
         num_runs=N,
         block_size=64,
-        backend=BACKEND,
         progress=False,
         devices=jax.local_devices()[:1],
     )
     assert r.num_blocks == 1 and r.block_size == N
-    cmp = mc.compare_summaries(r.summary, base.summary)
+    cmp = stats.compare_summaries(r.summary, base.summary)
     assert cmp["pairs"] == 2 * N
     assert cmp["gate_differences"] == 0, cmp
     assert cmp["discrete_differences"] == 0, cmp
@@ -260,8 +263,6 @@ def test_cli_mc_tiny_run_writes_json(base, tmp_path, capsys):
             "fudge=1,10",
             "--block-size",
             str(BLOCK),
-            "--backend",
-            BACKEND,
             "--seed",
             str(SEED),
             "--json",
@@ -275,7 +276,7 @@ def test_cli_mc_tiny_run_writes_json(base, tmp_path, capsys):
     data = json.loads(path.read_text())
     assert data["runs"] == 5 and len(data["results"]) == 2
     assert data["results"][1]["params"]["fudge"] == 10.0
-    expected = mc.summarise_bank(
+    expected = stats.summarise_bank(
         base._replace(
             summary=jax.tree_util.tree_map(lambda a: a[:, :5], base.summary),
             maneuvering=base.maneuvering[:5],
@@ -290,144 +291,32 @@ def test_cli_mc_tiny_run_writes_json(base, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_fast_backend_matches_reference_backend(base):
-    if BACKEND != "fast":
-        pytest.skip("jaxtma.fast not importable")
+def test_fast_kernel_matches_vmapped_reference(base):
     r = mc.run(
         jax.random.PRNGKey(SEED),
         FAMILY,
-        mc.make_bank(GRID),
+        Vmapped(FILTER),
+        make_bank(FILTER, GRID),
         num_samples=T,
         num_runs=N,
         block_size=BLOCK,
-        backend="reference",
         progress=False,
         devices=jax.local_devices()[:1],
     )
-    assert r.backend == "reference"
-    cmp = mc.compare_summaries(r.summary, base.summary)
+    assert r.filter == Vmapped(FILTER)
+    cmp = stats.compare_summaries(r.summary, base.summary)
     assert cmp["gate_differences"] <= 1, cmp
     assert cmp["max_rel_diff"] <= 1e-9, cmp
 
 
-def test_censored_percentile_hand_made():
-    s = np.array([50.0, 10.0, 40.0, 20.0, 30.0])
-    ok = np.ones(5, bool)
-    assert mc.censored_percentile(s, ok, 50) == 30.0
-    assert mc.censored_percentile(s, ok, 10) == pytest.approx(14.0)  # numpy's linear rule
-    assert mc.censored_percentile(s, ok, 90) == pytest.approx(np.percentile(s, 90))
-    cens = np.array([True, True, False, True, False])  # 40 and 30 censored: +inf
-    assert mc.censored_percentile(s, cens, 50) == 50.0  # sorted 10, 20, 50, inf, inf
-    assert mc.censored_percentile(s, cens, 40) == pytest.approx(38.0)  # 20 + 0.6 * 30
-    assert mc.censored_percentile(s, cens, 51) is None  # interpolates towards a censored run
-    assert mc.censored_percentile(s, cens, 90) is None
-    assert mc.censored_percentile(s, np.zeros(5, bool), 0) is None
-    assert mc.censored_percentile([], [], 50) is None
-    with pytest.raises(ValueError, match="q"):
-        mc.censored_percentile(s, ok, 101)
-
-
-def _hand_result():
-    F, n = 1, 4
-    z = np.zeros((F, n))
-    conv_sample = np.array(
-        [[[10, 10, 3, 12], [20, 15, 3, 25], [30, 20, 3, 601], [40, 25, 3, 601]]], np.int32
-    )
-    converged = np.array([[[1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 1, 0]]], bool)
-    s = summary.TrajectorySummary(
-        convergence_sample=conv_sample,
-        converged=converged,
-        k0=np.array([[3, 3, 300, 300]], np.int32),
-        soft_convergence=np.zeros((F, n, 4)),
-        position_rmse=np.array([[1.0, 2.0, np.nan, 3.0]]),
-        velocity_rmse=z + 0.5,
-        mean_nis=z + 3.0,
-        gate_fraction=z + 0.1,
-        detection_delay=np.array([[0, 0, 7, 0]], np.int32),
-        detected=np.array([[False, False, True, False]]),
-        false_alarms=np.array([[1, 0, 2, 0]], np.int32),
-        false_alarm_samples=np.array([[100, 100, 50, 50]], np.int32),
-        repairs=np.array([[0, 2, 0, 0]], np.int32),
-        nonfinite=np.array([[0, 0, 6, 0]], np.int32),
-    )
-    bank = jax.tree_util.tree_map(lambda v: np.asarray(v)[None], make_params())
-    return mc.BankResult(
-        summary=s,
-        maneuvering=np.array([False, False, True, True]),
-        histories=None,
-        bank=bank,
-        config=FilterConfig(),
-        num_runs=n,
-        num_samples=600,
-        first_index=0,
-        block_size=4,
-        num_blocks=1,
-        num_devices=1,
-        backend="reference",
-        filter="ukf",
-        dtype="float64",
-        wall_time_s=0.0,
-        compile_time_s=0.0,
-    )
-
-
-def test_summarise_bank_censoring_and_pooling():
-    (st,) = mc.summarise_bank(_hand_result())
-    t = st["total"]
-    assert t["fraction_converged"] == 0.5
-    assert t["sample_median"] is None  # sorted 12, 25, inf, inf: median among the censored
-    assert t["sample_p10"] == pytest.approx(12.0 + 0.3 * 13.0)
-    assert t["delay_p10"] == pytest.approx(9.0 + 0.3 * 13.0)  # delays 9, 22
-    assert t["sample_p90"] is None
-    c = st["course"]
-    assert c["fraction_converged"] == 1.0
-    assert c["sample_median"] == 25.0
-    # Delays: 10-3, 20-3, 30-300, 40-300 -> -270, -260, 7, 17 -> median (-260 + 7) / 2.
-    assert c["delay_median"] == pytest.approx(-126.5)
-    assert st["position_rmse_mean"] == pytest.approx(2.0)  # the NaN is left out
-    assert st["maneuvering_runs"] == 2 and st["fraction_detected"] == 0.5
-    assert st["detection_delay_median"] == 7.0
-    assert st["false_alarm_rate"] == pytest.approx(3 / 300)  # pooled, not a mean of rates
-    assert st["repairs"] == 2 and st["runs_with_repairs"] == 1
-    assert st["nonfinite"] == 6 and st["runs_nonfinite"] == 1
-    assert st["params"]["sigma_bearing_deg"] == pytest.approx(0.33)
-    json.dumps(st, allow_nan=False)
-
-
-def test_make_bank_grid_list_and_validation():
-    bank = mc.make_bank({"fudge": [1, 10, 100], "threshold": [22.307, 30.578]})
-    assert mc.bank_size(bank) == 6
-    np.testing.assert_allclose(bank.fudge, [1, 1, 10, 10, 100, 100])
-    np.testing.assert_allclose(bank.threshold, [22.307, 30.578] * 3)
-    np.testing.assert_allclose(bank.sigma_w, 0.04)
-    listed = mc.make_bank([{"fudge": 5.0}, {"sigma_bearing_deg": 1.0}], base={"sigma_w": 0.1})
-    np.testing.assert_allclose(listed.sigma_bearing, np.radians([0.33, 1.0]))
-    np.testing.assert_allclose(listed.sigma_w, [0.1, 0.1])
-    assert mc.bank_settings(listed)[1]["sigma_bearing_deg"] == pytest.approx(1.0)
-    one = mc.make_bank(detector="bearing")
-    np.testing.assert_allclose(one.threshold, [15.086], atol=1e-3)
-    from_params = mc.make_bank({"fudge": [2.0]}, base=make_params(sigma_w=0.2))
-    np.testing.assert_allclose(from_params.sigma_w, [0.2])
-    with pytest.raises(ValueError, match="fudge"):
-        mc.make_bank({"fudge": [0.5]})
-    with pytest.raises(ValueError, match="unknown field 'fudg'"):
-        mc.make_bank([{"fudg": 1.0}])
-    with pytest.raises(ValueError, match="sigma_w"):
-        mc.make_bank({"sigma_w": [-1.0]})
-    with pytest.raises(ValueError, match="empty"):
-        mc.make_bank([])
-
-
 def test_run_validates_before_tracing():
-    bank = mc.make_bank()
+    bank = make_bank(FILTER)
     key = jax.random.PRNGKey(0)
     traces = mc.trace_count()
     cases = [
         (dict(num_runs=0), "num_runs"),
         (dict(num_samples=2), "num_samples"),
         (dict(block_size=0), "block_size"),
-        (dict(backend="gpu"), "backend"),
-        (dict(filter="nope"), "filter"),
         (dict(temperatures=(0.1, -1.0, 0.1)), "temperatures"),
         (dict(history_indices=(10,)), "history_indices"),
         (dict(horizon=0), "horizon"),
@@ -437,37 +326,31 @@ def test_run_validates_before_tracing():
         args = dict(num_samples=T, num_runs=10, progress=False)
         args.update(kwargs)
         with pytest.raises(ValueError, match=field):
-            mc.run(key, FAMILY, bank, **args)
+            mc.run(key, FAMILY, FILTER, bank, **args)
     with pytest.raises(ValueError, match="max_samples"):
-        mc.run(key, families.Broad(num_samples=100), bank, num_samples=200, num_runs=2)
+        mc.run(key, families.Broad(num_samples=100), FILTER, bank, num_samples=200, num_runs=2)
     bad = bank._replace(fudge=jnp.array([0.5]))
     with pytest.raises(ValueError, match="fudge"):
-        mc.run(key, FAMILY, bad, num_samples=T, num_runs=2)
+        mc.run(key, FAMILY, FILTER, bad, num_samples=T, num_runs=2)
     with pytest.raises(ValueError, match="different lengths"):
         mc.run(
             key,
             FAMILY,
+            FILTER,
             bank._replace(fudge=jnp.array([1.0, 2.0]), threshold=jnp.array([20.0, 25.0, 30.0])),
             num_samples=T,
             num_runs=2,
         )
-    mc.FILTERS["ukf2"] = mc.FILTERS["ukf"]
-    with pytest.raises(ValueError, match="reference"):
-        mc.run(key, FAMILY, bank, num_samples=T, num_runs=2, backend="fast", filter="ukf2")
-    del mc.FILTERS["ukf2"]
+    # A filter is a value, never a name; the bank must be that filter's params.
+    with pytest.raises(ValueError, match="filter value"):
+        mc.run(key, FAMILY, "ukf", bank, num_samples=T, num_runs=2)
+    from jaxtma.filters import IMM
+
+    with pytest.raises(ValueError, match="IMMParams"):
+        mc.run(key, FAMILY, IMM(), bank, num_samples=T, num_runs=2)
+    with pytest.raises(ValueError, match="detector"):
+        mc.run(key, FAMILY, UKF(detector="both"), bank, num_samples=T, num_runs=2)
     assert mc.trace_count() == traces
-
-
-def test_register_filter_and_backend_choice():
-    with pytest.raises(ValueError, match="identifier"):
-        mc.register_filter("not a name", lambda *a: None)
-    with pytest.raises(ValueError, match="callable"):
-        mc.register_filter("x", 3)
-    mc.register_filter("ukf_alias", mc.FILTERS["ukf"])
-    assert "ukf_alias" in mc.FILTERS
-    assert mc.resolve_backend(None, "ukf_alias") == "reference"
-    assert mc.resolve_backend(None, "ukf") == BACKEND
-    del mc.FILTERS["ukf_alias"]
 
 
 @pytest.mark.parametrize("dtype, n", [(jnp.float64, 20_000), (jnp.float32, 10_000)])
@@ -476,7 +359,8 @@ def test_broad_family_no_nonfinite(dtype, n):
     r = mc.run(
         jax.random.PRNGKey(2026),
         families.Broad(dtype=dtype),
-        mc.make_bank(),
+        FILTER,
+        None,
         num_samples=600,
         num_runs=n,
         block_size=2048,
@@ -488,7 +372,7 @@ def test_broad_family_no_nonfinite(dtype, n):
     for name in ("position_rmse", "velocity_rmse", "mean_nis", "gate_fraction", "soft_convergence"):
         assert np.all(np.isfinite(getattr(s, name))), name
     print(
-        f"\n{jnp.dtype(dtype).name}: {n} broad runs, backend {r.backend}, "
+        f"\n{jnp.dtype(dtype).name}: {n} broad runs, filter {r.filter!r}, "
         f"{r.wall_time_s:.1f} s (compile {r.compile_time_s:.1f} s), "
         f"repairs {int(np.sum(s.repairs))} in {int(np.sum(s.repairs > 0))} runs"
     )

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from jaxtma import cli, paper
-from jaxtma.params import FilterConfig, make_params
+from jaxtma.filters import UKF
+from jaxtma.params import make_params
 
 
 def test_sample_percentile_is_integral_where_possible_and_null_when_censored():
@@ -22,9 +23,7 @@ def test_sample_percentile_is_integral_where_possible_and_null_when_censored():
 
 
 def test_reproduce_scenario_shapes_and_single_run_consistency():
-    result = paper.reproduce_scenario(
-        2, make_params(), FilterConfig(), seed=3, runs=6, num_samples=330
-    )
+    result = paper.reproduce_scenario(2, UKF(), make_params(), seed=3, runs=6, num_samples=330)
     chex.assert_shape(result.mc_sample, (6, 4))
     chex.assert_shape(result.mc_error_percentiles, (3, 330, 3))
     chex.assert_shape(result.single_errors, (330, 3))
@@ -41,9 +40,7 @@ def test_reproduce_scenario_shapes_and_single_run_consistency():
 
 
 def test_table_row_json_shape():
-    result = paper.reproduce_scenario(
-        1, make_params(), FilterConfig(), seed=0, runs=4, num_samples=330
-    )
+    result = paper.reproduce_scenario(1, UKF(), make_params(), seed=0, runs=4, num_samples=330)
     row = paper.table_row(result)
     assert row["id"] == 1 and row["maneuvering"] is False
     assert row["paper"] == {"course": 28, "speed": 25, "elevation": 3, "total": 28}
@@ -95,7 +92,7 @@ def test_paper_command_rejects_bad_runs(capsys):
 def test_paper_float32_smoke():
     params = make_params(dtype=jnp.float32)
     result = paper.reproduce_scenario(
-        1, params, FilterConfig(), seed=0, runs=3, num_samples=330, dtype=jnp.float32
+        1, UKF(), params, seed=0, runs=3, num_samples=330, dtype=jnp.float32
     )
     assert result.mc_nonfinite == 0
     assert result.single_estimate.dtype == np.float32
@@ -105,9 +102,7 @@ def test_paper_float32_smoke():
 @pytest.mark.parametrize("sid", [1, 2])
 def test_default_filter_converges_near_paper(sid):
     """Small Monte Carlo: medians in the documented neighbourhood of the paper's tables."""
-    result = paper.reproduce_scenario(
-        sid, make_params(), FilterConfig(), seed=11, runs=48, num_samples=600
-    )
+    result = paper.reproduce_scenario(sid, UKF(), make_params(), seed=11, runs=48, num_samples=600)
     median = paper.sample_percentile(result.mc_sample[:, 3], result.mc_converged[:, 3], 50)
     if sid == 1:
         assert 28 * 0.6 <= median <= 28 * 1.4

@@ -5,9 +5,12 @@ import math
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
-from jaxtma import params
+from jaxtma import detect, params
+from jaxtma import params as params_lib
+from jaxtma.filters import IMM, UKF
 from jaxtma.params import FilterConfig, FilterParams, make_params
 
 
@@ -127,3 +130,69 @@ def test_params_are_a_pytree_for_vmap_and_grad():
     g = jax.grad(lambda q: q.sigma_w**2 * q.threshold)(p)
     assert isinstance(g, FilterParams)
     assert float(g.sigma_w) == pytest.approx(2 * 0.04 * float(p.threshold))
+
+
+def test_make_bank_grid_list_and_validation():
+    bank = params_lib.make_bank(UKF(), {"fudge": [1, 10, 100], "threshold": [22.307, 30.578]})
+    assert params_lib.bank_size(bank) == 6
+    np.testing.assert_allclose(bank.fudge, [1, 1, 10, 10, 100, 100])
+    np.testing.assert_allclose(bank.threshold, [22.307, 30.578] * 3)
+    np.testing.assert_allclose(bank.sigma_w, 0.04)
+    listed = params_lib.make_bank(
+        UKF(), [{"fudge": 5.0}, {"sigma_bearing_deg": 1.0}], base={"sigma_w": 0.1}
+    )
+    np.testing.assert_allclose(listed.sigma_bearing, np.radians([0.33, 1.0]))
+    np.testing.assert_allclose(listed.sigma_w, [0.1, 0.1])
+    assert params_lib.to_user(params_lib.UKF_SCHEMA, listed, 1)[
+        "sigma_bearing_deg"
+    ] == pytest.approx(1.0)
+    one = params_lib.make_bank(UKF(detector="bearing"))
+    np.testing.assert_allclose(one.threshold, [15.086], atol=1e-3)
+    from_params = params_lib.make_bank(UKF(), {"fudge": [2.0]}, base=make_params(sigma_w=0.2))
+    np.testing.assert_allclose(from_params.sigma_w, [0.2])
+    with pytest.raises(ValueError, match="fudge"):
+        params_lib.make_bank(UKF(), {"fudge": [0.5]})
+    with pytest.raises(ValueError, match="unknown parameter 'fudg'"):
+        params_lib.make_bank(UKF(), [{"fudg": 1.0}])
+    with pytest.raises(ValueError, match="sigma_w"):
+        params_lib.make_bank(UKF(), {"sigma_w": [-1.0]})
+    with pytest.raises(ValueError, match="empty"):
+        params_lib.make_bank(UKF(), [])
+
+
+def test_schema_check_validates_banks_in_place():
+    bank = params_lib.make_bank(UKF(), {"fudge": [1.0, 2.0, 3.0]})
+    assert params_lib.check(params_lib.UKF_SCHEMA, bank) == 3
+    bad = bank._replace(sigma_bearing=jnp.array([0.01, 0.6, 0.01]))  # 34 deg: out of range
+    with pytest.raises(ValueError, match=r"bank member 1: sigma_bearing_deg = .* \(0, 30\] deg"):
+        params_lib.check(params_lib.UKF_SCHEMA, bad)
+    with pytest.raises(ValueError, match="IMMParams"):
+        params_lib.check(params_lib.IMM_SCHEMA, bank)
+
+
+def test_imm_bank_and_schema_round_trip():
+    imm = IMM()
+    bank = params_lib.make_bank(imm, {"rate_up": [1e-4, 1e-3], "sigma_w_high": [1.0]})
+    assert params_lib.bank_size(bank) == 2
+    np.testing.assert_allclose(bank.rate_up, [1e-4, 1e-3])
+    user = params_lib.to_user(params_lib.IMM_SCHEMA, bank, 1)
+    again = imm.make_params(**user)
+    for f in params_lib.IMM_SCHEMA.fields:
+        np.testing.assert_allclose(getattr(again, f.name), getattr(bank, f.name)[1], rtol=1e-14)
+
+
+def test_threshold_follows_the_filter_value():
+    assert float(UKF(detector="bearing").default_params().threshold) == pytest.approx(
+        15.086, abs=1e-3
+    )
+    assert float(UKF(window=3).default_params().threshold) == pytest.approx(
+        detect.default_threshold("full", 0.99, 3)
+    )
+    assert float(UKF().make_params(threshold=20.0).threshold) == 20.0
+
+
+def test_float_dtype_refuses_integers():
+    with pytest.raises(ValueError, match="dtype"):
+        params_lib.float_dtype(jnp.int32)
+    with pytest.raises(ValueError, match="dtype"):
+        UKF().make_params(dtype=jnp.int32)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from jaxtma import metrics, scenario, summary
+from jaxtma.filters.base import Estimates, StepInfo
 from jaxtma.scenario import Truth
-from jaxtma.ukf import Estimates, StepInfo
 
 DEG = math.pi / 180.0
 T = 400
@@ -163,7 +163,7 @@ def test_false_alarm_mask_and_k0():
     assert int(summary.first_counted_sample(scenario.scenario1())) == 3
     assert int(summary.first_counted_sample(scenario.scenario2())) == 300
     assert int(summary.first_counted_sample(scenario.scenario2(maneuver_onset=150))) == 150
-    assert summary.DEFAULT_TEMPERATURES == pytest.approx(tuple(b / 10 for b in metrics.BOUNDS))
+    assert summary.DEFAULT_TEMPERATURES == pytest.approx(tuple(b / 50 for b in metrics.BOUNDS))
 
 
 def test_summary_dtypes_jit_vmap():

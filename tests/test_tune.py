@@ -1,48 +1,67 @@
-"""Tests of jaxtma.tune: parametrisation, gradients against finite differences, the optax loop,
-grid and evaluation plumbing, and the CLI (small sizes, reference kernel)."""
+"""Tests of jaxtma.tune: parametrisation from the schemas, gradients against central finite
+differences for the UKF, the EKF and the IMM, the optax loop (small sizes, reference kernel)."""
 
-import json
 import math
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from jaxtma import families, montecarlo, tune
-from jaxtma.params import FilterConfig, make_params
+from jaxtma.filters import EKF, IMM, UKF, Vmapped
+from jaxtma.params import IMM_SCHEMA, UKF_SCHEMA, make_params
 
 T = 48  # short runs: the mixed family puts the onset at samples 20..28
 FAMILY = families.mixed(0.5, T)
 KEYS = montecarlo.trajectory_keys(jax.random.PRNGKey(3), 0, 3)
 SMOOTH = tune.LossSettings(temperature_scale=10.0, gate_temperature=3.0, horizon=None)
+REF = Vmapped(UKF())
+ALL_UKF = ("fudge", "threshold", "sigma_w", "alpha")
 
 
-def _loss(names, settings=SMOOTH, base=None):
-    base = base or make_params()
-    loss = tune.make_loss(
-        FAMILY, base, names=names, num_samples=T, settings=settings, backend="reference"
-    )
+def _loss(names, settings=SMOOTH, base=None, filt=REF):
+    base = base if base is not None else filt.default_params()
+    loss = tune.make_loss(filt, FAMILY, base, names=names, num_samples=T, settings=settings)
     args = (
         KEYS,
         tune.violation_temperatures(settings.temperature_scale),
         jnp.asarray(settings.gate_temperature),
     )
-    return loss, tune.to_unconstrained(base, names), args
+    return loss, tune.to_unconstrained(filt.schema, base, names), args
+
+
+def _central_differences(loss, theta, args, h=1e-5):
+    f = jax.jit(loss)
+    return np.array(
+        [(f(theta + h * e, *args) - f(theta - h * e, *args)) / (2 * h) for e in np.eye(len(theta))]
+    )
 
 
 def test_parametrisation_round_trip_and_bounds():
     base = make_params(fudge=7.0, threshold=25.0, sigma_w=0.1, alpha=0.8)
-    theta = tune.to_unconstrained(base, tune.TUNABLE)
-    back = tune.from_unconstrained(theta, make_params(), tune.TUNABLE)
+    theta = tune.to_unconstrained(UKF_SCHEMA, base, ALL_UKF)
+    alpha_logit = math.log(0.8 / (math.sqrt(2) - 0.8))
+    expected = [math.log(6.0), math.log(25.0), math.log(0.1), alpha_logit]
+    np.testing.assert_allclose(np.asarray(theta), expected, rtol=1e-12)
+    back = tune.from_unconstrained(UKF_SCHEMA, theta, make_params(), ALL_UKF)
     for n, v in (("fudge", 7.0), ("threshold", 25.0), ("sigma_w", 0.1), ("alpha", 0.8)):
         np.testing.assert_allclose(float(getattr(back, n)), v, rtol=1e-12)
     # Extreme theta stays inside the documented ranges: f > 1, 0 < alpha < sqrt(beta).
-    p = tune.from_unconstrained(jnp.array([-50.0, 0.0, 0.0, 50.0]), base, tune.TUNABLE)
+    p = tune.from_unconstrained(UKF_SCHEMA, jnp.array([-50.0, 0.0, 0.0, 50.0]), base, ALL_UKF)
     assert float(p.fudge) >= 1.0 and float(p.alpha) <= math.sqrt(2.0)
-    with pytest.raises(ValueError, match="tuned names"):
-        tune.to_unconstrained(base, ("fudge", "beta"))
+    with pytest.raises(ValueError, match="tuned name 'fudge_factor'"):
+        tune.to_unconstrained(UKF_SCHEMA, base, ("fudge_factor",))
+    # The IMM: rates in log space, the initial probability as a logit in (0, 1).
+    imm_base = IMM().make_params(rate_up=1e-4, initial_high_probability=0.25)
+    names = ("rate_up", "initial_high_probability", "sigma_w_high")
+    th = tune.to_unconstrained(IMM_SCHEMA, imm_base, names)
+    np.testing.assert_allclose(float(th[0]), math.log(1e-4), rtol=1e-12)
+    np.testing.assert_allclose(float(th[1]), math.log(0.25 / 0.75), rtol=1e-12)
+    back = tune.from_unconstrained(IMM_SCHEMA, th, IMM().default_params(), names)
+    np.testing.assert_allclose(float(back.rate_up), 1e-4, rtol=1e-12)
+    np.testing.assert_allclose(float(back.initial_high_probability), 0.25, rtol=1e-12)
 
 
 def test_gradients_match_central_differences_float64():
@@ -51,16 +70,33 @@ def test_gradients_match_central_differences_float64():
     f = jax.jit(loss)
     v_fwd, g_fwd = jax.jit(tune.value_and_grad(loss, "forward"))(theta, *args)
     v_rev, g_rev = jax.jit(tune.value_and_grad(loss, "reverse"))(theta, *args)
-    h = 1e-5
-    fd = np.array(
-        [(f(theta + h * e, *args) - f(theta - h * e, *args)) / (2 * h) for e in np.eye(len(names))]
-    )
+    fd = _central_differences(loss, theta, args)
     assert np.all(np.abs(fd) > 1e-3), fd  # the check is not vacuous
     np.testing.assert_allclose(float(v_fwd), float(f(theta, *args)), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(g_fwd), fd, rtol=1e-3)
     np.testing.assert_allclose(np.asarray(g_rev), fd, rtol=1e-3)
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-8)
     assert float(v_rev) == pytest.approx(float(v_fwd), rel=1e-12)
+
+
+def test_imm_gradients_match_central_differences():
+    """Every IMM leaf that the schema makes tunable has a correct forward-mode gradient."""
+    names = ("sigma_w", "sigma_w_high", "rate_up", "rate_down", "initial_high_probability")
+    filt = IMM()
+    loss, theta, args = _loss(names, filt=filt)
+    _, g = jax.jit(tune.value_and_grad(loss, "forward"))(theta, *args)
+    fd = _central_differences(loss, theta, args)
+    assert np.all(np.isfinite(fd)) and np.abs(fd).max() > 1e-3, fd
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=2e-3, atol=1e-6 * np.abs(fd).max())
+
+
+@pytest.mark.slow
+def test_ekf_gradients_match_central_differences():
+    names = ("fudge", "threshold", "sigma_w")
+    loss, theta, args = _loss(names, filt=EKF())
+    _, g = jax.jit(tune.value_and_grad(loss, "forward"))(theta, *args)
+    fd = _central_differences(loss, theta, args)
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-3, atol=1e-6 * np.abs(fd).max())
 
 
 @pytest.mark.slow
@@ -72,48 +108,41 @@ def test_straight_through_is_hard_forward_with_soft_backward():
     v_st, g_st = jax.jit(tune.value_and_grad(loss_st, "forward"))(theta, *args)
     _, g_soft = jax.jit(tune.value_and_grad(loss_soft, "forward"))(theta, *args)
     # Forward value: the hard-gate filter's soft metric.
-    params = tune.from_unconstrained(theta, make_params(), names)
-    s, _ = tune.simulate_summaries(
-        KEYS, FAMILY, params, FilterConfig(gate="hard"), T, args[1], None, "reference"
-    )
+    params = tune.from_unconstrained(UKF_SCHEMA, theta, make_params(), names)
+    s, _ = tune.batch_summaries(REF, KEYS, FAMILY, params, T, args[1], None)
     hard_value = float(jnp.mean(s.soft_convergence[:, 3] - s.k0))
     np.testing.assert_allclose(float(v_st), hard_value, rtol=1e-10)
     assert np.all(np.isfinite(np.asarray(g_st))) and float(jnp.linalg.norm(g_st)) > 0
-    # Same soft backward rule, different forward trajectory: gradients differ but are close
-    # in direction on these runs.
     assert not np.allclose(np.asarray(g_st), np.asarray(g_soft))
 
 
 def test_validation_errors():
     with pytest.raises(ValueError, match="mode"):
-        tune.optimise(make_params(), FAMILY, mode="sideways")
+        tune.optimise(REF, FAMILY, mode="sideways")
     with pytest.raises(ValueError, match="runs"):
-        tune.optimise(make_params(), FAMILY, runs=0)
+        tune.optimise(REF, FAMILY, runs=0)
     with pytest.raises(ValueError, match="kind"):
         tune.LossSettings(kind="median").validate()
     with pytest.raises(ValueError, match="horizon"):
         tune.LossSettings(horizon=0).validate()
-    with pytest.raises(ValueError, match="grid size"):
-        tune.grid_axes(1)
+    with pytest.raises(ValueError, match="tuned name 'fudge'"):
+        tune.optimise(IMM(), FAMILY, names=("fudge",))
+    with pytest.raises(ValueError, match="learning_rate"):
+        tune.default_optimizer(-1.0)
 
 
 @pytest.mark.slow
 def test_gradients_four_parameters_match_central_differences():
-    names = tune.TUNABLE
-    loss, theta, args = _loss(names)
-    f = jax.jit(loss)
+    loss, theta, args = _loss(ALL_UKF)
     _, g = jax.jit(tune.value_and_grad(loss, "forward"))(theta, *args)
-    h = 1e-5
-    fd = np.array(
-        [(f(theta + h * e, *args) - f(theta - h * e, *args)) / (2 * h) for e in np.eye(len(names))]
-    )
+    fd = _central_differences(loss, theta, args)
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-3, atol=1e-6 * np.abs(fd).max())
 
 
 @pytest.mark.slow
-def test_optimise_loop_crn_and_validation(capsys):
+def test_optimise_loop_crn_and_a_custom_optax_transformation():
     res = tune.optimise(
-        make_params(),
+        REF,
         FAMILY,
         num_samples=T,
         runs=3,
@@ -121,21 +150,26 @@ def test_optimise_loop_crn_and_validation(capsys):
         key=jax.random.PRNGKey(0),
         fresh_batches=False,
         settings=SMOOTH,
-        backend="reference",
         grad_cost=2.0,
-        progress=True,
+        progress=False,
     )
     assert res.theta_path.shape == (4, 2) and res.loss.shape == (3,)
     assert np.all(np.isfinite(res.loss)) and res.path["fudge"][0] == pytest.approx(10.0)
     assert res.trajectory_steps == pytest.approx(3 * 3 * T * 2.0)
     assert not np.allclose(res.theta_path[0], res.theta_path[-1])  # it moved
-    assert "tune step 3/3" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="mode"):
-        tune.optimise(make_params(), FAMILY, mode="sideways")
-    with pytest.raises(ValueError, match="runs"):
-        tune.optimise(make_params(), FAMILY, runs=0)
-    with pytest.raises(ValueError, match="kind"):
-        tune.LossSettings(kind="median").validate()
+    assert res.filter == REF
+    # Any GradientTransformation: plain SGD with a tiny step barely moves theta.
+    sgd = tune.optimise(
+        REF, FAMILY, num_samples=T, runs=3, steps=2, fresh_batches=False, settings=SMOOTH,
+        optimizer=optax.sgd(1e-9), grad_cost=2.0, progress=False,
+    )  # fmt: skip
+    np.testing.assert_allclose(sgd.theta_path[-1], sgd.theta_path[0], atol=1e-6)
+    # The IMM by the same loop.
+    imm = tune.optimise(
+        IMM(), FAMILY, num_samples=T, runs=3, steps=2, settings=SMOOTH, grad_cost=2.0,
+        progress=False,
+    )  # fmt: skip
+    assert set(imm.path) == {"sigma_w_high", "rate_up"} and np.all(np.isfinite(imm.loss))
 
 
 @pytest.mark.slow
@@ -144,93 +178,9 @@ def test_loss_kinds_and_float32_smoke():
     fam32 = families.mixed(0.5, T, jnp.float32)
     for kind in ("mean", "quantile", "post_maneuver"):
         settings = SMOOTH._replace(kind=kind, censor_penalty=1.0)
-        loss = tune.make_loss(fam32, base32, num_samples=T, settings=settings, backend="reference")
-        theta = tune.to_unconstrained(base32)
+        loss = tune.make_loss(REF, fam32, base32, num_samples=T, settings=settings)
+        theta = tune.to_unconstrained(UKF_SCHEMA, base32, ("fudge", "threshold"))
         v = jax.jit(loss)(
             theta, KEYS, tune.violation_temperatures(10.0, jnp.float32), jnp.float32(3.0)
         )
         assert v.dtype == jnp.float32 and np.isfinite(float(v))
-
-
-def test_spearman_against_closed_forms():
-    x = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
-    assert tune.spearman(x, x**3) == pytest.approx(1.0)
-    assert tune.spearman(x, -x) == pytest.approx(-1.0)
-    # 1 - 6 sum d^2 / (n (n^2 - 1)) with ranks [1,2,3,4,5] vs [2,1,4,3,5]: d^2 sum = 4.
-    assert tune.spearman(x, [2, 1, 4, 3, 5]) == pytest.approx(1 - 6 * 4 / (5 * 24))
-
-
-@pytest.mark.slow
-def test_grid_and_evaluation_plumbing():
-    base = make_params()
-    grid = tune.grid_search(
-        jax.random.PRNGKey(1),
-        FAMILY,
-        base,
-        [1.0, 10.0],
-        [25.0, 35.0],
-        num_runs=4,
-        num_samples=T,
-        settings=SMOOTH,
-        backend="reference",
-        progress=False,
-    )
-    chex.assert_shape(grid.hard, (2, 2))
-    assert np.all(np.isfinite(grid.soft)) and np.all(np.isfinite(grid.hard))
-    assert np.isnan(grid.spearman) or -1.0 <= grid.spearman <= 1.0
-    assert grid.best in [(f, c) for f in (1.0, 10.0) for c in (25.0, 35.0)]
-    assert grid.trajectory_steps == 4 * 4 * T
-    settings = {"default": base, "other": base._replace(fudge=jnp.asarray(3.0))}
-    ev = tune.evaluate(
-        jax.random.PRNGKey(2),
-        FAMILY,
-        settings,
-        num_runs=8,
-        num_samples=T,
-        backend="reference",
-        progress=False,
-    )
-    a = ev["default"]["all"]
-    assert a["n"] == 8 and 0.0 <= a["fraction_converged"] <= 1.0
-    assert ev["default"]["straight"]["n"] + ev["default"]["maneuvering"]["n"] == 8
-    d = np.asarray(ev["default"]["delays"])
-    assert a["mean"] == pytest.approx(d.mean())
-    c = tune.compare(ev, "other", "default")
-    assert c["mean_diff"] == pytest.approx(np.mean(np.asarray(ev["other"]["delays"]) - d))
-    assert "default" in tune.format_table(ev)
-
-
-@pytest.mark.slow
-def test_cli_tune_end_to_end(tmp_path):
-    from jaxtma import cli, io
-
-    out, js = tmp_path / "tuned.json", tmp_path / "eval.json"
-    rc = cli.main(
-        [
-            "tune",
-            "--runs",
-            "2",
-            "--steps",
-            "2",
-            "--samples",
-            str(T),
-            "--grid",
-            "2",
-            "--eval-runs",
-            "4",
-            "--backend",
-            "reference",
-            "--params-out",
-            str(out),
-            "--json",
-            str(js),
-            "--quiet",
-        ]
-    )
-    assert rc == 0
-    params, config = io.load_params(out)
-    assert float(params.fudge) > 1.0 and config.gate == "hard"
-    data = json.loads(out.read_text())
-    assert set(data["evaluation"]["table"]) == {"default", "tuned", "grid"}
-    assert "spearman_soft_vs_hard" in json.loads(js.read_text())["grid"]
-    assert cli.main(["tune", "--runs", "0"]) == 2

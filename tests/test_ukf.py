@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import detect, geometry, metrics, models, scenario, ukf
+from jaxtma import detect, geometry, metrics, models, scenario
+from jaxtma.filters import ukf
 from jaxtma.params import FilterConfig, make_params
 
 DEG = math.pi / 180.0

@@ -1,9 +1,12 @@
-"""``jaxtma tune``: gradient-based tuning of the fudge factor and threshold, and its evaluation.
+"""``jaxtma tune``: gradient-based tuning of a filter's parameters, and its evaluation.
 
-Tunes on training trajectories of a scenario family with the relaxed loss (soft gate, soft
-convergence delay), grid-searches the same two parameters as a filter bank, and evaluates
-the paper's defaults, the tuned and the grid-best settings on held-out trajectories with the
-hard filter and the hard metric. Writes the tuned settings (``--params-out``, the
+Tunes the chosen filter (``--filter ukf|ekf|imm``; default parameters: fudge and threshold for
+the UKF and EKF, the high-noise model's ``sigma_w_high`` and ``rate_up`` for the IMM) on training
+trajectories of a scenario family with the relaxed loss (soft gate, soft convergence delay),
+grid-searches the same two parameters as a filter bank, and evaluates the filter's defaults,
+the tuned and the grid-best settings on held-out trajectories with the hard filter and the hard
+metric. The UKF's gradients run through its readable reference (``Vmapped(UKF())``).
+Writes the tuned settings (``--params-out``, the
 :func:`jaxtma.io.save_params` format, evaluation under ``"evaluation"``) and the full study
 (``--json``), and prints the evaluation table.
 
@@ -16,6 +19,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+
+from jaxtma.cli import options
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -79,23 +84,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--no-soft-grid", action="store_true", help="skip the soft-loss grid (rank correlation)"
     )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--params", default=None, help="start from these settings (io.save_params JSON)"
-    )
+    options.add_filter_arguments(parser, flags=False)
     parser.add_argument("--params-out", default="tuned.json", help="tuned settings (JSON)")
     parser.add_argument("--json", default=None, help="full study (JSON)")
-    parser.add_argument(
-        "--grad-backend",
-        choices=("reference", "fast"),
-        default="reference",
-        help="kernel differentiated by the tuning loop (reference)",
-    )
-    parser.add_argument(
-        "--backend",
-        choices=("auto", "reference", "fast"),
-        default="auto",
-        help="kernel of the grid and the evaluation (auto: fast if present)",
-    )
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -103,8 +94,10 @@ def main(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from jaxtma import io, tune
-    from jaxtma.params import FilterConfig
+    import jax.numpy as jnp
+
+    from jaxtma import families, io, tune, tuning_study
+    from jaxtma.filters import UKF, Vmapped
 
     extra = tuple(n.strip() for n in args.tune.split(",") if n.strip())
     try:
@@ -115,11 +108,10 @@ def main(args) -> int:
             gate_temperature=args.gate_temperature,
             horizon=args.horizon or None,
         ).validate()
-        if args.params:
-            base, config = io.load_params(args.params)
-        else:
-            base, config = None, FilterConfig()
-        family = tune.family_by_name(args.family, args.maneuver_fraction, args.samples)
+        filt, base = options.filter_from_args(args, jnp.float64)
+        family = families.by_name(
+            args.family, args.samples, maneuver_fraction=args.maneuver_fraction
+        )
         for name in ("runs", "steps", "eval_runs"):
             if getattr(args, name) < 1:
                 raise ValueError(
@@ -127,10 +119,11 @@ def main(args) -> int:
                 )
         if args.grid < 0 or args.grid == 1:
             raise ValueError(f"--grid = {args.grid}: allowed 0 or >= 2")
-        result = tune.study(
+        result = tuning_study.study(
+            filt,
             family=family,
             base=base,
-            config=config,
+            grad_filter=Vmapped(filt) if isinstance(filt, UKF) else filt,
             num_samples=args.samples,
             runs=args.runs,
             steps=args.steps,
@@ -142,8 +135,6 @@ def main(args) -> int:
             mode=args.mode,
             settings=settings,
             learning_rate=args.lr,
-            backend=args.backend,
-            grad_backend=args.grad_backend,
             fresh_batches=not args.crn,
             soft_grid=not args.no_soft_grid,
             progress=not args.quiet,
@@ -155,8 +146,8 @@ def main(args) -> int:
     report["family"] = {"name": args.family, "maneuver_fraction": args.maneuver_fraction}
     io.save_params(
         args.params_out,
+        filt,
         result.tuned.params,
-        config,
         extra={
             "evaluation": {
                 "table": report["evaluation"],
@@ -167,7 +158,7 @@ def main(args) -> int:
     )
     if args.json:
         io.atomic_write_text(args.json, json.dumps(io.to_jsonable(report), indent=2) + "\n")
-    print(tune.format_table(result.evaluation, result.compute))
+    print(tuning_study.format_table(result.evaluation, result.compute))
     for name, c in result.comparisons.items():
         se = c["mean_diff_se"]
         rel = c["relative"]

@@ -1,8 +1,9 @@
 """Batch-last fast kernels of the UKF with manoeuvre detection, and online summaries.
 
-These compute exactly what :func:`jaxtma.ukf.run_filter` followed by
-:func:`jaxtma.summary.summarise` compute (the readable reference, tested against in
-``tests/test_fast.py``), but laid out for XLA:CPU's vector units.
+These compute exactly what :func:`jaxtma.filters.ukf.run_filter` followed by
+:func:`jaxtma.summary.summarise` compute (the readable reference, ``Vmapped(UKF())``, tested
+against in ``tests/test_fast_ukf.py``), but laid out for XLA:CPU's vector units. They are the
+batched methods of :class:`jaxtma.filters.UKF`.
 
 Layout:
 
@@ -25,8 +26,8 @@ Closed form (all exact rewrites of the reference's matrix algebra):
   Cholesky factor ``Ly`` of ``Pyy`` and the triangular solves.
 * The gain is applied through whitened quantities: ``u = Ly^-1 nu`` (so the full NIS is
   ``|u|^2``), ``W = Pxy Ly^-T``, ``x += W u`` (``= G nu``), ``P -= W W^T`` (``= G Pyy G^T``).
-* The unscented statistics are centred on the central point exactly as :mod:`jaxtma.ukf`
-  computes them; ``Pxy`` uses ``X_{+-j} - x = +-scale L_j``.
+* The unscented statistics are centred on the central point exactly as
+  :mod:`jaxtma.filters.ukf` computes them; ``Pxy`` uses ``X_{+-j} - x = +-scale L_j``.
 
 Choices:
 
@@ -70,8 +71,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxtma import detect, geometry, summary, ukf
+from jaxtma import detect, geometry, summary
 from jaxtma import scenario as scenario_lib
+from jaxtma.filters import base
 from jaxtma.params import FilterConfig, FilterParams
 from jaxtma.scenario import Measurements
 
@@ -228,10 +230,7 @@ def _backward_solve(L, b, n: int):
 class _State(NamedTuple):
     x: tuple
     P: tuple
-    window: tuple
-    num_fused: jax.Array
-    gate: jax.Array
-    hold: jax.Array
+    detector: detect.DetectorState
     stage: jax.Array
     first_position: tuple
     first_cov: tuple
@@ -254,19 +253,16 @@ class _StepOut(NamedTuple):
     repaired: jax.Array
 
 
-def _initial_state(B: int, dtype, window: int) -> _State:
+def _initial_state(B: int, dtype, config: FilterConfig) -> _State:
     zero = jnp.zeros((B,), dtype)
     one = jnp.ones((B,), dtype)
     izero = jnp.zeros((B,), jnp.int32)
     eye = tuple(one if i == j else zero for i in range(N) for j in range(i + 1))
     eye3 = tuple(one if i == j else zero for i in range(3) for j in range(i + 1))
     return _State(
-        x=(zero, zero, zero, one, one, one),
+        x=tuple(jnp.full((B,), v, dtype) for v in base.PLACEHOLDER_STATE),
         P=eye,
-        window=(zero,) * window,
-        num_fused=izero,
-        gate=zero,
-        hold=izero,
+        detector=detect.initial_detector(config, dtype, (B,)),
         stage=izero,
         first_position=(one, one, one),
         first_cov=eye3,
@@ -357,9 +353,8 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
     valid = jnp.isfinite(z[0]) & jnp.isfinite(z[1]) & jnp.isfinite(z[2])
     running = state.stage == 2
     fused = valid & running
-    safe_z = (jnp.where(valid, z[0], 1.0), jnp.where(valid, z[1], 0.0), jnp.where(valid, z[2], 1.0))
-    placeholder = (0.0, 0.0, 0.0, 1.0, 1.0, 1.0)
-    x_run = tuple(jnp.where(running, state.x[i], placeholder[i]) for i in range(N))
+    safe_z = tuple(jnp.where(valid, z[i], base.PLACEHOLDER_MEASUREMENT[i]) for i in range(3))
+    x_run = tuple(jnp.where(running, state.x[i], base.PLACEHOLDER_STATE[i]) for i in range(N))
     P_run = tuple(
         jnp.where(running, state.P[_k(i, j)], 1.0 if i == j else 0.0)
         for i in range(N)
@@ -369,7 +364,7 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
     disp = tuple(obs[i] - state.observer[i] for i in range(3))
 
     # ---- prediction (closed form)
-    q_mult = detect.process_noise_multiplier(state.gate, params.fudge)
+    q_mult = detect.process_noise_multiplier(state.detector.gate, params.fudge)
     x_pred, P_pred = _predict(x_run, P_run, dt, disp, params.sigma_w**2 * q_mult)
 
     # ---- unscented measurement statistics
@@ -519,28 +514,9 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
         nis = nu[1] * nu[1] / Pyy[_k(1, 1)]
     else:
         nis = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
-    nis = jnp.where(fused, nis, 0.0)
-    window = tuple(
-        jnp.where(fused, new, old)
-        for new, old in zip(state.window[1:] + (nis,), state.window, strict=True)
+    detector, nis, statistic, gate = detect.detector_step(
+        config, params, state.detector, nis, fused, running
     )
-    num_fused = state.num_fused + fused.astype(jnp.int32)
-    statistic = window[0]
-    for v in window[1:]:
-        statistic = statistic + v
-    full = num_fused >= config.window
-    hold = state.hold
-    if config.detector == "off":
-        gate = jnp.zeros_like(time)
-    else:
-        gate = detect.gate_value(
-            statistic, full, params.threshold, params.gate_temperature, config.gate
-        )
-        if config.min_on > 0:
-            opened = full & (statistic > params.threshold)
-            hold = jnp.where(opened, config.min_on, jnp.maximum(state.hold - 1, 0))
-            gate = jnp.maximum(gate, (hold > 0).astype(dtype))
-    gate = jnp.where(fused | ~running, gate, state.gate)
 
     storing = valid & (stage == 0)
     new_stage = stage + (valid & (stage < 2)).astype(jnp.int32)
@@ -548,10 +524,7 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
     new_state = _State(
         x=x_new,
         P=P_new,
-        window=window,
-        num_fused=num_fused,
-        gate=gate,
-        hold=hold,
+        detector=detector,
         stage=new_stage,
         first_position=tuple(
             jnp.where(storing, r_now[i], state.first_position[i]) for i in range(3)
@@ -603,10 +576,10 @@ def filter_batch(
         config: static filter choices.
 
     Returns:
-        ``(ukf.Estimates, ukf.StepInfo)`` with leading axes ``(B, T)``, equal to
+        ``(Estimates, StepInfo)`` with leading axes ``(B, T)``, equal to
         ``jax.vmap(ukf.run_filter, (None, 0, None))(params, measurements, config)``.
     """
-    config = config.validate()
+    config = FilterConfig(*config).validate()
     dtype = measurements.z.dtype
     params = _cast_params(params, dtype)
     B = measurements.z.shape[0]
@@ -622,7 +595,7 @@ def filter_batch(
         flags = jnp.stack([out.fused, out.initialised, out.repaired])
         return state, (floats, flags)
 
-    _, (floats, flags) = jax.lax.scan(body, _initial_state(B, dtype, config.window), xs)
+    _, (floats, flags) = jax.lax.scan(body, _initial_state(B, dtype, config), xs)
     rows = [floats[:, q] for q in range(floats.shape[1])]
     out = _StepOut(
         x=tuple(rows[0:6]),
@@ -640,11 +613,11 @@ def filter_batch(
     def bt(a):  # (T, B) -> (B, T)
         return jnp.swapaxes(a, 0, 1)
 
-    est = ukf.Estimates(
+    est = base.Estimates(
         x=jnp.stack([bt(v) for v in out.x], axis=-1),
         P=_unpack([bt(v) for v in out.P], N, -1),
     )
-    info = ukf.StepInfo(
+    info = base.StepInfo(
         innovation=jnp.stack([bt(v) for v in out.nu], axis=-1),
         innovation_cov=_unpack([bt(v) for v in out.Pyy], 3, -1),
         nis=bt(out.nis),
@@ -683,7 +656,7 @@ def run_summaries(
 ):
     """Simulate and filter a batch of trajectories; return their summaries.
 
-    Equal to ``jax.vmap(montecarlo.run_one)`` (reference UKF + :func:`summary.summarise`),
+    Equal to ``Vmapped(UKF(...)).summaries`` (reference UKF + :func:`summary.summarise`),
     computed online in one scan over time.
 
     Args:
@@ -699,7 +672,7 @@ def run_summaries(
     Returns:
         :class:`jaxtma.summary.TrajectorySummary` with leading axis ``B`` on every leaf.
     """
-    config = config.validate()
+    config = FilterConfig(*config).validate()
     if horizon is not None and (not isinstance(horizon, int) or horizon < 1):
         raise ValueError(f"horizon = {horizon!r} is out of range: allowed integer >= 1 or None")
     T = int(num_samples)
@@ -798,7 +771,7 @@ def run_summaries(
         repairs=izero,
         nonfinite=izero,
     )
-    carry0 = (_initial_state(B, dtype, config.window), acc0)
+    carry0 = (_initial_state(B, dtype, config), acc0)
     (state, acc), _ = jax.lax.scan(jax.checkpoint(body, prevent_cse=False), carry0, xs)
 
     last = jnp.stack(acc.last_violation, axis=-1)
@@ -815,7 +788,7 @@ def run_summaries(
     first = acc.first_gate
     detected = manoeuvring & (first <= T)
     delay = jnp.where(detected, first - onset, 0).astype(jnp.int32)
-    n_fused = jnp.maximum(state.num_fused, 1).astype(dtype)
+    n_fused = jnp.maximum(state.detector.num_fused, 1).astype(dtype)
     return summary.TrajectorySummary(
         convergence_sample=conv_sample,
         converged=converged,

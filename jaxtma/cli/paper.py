@@ -15,6 +15,8 @@ import time
 
 import numpy as np
 
+from jaxtma.cli import options
+
 FIGURES = {
     1: {"paths": 5, "speed": 6, "course": 7, "elevation": 8},
     2: {"paths": 9, "speed": 10, "course": 11, "elevation": 12},
@@ -30,10 +32,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="paper_out", help="output folder for figures")
     parser.add_argument("--json", dest="json_path", default=None, help="write results as JSON")
     parser.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    parser.add_argument(
-        "--params", default=None, help="filter settings JSON (as written by `jaxtma tune`)"
-    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    options.add_filter_arguments(parser)
 
 
 def _progress(scenario_id, done, total):
@@ -153,19 +153,13 @@ def main(args) -> int:
     import jax.numpy as jnp
 
     from jaxtma import paper
-    from jaxtma.params import FilterConfig, make_params
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    if args.params:
-        from jaxtma import io
-
-        try:
-            params, config = io.load_params(args.params)
-        except (OSError, ValueError) as exc:
-            print(f"jaxtma paper: {exc}", file=sys.stderr)
-            return 2
-    else:
-        params, config = make_params(dtype=dtype), FilterConfig()
+    try:
+        filt, params = options.filter_from_args(args, dtype)
+    except (OSError, ValueError) as exc:
+        print(f"jaxtma paper: {exc}", file=sys.stderr)
+        return 2
     start = time.perf_counter()
     print(
         f"jaxtma paper: scenarios 1 and 2, single run + {args.runs} Monte Carlo runs each, "
@@ -173,8 +167,8 @@ def main(args) -> int:
         file=sys.stderr,
     )
     results = paper.reproduce(
+        filt,
         params,
-        config,
         seed=args.seed,
         runs=args.runs,
         num_samples=args.samples,
@@ -197,9 +191,10 @@ def main(args) -> int:
             "runs": args.runs,
             "samples": args.samples,
             "dtype": args.dtype,
+            "filter_kind": filt.kind,
             "filter": {k: float(v) for k, v in params._asdict().items()},
             "filter_units": "SI and radians (sigma_bearing, sigma_elevation in rad)",
-            "filter_config": config._asdict(),
+            "filter_config": filt._asdict(),
             "scenarios": {str(r.scenario_id): _scenario_record(r.scenario_id) for r in results},
             "acceptance": {"course_deg": 3.0, "speed_mps": 1.0, "elevation_deg": 1.0},
             "wall_time_s": round(time.perf_counter() - start, 2),

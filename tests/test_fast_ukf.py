@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import fast, montecarlo, scenario, summary, ukf
+from jaxtma import montecarlo, scenario, summary
+from jaxtma.filters import UKF, Vmapped, ukf
+from jaxtma.filters import fast_ukf as fast
 from jaxtma.params import FilterConfig, FilterParams, make_params
 
 T = 320  # covers scenario 2's turn (onset 300, end 312)
@@ -77,21 +79,17 @@ def _batch(reps, dtype=None, seed=0):
 def _reference(
     keys, scen, params, config, num_samples, temperatures=summary.DEFAULT_TEMPERATURES, horizon=None
 ):
-    fn = jax.jit(
-        jax.vmap(
-            lambda k, s, p, t: montecarlo.run_one(k, s, p, config, num_samples, t, horizon=horizon),
-            in_axes=(0, 0, None, None),
-        )
-    )
+    # The batched reference is a filter value too: Vmapped(UKF(...)).
+    filt = Vmapped(UKF(*config))
+    fn = jax.jit(lambda k, s, p, t: filt.summaries(k, s, p, num_samples, t, horizon))
     return fn(keys, scen, params, jnp.asarray(temperatures))
 
 
 def _fast(
     keys, scen, params, config, num_samples, temperatures=summary.DEFAULT_TEMPERATURES, horizon=None
 ):
-    fn = jax.jit(
-        lambda k, s, p, t: fast.run_summaries(k, s, p, config, num_samples, t, horizon),
-    )
+    filt = UKF(*config)
+    fn = jax.jit(lambda k, s, p, t: filt.summaries(k, s, p, num_samples, t, horizon))
     return fn(keys, scen, params, jnp.asarray(temperatures))
 
 
@@ -252,10 +250,7 @@ def test_gradients_match_reference():
     config = FilterConfig(gate="soft")
     loss_f = _soft_loss(lambda k, s, p: fast.run_summaries(k, s, p, config, T), keys, scen, config)
     loss_r = _soft_loss(
-        lambda k, s, p: jax.vmap(lambda kk, ss: montecarlo.run_one(kk, ss, p, config, T))(k, s),
-        keys,
-        scen,
-        config,
+        lambda k, s, p: Vmapped(UKF(*config)).summaries(k, s, p, T), keys, scen, config
     )
     primals = (jnp.asarray(10.0), jnp.asarray(30.578))
     tangents = (jnp.asarray(1.0), jnp.asarray(-0.5))

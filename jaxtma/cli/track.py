@@ -1,9 +1,9 @@
-"""``jaxtma track LOG.csv -o OUT.csv``: run the filter over a recorded sonar log.
+"""``jaxtma track LOG.csv -o OUT.csv``: run a filter over a recorded sonar log.
 
-Thin layer: parse, validate (``jaxtma.io``), call ``ukf.run_filter`` (jit), write, print.
+Thin layer: parse, validate (``jaxtma.io``), call the filter's ``run`` (jit), write, print.
 
-* Filter settings: defaults, then the JSON file of ``--params`` (format in ``jaxtma.io``), then
-  the flags, which override the file.
+* Filter settings: the filter's defaults (``--filter``, default ukf), then ``--params FILE`` or
+  ``--preset NAME`` (format in ``jaxtma.io``), then the flags, which override the file.
 * Bad input (log, parameter file or flag values) is reported on stderr with the row, column or
   field, the exit code is 2, and nothing is written: the log is validated, and the parameters
   built, before the filter runs, and the output is written atomically at the end.
@@ -23,35 +23,21 @@ import time as _time
 
 import numpy as np
 
-EXIT_BAD_INPUT = 2
+from jaxtma.cli import options
 
-# Flag name -> parameter field (user units, as in the JSON file).
-_PARAM_FLAGS = {
-    "fudge": "fudge",
-    "threshold": "threshold",
-    "sigma_w": "sigma_w",
-    "gate_temperature": "gate_temperature",
-    "sigma_range_m": "sigma_range_m",
-    "sigma_bearing_deg": "sigma_bearing_deg",
-    "sigma_elevation_deg": "sigma_elevation_deg",
-    "detector": "detector",
-    "gate": "gate",
-    "min_on": "min_on",
-}
+EXIT_BAD_INPUT = options.EXIT_BAD_INPUT
 
-_run_filter = None
+_run = None
 
 
-def _jitted_filter():
+def _jitted_run():
     # Built once per process so repeated in-process calls reuse the compiled filter.
-    global _run_filter
-    if _run_filter is None:
+    global _run
+    if _run is None:
         import jax
 
-        from jaxtma import ukf
-
-        _run_filter = jax.jit(ukf.run_filter, static_argnums=2)
-    return _run_filter
+        _run = jax.jit(lambda filt, params, meas: filt.run(params, meas), static_argnums=0)
+    return _run
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -66,24 +52,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "below the horizon (deeper); default: paper convention, from the "
         "vertical in [0, 180]",
     )
-    parser.add_argument(
-        "--params", metavar="FILE.json", help="filter parameters JSON (flags override it)"
-    )
-    g = parser.add_argument_group("filter settings (override --params)")
-    g.add_argument("--fudge", type=float, help="Q multiplier while a manoeuvre is declared (10)")
-    g.add_argument(
-        "--threshold",
-        type=float,
-        help="window-statistic threshold (default chi-square 99%% quantile)",
-    )
-    g.add_argument("--sigma-w", type=float, help="white-acceleration std, m/s^2 (0.04)")
-    g.add_argument("--gate-temperature", type=float, help="soft-gate temperature (1.0)")
-    g.add_argument("--sigma-range-m", type=float, help="range noise std, m (10)")
-    g.add_argument("--sigma-bearing-deg", type=float, help="bearing noise std, deg (0.33)")
-    g.add_argument("--sigma-elevation-deg", type=float, help="elevation noise std, deg (0.33)")
-    g.add_argument("--detector", choices=("full", "bearing", "off"), help="NIS form (full)")
-    g.add_argument("--gate", choices=("hard", "soft", "straight_through"), help="gate (hard)")
-    g.add_argument("--min-on", type=int, help="minimum on-time of the gate, samples (0)")
+    options.add_filter_arguments(parser)
     parser.add_argument(
         "--dtype",
         choices=("float64", "float32"),
@@ -118,25 +87,10 @@ def main(args) -> int:
     if not os.path.isdir(out_dir):
         return _fail(f"output folder {out_dir} does not exist")
 
-    overrides = {field: getattr(args, flag) for flag, field in _PARAM_FLAGS.items()}
     try:
-        if args.params:
-            params, config = io.load_params(args.params, overrides=overrides, dtype=dtype)
-        else:
-            params, config = io.params_from_dict({}, overrides=overrides, dtype=dtype)
+        filt, params = options.filter_from_args(args, dtype)
     except (ValueError, OSError) as err:
         return _fail(str(err))
-    if args.params and args.detector and args.threshold is None:
-        from jaxtma import detect
-
-        default = detect.default_threshold(config.detector, 0.99, config.window)
-        if abs(float(params.threshold) - default) > 1e-6 * default:
-            print(
-                f"jaxtma track: note: threshold {float(params.threshold):g} from {args.params} "
-                f"kept with --detector {args.detector}; its 99 % default is {default:.3f} "
-                "(pass --threshold to change it)",
-                file=sys.stderr,
-            )
 
     try:
         measurements = io.read_log(
@@ -149,11 +103,11 @@ def main(args) -> int:
 
     rows = int(measurements.time.shape[0])
     print(
-        f"filtering {rows} rows ({args.dtype}, detector {config.detector}, gate {config.gate}) ...",
+        f"filtering {rows} rows ({args.dtype}, {filt!r}) ...",
         file=sys.stderr,
     )
     start = _time.perf_counter()
-    estimates, info = _jitted_filter()(params, io.shift_origin(measurements, dtype), config)
+    estimates, info = _jitted_run()(filt, params, io.shift_origin(measurements, dtype))
     jax.block_until_ready(estimates)
     elapsed = _time.perf_counter() - start
 

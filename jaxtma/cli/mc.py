@@ -8,10 +8,12 @@ Examples::
 
 ``--bank`` is a grid: ``field=v1,v2,...`` groups separated by ``;`` (Cartesian product, last
 field varying fastest). ``--bank-file`` is a JSON list of settings (``[{"fudge": 5}, ...]``)
-or ``{"bank": [...]}``. Fields are the user-unit names of ``jaxtma tune`` JSON files:
-fudge, threshold, sigma_w, gate_temperature, alpha, beta, kappa, sigma_range_m,
-sigma_bearing_deg, sigma_elevation_deg. ``--params`` gives the base values (and the config)
-for the fields a setting does not set. Convergence samples, delays and detection delays are in
+or ``{"bank": [...]}``. Fields are the user-unit keys of the filter's schema (those of the
+params JSON: fudge, threshold, sigma_w, ... for the UKF and EKF; sigma_w, sigma_w_high,
+rate_up, ... for the IMM). ``--filter``, ``--params``, ``--preset`` and the parameter flags
+give the filter and the base values for the fields a setting does not set. ``--reference``
+runs the vmapped readable filter instead of the UKF's batch-last kernel (what the removed
+``--backend reference`` did). Convergence samples, delays and detection delays are in
 samples; the JSON's ``null`` marks a percentile that falls among non-converged runs.
 """
 
@@ -23,8 +25,9 @@ import math
 import sys
 from pathlib import Path
 
+from jaxtma.cli import options
+
 FAMILY_NAMES = ("paper", "broad", "scenario1", "scenario2")
-_CONFIG_DEFAULTS = {"detector": "full", "gate": "hard", "window": 5, "min_on": 0}
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -49,23 +52,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--bank-file", default=None, help="JSON list of filter settings (user units)"
     )
-    parser.add_argument(
-        "--params", default=None, help="base parameter JSON (as written by 'jaxtma tune')"
-    )
-    parser.add_argument(
-        "--detector",
-        default=None,
-        choices=("full", "bearing", "off"),
-        help="detector (default: from --params, else full)",
-    )
-    parser.add_argument(
-        "--gate",
-        default=None,
-        choices=("hard", "soft", "straight_through"),
-        help="gate (default: from --params, else hard)",
-    )
-    parser.add_argument("--window", type=int, default=None, help="detector window (default 5)")
-    parser.add_argument("--min-on", type=int, default=None, help="hard-gate minimum on-time")
+    options.add_filter_arguments(parser)
     parser.add_argument("--seed", type=int, default=0, help="base PRNG seed (default 0)")
     parser.add_argument(
         "--block-size",
@@ -74,13 +61,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="trajectories per device per compiled block (default 4096)",
     )
     parser.add_argument(
-        "--backend",
-        default="auto",
-        choices=("auto", "fast", "reference"),
-        help="kernel: fast (batch-last), reference (vmap of the readable UKF)",
-    )
-    parser.add_argument(
-        "--filter", default="ukf", help="filter for the reference backend (default ukf)"
+        "--reference",
+        action="store_true",
+        help="run the vmapped readable filter, not the UKF's batch-last kernel",
     )
     parser.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     parser.add_argument("--json", default=None, help="write the summary as JSON to this path")
@@ -119,37 +102,6 @@ def _read_bank_file(path: str) -> list:
     if not isinstance(data, list) or not data:
         raise ValueError(f"--bank-file {path}: must be a non-empty JSON list of settings")
     return data
-
-
-def _read_params(path: str, dtype):
-    """``(base FilterParams, config dict)`` of a ``jaxtma tune`` JSON file."""
-    try:
-        from jaxtma import io
-    except ImportError:
-        io = None
-    if io is not None and hasattr(io, "load_params"):
-        params, config = io.load_params(path, dtype=dtype)
-        return params, dict(config._asdict())
-    return _read_params_json(path, dtype)
-
-
-def _read_params_json(path: str, dtype):
-    from jaxtma.params import make_params
-
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"--params {path}: not valid JSON ({err})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"--params {path}: top level must be an object")
-    config = {**_CONFIG_DEFAULTS, **(data.get("config") or {})}
-    params = {k: v for k, v in (data.get("params") or {}).items() if v is not None}
-    try:
-        return make_params(
-            detector=config["detector"], window=int(config["window"]), dtype=dtype, **params
-        ), config
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"--params {path}: {err}") from None
 
 
 def _fmt(v, digits=1):
@@ -237,22 +189,14 @@ def main(args) -> int:
     import jax.numpy as jnp
 
     from jaxtma import families, montecarlo
-    from jaxtma.params import FilterConfig
+    from jaxtma import params as params_lib
+    from jaxtma.filters import Vmapped
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     try:
-        base, config = None, dict(_CONFIG_DEFAULTS)
-        if args.params is not None:
-            base, config = _read_params(args.params, dtype)
-        for name, flag in (
-            ("detector", args.detector),
-            ("gate", args.gate),
-            ("window", args.window),
-            ("min_on", args.min_on),
-        ):
-            if flag is not None:
-                config[name] = flag
-        config = FilterConfig(**config).validate()
+        filt, base = options.filter_from_args(args, dtype)
+        if args.reference:
+            filt = Vmapped(filt)
         if args.bank is not None:
             settings = _parse_grid(args.bank)
             varied = [k for k, v in settings.items() if len(v) > 1] or list(settings)
@@ -261,24 +205,19 @@ def main(args) -> int:
             varied = sorted({k for s in settings if isinstance(s, dict) for k in s})
         else:
             settings, varied = None, []
-        bank = montecarlo.make_bank(
-            settings, base=base, detector=config.detector, window=config.window, dtype=dtype
-        )
+        bank = params_lib.make_bank(filt, settings, base=base, dtype=dtype)
         if args.family == "paper":
             family = families.Paper(args.maneuver_fraction, args.samples, dtype).validate()
         else:
             family = families.get_family(args.family, args.samples, dtype)
-        backend = None if args.backend == "auto" else args.backend
         result = montecarlo.run(
             jax.random.PRNGKey(args.seed),
             family,
+            filt,
             bank,
-            config,
             args.samples,
             args.runs,
             block_size=args.block_size,
-            backend=backend,
-            filter=args.filter,
             progress=not args.no_progress,
             dtype=dtype,
         )
@@ -286,13 +225,14 @@ def main(args) -> int:
         print(f"jaxtma mc: error: {err}", file=sys.stderr)
         return 2
 
-    stats = montecarlo.summarise_bank(result)
+    from jaxtma import stats as stats_lib
+
+    stats = stats_lib.summarise_bank(result)
     steps = result.num_runs * result.num_samples * len(stats)
     run_s = max(result.wall_time_s - result.compile_time_s, 1e-9)
     print(
         f"family {args.family}, {result.num_runs} runs x {result.num_samples} samples, "
-        f"{len(stats)} filter setting(s), backend {result.backend}, {result.dtype}, "
-        f"config {config.detector}/{config.gate}/window {config.window}"
+        f"{len(stats)} filter setting(s), {result.dtype}, filter {filt!r}"
     )
     print(format_table(stats, varied))
     print(
@@ -307,10 +247,10 @@ def main(args) -> int:
             "runs": result.num_runs,
             "samples": result.num_samples,
             "seed": args.seed,
-            "backend": result.backend,
-            "filter": result.filter,
+            "filter": filt.kind,
+            "reference": bool(args.reference),
             "dtype": result.dtype,
-            "config": dict(config._asdict()),
+            "config": dict(getattr(filt, "filter", filt)._asdict()),
             "block_size": result.block_size,
             "num_devices": result.num_devices,
             "wall_time_s": result.wall_time_s,

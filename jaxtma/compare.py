@@ -1,20 +1,16 @@
-"""``jaxtma compare``: UKF, EKF and IMM against each other and the posterior Cramér-Rao bound.
+"""The comparison experiment behind ``jaxtma compare``: filters against each other and the PCRLB.
 
-Cases: scenario 1, scenario 2, a scenario family (``--family paper|broad``) and the matched
-truth (scenario 1's geometry with the target's random acceleration ``sigma_accel`` equal to the
-filters' ``sigma_w``: the filters' own model, where consistency and the bound are targets).
-Filters: ``ukf-full`` (sliding-window detector on the full innovation, the default),
-``ukf-bearing`` (bearing-only detector, its own 99 % threshold), ``ukf-tuned`` (``--params``),
-``ekf`` (same detector as ``ukf-full``) and ``imm`` (two CV models, ``sigma_w`` and
-``sigma_w sqrt(fudge)``; its ``gate`` is the high-noise mode probability).
+Cases: scenario 1, scenario 2, a scenario family and the matched truth (scenario 1's geometry
+with the target's random acceleration ``sigma_accel`` equal to the filters' ``sigma_w``: the
+filters' own model, where consistency and the bound are targets). The rows are labelled
+``(filter, params)`` pairs (filter values of :mod:`jaxtma.filters`).
 
 Every filter sees the same trajectories (trajectory ``i`` has key ``fold_in(seed_key, i)``;
 family scenarios use the engine's ``fold_in(key_i, SCENARIO_SALT)``), so the comparisons are
-paired. The per-sample histories needed for RMSE, NEES and NIS are computed by a private
-``vmap`` over the reference filters (the engine's ``montecarlo.run`` returns per-trajectory
-summaries only); every filter is compiled once, ahead of time, and the timed call is the
-compiled one, so throughput (trajectory-steps per second of simulate + filter + metrics)
-excludes compilation.
+paired. Per-sample histories (for RMSE, NEES and NIS) come from each filter's batched
+``histories``; each filter is compiled once, ahead of time, and the timed call is the compiled
+one, so throughput (trajectory-steps per second of simulate + filter + metrics) excludes
+compilation.
 
 Reported per case and filter: total convergence (absolute sample for the fixed scenarios,
 delay after ``k0`` for the family; median, p10, p90 with censored runs as +inf - a percentile
@@ -29,119 +25,33 @@ violations of the random-walk truth).
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from jaxtma import consistency, crlb, montecarlo, scenario, stats, summary
+
+__all__ = ["CASES", "SETTLE_SAMPLE", "DEFAULT_AT", "run", "format_case"]
 
 SETTLE_SAMPLE = 50
 DEFAULT_AT = (50, 100, 300, 350, 600)
-FILTER_NAMES = ("ukf-full", "ukf-bearing", "ukf-tuned", "ekf", "imm")
+CASES = ("scenario1", "scenario2", "family", "matched")
 RATIO_TARGET = 1.2
 OUTSIDE_TARGET = 0.10
 
 
-def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per case (200)")
-    parser.add_argument("--samples", type=int, default=600, help="run length (default 600)")
-    parser.add_argument(
-        "--family",
-        choices=("paper", "broad"),
-        default="paper",
-        help="scenario family of the third case (default paper)",
-    )
-    parser.add_argument("--json", dest="json_path", default=None, help="write results as JSON")
-    parser.add_argument("--out", default=None, help="folder for figures (none if omitted)")
-    parser.add_argument(
-        "--params", default=None, help="tuned parameter JSON (jaxtma tune) for the ukf-tuned row"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument(
-        "--at",
-        default=",".join(map(str, DEFAULT_AT)),
-        help="samples at which RMSE is tabled (default 50,100,300,350,600)",
-    )
-    parser.add_argument(
-        "--filters", default=None, help=f"comma-separated subset of {','.join(FILTER_NAMES)}"
-    )
-    parser.add_argument(
-        "--cases", default=None, help="comma-separated subset of scenario1,scenario2,family,matched"
-    )
+def _log(progress, msg):
+    if progress:
+        import sys
+
+        print(msg, file=sys.stderr, flush=True)
 
 
-def _log(msg):
-    print(msg, file=sys.stderr, flush=True)
-
-
-def _validate(args):
-    if not 2 <= args.runs <= 100000:
-        raise ValueError(f"--runs = {args.runs} is out of range: allowed [2, 100000]")
-    if not 5 <= args.samples <= 100000:
-        raise ValueError(f"--samples = {args.samples} is out of range: allowed [5, 100000]")
-    try:
-        at = sorted({int(s) for s in args.at.split(",") if s.strip()})
-    except ValueError:
-        raise ValueError(f"--at = {args.at!r}: allowed comma-separated sample numbers") from None
-    at = [k for k in at if 3 <= k <= args.samples]
-    filters = (
-        FILTER_NAMES
-        if args.filters is None
-        else tuple(f.strip() for f in args.filters.split(",") if f.strip())
-    )
-    for f in filters:
-        if f not in FILTER_NAMES:
-            raise ValueError(f"--filters: unknown filter {f!r}; allowed {', '.join(FILTER_NAMES)}")
-    if "ukf-tuned" in filters and args.params is None:
-        filters = tuple(f for f in filters if f != "ukf-tuned")
-    if not filters:
-        raise ValueError("--filters: nothing to run")
-    cases = (
-        ("scenario1", "scenario2", "family", "matched")
-        if args.cases is None
-        else tuple(c.strip() for c in args.cases.split(",") if c.strip())
-    )
-    for c in cases:
-        if c not in ("scenario1", "scenario2", "family", "matched"):
-            raise ValueError(f"--cases: unknown case {c!r}")
-    return at, filters, cases
-
-
-def _filter_specs(names, params_path, dtype):
-    from jaxtma import ekf, imm, ukf
-    from jaxtma.params import FilterConfig, make_params
-
-    specs = {}
-    for name in names:
-        if name == "ukf-full":
-            specs[name] = (ukf.run_filter, make_params(dtype=dtype), FilterConfig())
-        elif name == "ukf-bearing":
-            specs[name] = (
-                ukf.run_filter,
-                make_params(detector="bearing", dtype=dtype),
-                FilterConfig(detector="bearing"),
-            )
-        elif name == "ukf-tuned":
-            from jaxtma import io
-
-            p, c = io.load_params(params_path, dtype=dtype)
-            specs[name] = (ukf.run_filter, p, c)
-        elif name == "ekf":
-            specs[name] = (ekf.run_filter, make_params(dtype=dtype), FilterConfig())
-        elif name == "imm":
-            specs[name] = (imm.run_filter, make_params(dtype=dtype), FilterConfig())
-    return specs
-
-
-def _case_scenarios(case, keys, family_name, num_samples, sigma_w, dtype):
-    import jax
-    import jax.numpy as jnp
-
-    from jaxtma import montecarlo, scenario
-
+def _case_scenarios(case, keys, family, sigma_w, dtype):
     n = keys.shape[0]
 
     def tile(s):
@@ -155,67 +65,54 @@ def _case_scenarios(case, keys, family_name, num_samples, sigma_w, dtype):
         return tile(scenario.scenario1(dtype=dtype, sigma_accel_mps2=sigma_w)), (
             f"matched truth (scenario 1, sigma_accel = {sigma_w:g} m/s^2)"
         )
-    from jaxtma import families
-
-    fam = families.get_family(family_name, num_samples, dtype)
-    scen_keys = jax.vmap(lambda k: jax.random.fold_in(k, montecarlo.SCENARIO_SALT))(keys)
-    scens = jax.jit(jax.vmap(fam))(scen_keys)
+    scens = jax.jit(jax.vmap(family))(montecarlo.scenario_keys(keys))
     # The same leaf dtypes as the presets, so one compiled filter serves every case.
     ref = scenario.scenario1(dtype=dtype)
     scens = jax.tree_util.tree_map(lambda v, r: jnp.asarray(v, jnp.asarray(r).dtype), scens, ref)
-    return scens, f"family {family_name}"
+    return scens, "family"
 
 
-def _batch_fn(filter_fn, config, num_samples):
-    import jax
-    import jax.numpy as jnp
+def _batch_fn(filt, num_samples):
+    def fn(keys, scens, params):
+        truth, meas = montecarlo.simulate_batch(keys, scens, num_samples)
+        est, info = filt.histories(params, meas)
 
-    from jaxtma import consistency, scenario, summary
+        def metrics_one(truth, est, info, scen):
+            summ = summary.summarise(truth, est, info, scen)
+            e = est.x - truth.state
+            return dict(
+                converged=summ.converged[3],
+                sample=summ.convergence_sample[3],
+                k0=summ.k0,
+                nonfinite=summ.nonfinite,
+                nees=consistency.nees_history(truth.state, est, info.initialised),
+                nis=consistency.nis_history(info),
+                initialised=info.initialised,
+                fused=info.fused,
+                sq_pos=jnp.where(info.initialised, jnp.sum(e[:, 3:] ** 2, -1), 0.0),
+                sq_vel=jnp.where(info.initialised, jnp.sum(e[:, :3] ** 2, -1), 0.0),
+                gate=info.gate,
+            )
 
-    def one(key, scen, params):
-        truth, meas = scenario.simulate(key, scen, num_samples)
-        est, info = filter_fn(params, meas, config)
-        summ = summary.summarise(truth, est, info, scen)
-        e = est.x - truth.state
-        return dict(
-            converged=summ.converged[3],
-            sample=summ.convergence_sample[3],
-            k0=summ.k0,
-            nonfinite=summ.nonfinite,
-            nees=consistency.nees_history(truth.state, est, info.initialised),
-            nis=consistency.nis_history(info),
-            initialised=info.initialised,
-            fused=info.fused,
-            sq_pos=jnp.where(info.initialised, jnp.sum(e[:, 3:] ** 2, -1), 0.0),
-            sq_vel=jnp.where(info.initialised, jnp.sum(e[:, :3] ** 2, -1), 0.0),
-            gate=info.gate,
-        )
+        return jax.vmap(metrics_one)(truth, est, info, scens)
 
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+    return jax.jit(fn)
 
 
 def _truth_fn(num_samples):
-    import jax
-
-    from jaxtma import scenario
-
-    def one(key, scen):
-        truth, meas = scenario.simulate(key, scen, num_samples)
+    def fn(keys, scens):
+        truth, meas = montecarlo.simulate_batch(keys, scens, num_samples)
         return truth.state, meas.time
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(fn)
 
 
 def _pct(values, converged, q):
-    from jaxtma import montecarlo
-
-    v = montecarlo.censored_percentile(values, converged, q)
+    v = stats.censored_percentile(values, converged, q)
     return None if v is None else float(v)
 
 
 def _metrics(out, bound, at, elapsed, num_runs, num_samples, use_delay):
-    from jaxtma import consistency
-
     conv = np.asarray(out["converged"])
     sample = np.asarray(out["sample"]).astype(float)
     k0 = np.asarray(out["k0"]).astype(float)
@@ -268,8 +165,6 @@ def _matched_check(res, bound, num_samples, settled_from):
     convergence sample is no use here: the random-walk truth makes late, isolated violations
     of the 3 deg / 1 m/s bounds, so it is taken from the deterministic scenario 1 instead.
     """
-    from jaxtma import consistency
-
     start = min(settled_from, num_samples)
     sl = slice(start - 1, None)
     pr = res["_pos"][sl] / np.asarray(bound.position)[sl]
@@ -369,54 +264,42 @@ def _table(label, results, at):
     return "\n".join(lines)
 
 
-def _plot_gate(results, path, title):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+def run(
+    rows: dict,
+    *,
+    cases=CASES,
+    family=None,
+    family_name: str = "family",
+    runs: int = 200,
+    num_samples: int = 600,
+    seed: int = 0,
+    at=DEFAULT_AT,
+    out_dir=None,
+    progress: bool = True,
+) -> tuple[str, dict]:
+    """Run the comparison.
 
-    fig = Figure(figsize=(8, 3), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    for i, (name, r) in enumerate(results.items()):
-        ax.plot(np.arange(1, r["_gate"].size + 1), r["_gate"], lw=0.8, color=f"C{i}", label=name)
-    ax.set_xlabel("sample")
-    ax.set_ylabel("mean gate / P(high-noise mode)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7)
-    fig.savefig(path, dpi=120)
+    Args:
+        rows: ``{label: (filter, params)}`` (float64 params); every row sees the same runs.
+        cases: subset of :data:`CASES`.
+        family: the scenario family of the ``"family"`` case (needed if it is in ``cases``).
+        family_name: its name, for the labels.
+        runs, num_samples, seed: Monte Carlo size and seed.
+        at: samples at which RMSE is tabled.
+        out_dir: folder for figures (None: no figures).
 
-
-def main(args) -> int:
-    try:
-        at, filter_names, cases = _validate(args)
-    except ValueError as err:
-        print(f"jaxtma compare: {err}", file=sys.stderr)
-        return 2
-
-    from jaxtma.cli import avoid_cpu_scheduler_deadlock
-
-    avoid_cpu_scheduler_deadlock()  # a no-op when called through jaxtma.cli.main
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-
-    from jaxtma import consistency, crlb, montecarlo, scenario
-
+    Returns:
+        ``(text, report)``: the printed tables and verdicts, and the JSON-ready report.
+    """
     dtype = jnp.float64
-    try:
-        specs = _filter_specs(filter_names, args.params, dtype)
-    except (ValueError, OSError) as err:
-        print(f"jaxtma compare: {err}", file=sys.stderr)
-        return 2
-    N, T = args.runs, args.samples
-    base = scenario.scenario1(dtype=dtype)
-    sigma_w = (
-        float(specs[filter_names[0]][1].sigma_w)
-        if "ukf-full" not in specs
-        else float(specs["ukf-full"][1].sigma_w)
-    )
-    keys = montecarlo.trajectory_keys(jax.random.PRNGKey(args.seed), 0, N)
-    out_dir = Path(args.out) if args.out else None
+    N, T = runs, num_samples
+    at = [k for k in sorted(set(int(a) for a in at)) if 3 <= k <= T]
+    names = list(rows)
+    first = rows[names[0]][1]
+    sigma_w = float(first.sigma_w)
+    base_scen = scenario.scenario1(dtype=dtype)
+    keys = montecarlo.trajectory_keys(jax.random.PRNGKey(seed), 0, N)
+    out_dir = Path(out_dir) if out_dir else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
 
@@ -427,12 +310,11 @@ def main(args) -> int:
         settings=dict(
             runs=N,
             samples=T,
-            family=args.family,
-            seed=args.seed,
-            params=args.params,
+            family=family_name,
+            seed=seed,
             rmse_at=at,
             settle_sample=SETTLE_SAMPLE,
-            filters=list(filter_names),
+            filters={n: rows[n][0].kind for n in names},
             dtype="float64",
             devices=[str(d) for d in jax.devices()],
         ),
@@ -442,28 +324,32 @@ def main(args) -> int:
     all_results = {}
     t_start = time.perf_counter()
     for case in cases:
-        scens, label = _case_scenarios(case, keys, args.family, T, sigma_w, dtype)
+        scens, label = _case_scenarios(case, keys, family, sigma_w, dtype)
+        if case == "family":
+            label = f"family {family_name}"
         states, times = truth_fn(keys, scens)
         bound = bound_fn(
-            states, times[0], sigma_w, base.sigma_range, base.sigma_bearing, base.sigma_elevation
-        )
+            states, times[0], sigma_w, base_scen.sigma_range, base_scen.sigma_bearing,
+            base_scen.sigma_elevation,
+        )  # fmt: skip
         bound = jax.tree_util.tree_map(np.asarray, bound)
         results = {}
-        for name in filter_names:
-            fn, params, config = specs[name]
+        for name in names:
+            filt, params = rows[name]
             if name not in compiled:
-                _log(f"compiling {name} ...")
+                _log(progress, f"compiling {name} ...")
                 t0 = time.perf_counter()
-                compiled[name] = _batch_fn(fn, config, T).lower(keys, scens, params).compile()
-                _log(f"  {time.perf_counter() - t0:.1f} s")
+                compiled[name] = _batch_fn(filt, T).lower(keys, scens, params).compile()
+                _log(progress, f"  {time.perf_counter() - t0:.1f} s")
             t0 = time.perf_counter()
             out = jax.block_until_ready(compiled[name](keys, scens, params))
             elapsed = time.perf_counter() - t0
             out = jax.tree_util.tree_map(np.asarray, out)
             results[name] = _metrics(out, bound, at, elapsed, N, T, use_delay=(case == "family"))
             _log(
+                progress,
                 f"{case:>9} {name:<12} {elapsed:6.2f} s  median convergence "
-                f"{_fmt(results[name]['convergence_median'])}"
+                f"{_fmt(results[name]['convergence_median'])}",
             )
         all_results[case] = (results, bound, label)
         tables.append(
@@ -485,7 +371,9 @@ def main(args) -> int:
             },
         )
         if out_dir is not None:
-            consistency.plot_rmse_vs_bound(
+            from jaxtma import plots
+
+            plots.rmse_bound_figure(
                 {n: (r["_pos"], r["_vel"]) for n, r in results.items()},
                 bound,
                 f"{label}: RMSE vs sqrt(PCRLB)",
@@ -493,17 +381,17 @@ def main(args) -> int:
             )
             if case == "matched":
                 for n, r in results.items():
-                    consistency.plot_consistency(
+                    plots.consistency_figure(
                         r["_cons"], f"{label}: {n}", out_dir / f"consistency_{case}_{n}.png"
                     )
             if case == "scenario2":
-                _plot_gate(
-                    results,
-                    out_dir / "gate_scenario2.png",
+                plots.gate_figure(
+                    {n: r["_gate"] for n, r in results.items()},
                     "scenario 2: mean gate (UKF/EKF) and high-noise mode probability (IMM)",
+                    out_dir / "gate_scenario2.png",
                 )
 
-    print("\n\n".join(tables))
+    text = ["\n\n".join(tables)]
     if "matched" in all_results:
         results, bound, label = all_results["matched"]
         checks = {}
@@ -514,13 +402,13 @@ def main(args) -> int:
                 settled = max(SETTLE_SAMPLE, T if p90 is None else int(math.ceil(p90)))
             checks[n] = _matched_check(r, bound, T, settled)
         report["matched_check"] = checks
-        print(
+        text.append(
             f"\nMatched-truth check ({label}; targets: RMSE <= {RATIO_TARGET} x sqrt(PCRLB) "
             f"after convergence, ANEES outside its 95 % band in <= {100 * OUTSIDE_TARGET:.0f} % "
             "of samples):"
         )
         for n, c in checks.items():
-            print(
+            text.append(
                 f"  {n:<12} from sample {c['from_sample']}: position RMSE/sqrt(bound) mean "
                 f"{c['position_ratio_mean']:.3f} (max {c['position_ratio_max']:.3f}), velocity "
                 f"{c['velocity_ratio_mean']:.3f} (max {c['velocity_ratio_max']:.3f}); ANEES "
@@ -528,18 +416,13 @@ def main(args) -> int:
                 f"{c['anees_band'][1]:.2f}], outside {100 * c['anees_fraction_outside']:.1f} %"
                 f" -> {'PASS' if c['passed'] else 'FAIL'}"
             )
-    if "scenario2" in all_results and len(filter_names) > 1:
+    if "scenario2" in all_results and len(names) > 1:
         onset = int(scenario.scenario2().maneuver_onset)
         verdict = _scenario2_verdict(all_results["scenario2"][0], onset)
         report["scenario2_verdict"] = verdict
-        print("\n" + verdict["text"])
+        text.append("\n" + verdict["text"])
     report["seconds_total"] = time.perf_counter() - t_start
-    _log(f"total {report['seconds_total']:.1f} s")
-    if args.json_path:
-        from jaxtma import io
+    return "\n".join(text), report
 
-        io.atomic_write_text(
-            args.json_path, json.dumps(io.to_jsonable(report), indent=1, allow_nan=False) + "\n"
-        )
-        _log(f"wrote {args.json_path}")
-    return 0
+
+format_case = _table

@@ -1,0 +1,46 @@
+"""Command-line entry point: ``jaxtma paper | track | mc | tune | compare``.
+
+A thin layer: each sub-command lives in its own module of this package exposing
+``configure(parser)`` and ``main(args) -> int``; they parse, call the library, print and write
+files. Names become filter values only here (:mod:`jaxtma.cli.options`). Modules are imported
+lazily so ``jaxtma --help`` stays fast. Exit codes: 0 success, 2 bad input (nothing written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from jaxtma.runtime import avoid_cpu_scheduler_deadlock
+
+COMMANDS = {
+    "paper": ("jaxtma.cli.paper", "reproduce the paper's Tables 3 and 5 and Figures 5-12"),
+    "track": ("jaxtma.cli.track", "run a filter over a recorded sonar log (CSV)"),
+    "mc": ("jaxtma.cli.mc", "batched Monte Carlo over a scenario family and a filter bank"),
+    "tune": ("jaxtma.cli.tune", "tune a filter's parameters (UKF, EKF or IMM)"),
+    "compare": ("jaxtma.cli.compare", "compare the UKF, EKF and IMM against the CRLB"),
+}
+
+
+def main(argv=None) -> int:
+    avoid_cpu_scheduler_deadlock()
+    parser = argparse.ArgumentParser(prog="jaxtma", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    chosen = argv[0] if argv and argv[0] in COMMANDS else None
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:
+            module = importlib.import_module(module_name)
+            module.configure(p)
+            p.set_defaults(_module=module)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    return int(args._module.main(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""Command-line options shared by the commands: choosing a filter and its parameters.
+
+This is the one place where a name becomes a filter value (``--filter imm``, ``--preset
+tuned-mixed``, the ``"filter"`` key of ``--params FILE``); the library below receives the value.
+The parameter flags are derived from the filters' schemas (:mod:`jaxtma.params`): one
+``--key-with-dashes`` per user-unit key, validated by the schema with the allowed range named.
+Precedence: the filter's defaults, then ``--params FILE`` or ``--preset NAME``, then the flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from jaxtma.filters import FILTER_CLASSES
+
+__all__ = [
+    "FILTER_KINDS",
+    "add_filter_arguments",
+    "filter_from_args",
+    "EXIT_BAD_INPUT",
+    "ensure_output_folder",
+]
+
+EXIT_BAD_INPUT = 2
+FILTER_KINDS = tuple(cls.kind for cls in FILTER_CLASSES)
+_CONFIG_FLAGS = {
+    "detector": dict(choices=("full", "bearing", "off"), help="NIS form of the detector (full)"),
+    "gate": dict(choices=("hard", "soft", "straight_through"), help="gate form (hard)"),
+    "window": dict(type=int, help="detector window, fused samples (5)"),
+    "min_on": dict(type=int, help="minimum on-time of the hard gate, samples (0)"),
+    "update": dict(choices=("ukf", "ekf"), help="IMM: model-conditioned update (ukf)"),
+}
+
+
+def _param_fields():
+    """Every schema field by user key (a key shared by two filters appears once)."""
+    fields = {}
+    for cls in FILTER_CLASSES:
+        for f in cls.schema.fields:
+            fields.setdefault(f.key, (f, []))[1].append(cls.kind)
+    return fields
+
+
+def add_filter_arguments(parser: argparse.ArgumentParser, *, flags: bool = True) -> None:
+    """``--filter``, ``--params``, ``--preset`` and (with ``flags``) one flag per parameter."""
+    from jaxtma import io
+
+    parser.add_argument(
+        "--filter",
+        choices=FILTER_KINDS,
+        default=None,
+        help="filter: ukf (default), ekf, imm; a --params file or --preset names its own",
+    )
+    parser.add_argument(
+        "--params", metavar="FILE.json", default=None, help="filter settings (jaxtma tune JSON)"
+    )
+    parser.add_argument(
+        "--preset",
+        metavar="NAME",
+        default=None,
+        help=f"shipped settings by name: {', '.join(io.preset_names())}",
+    )
+    if not flags:
+        return
+    g = parser.add_argument_group("filter parameters (override --params/--preset)")
+    for key, (f, kinds) in _param_fields().items():
+        default = "derived" if f.default is None else f"{f.default:g}"
+        only = "" if len(kinds) == len(FILTER_KINDS) else f" [{'/'.join(kinds)}]"
+        g.add_argument(
+            f"--{key.replace('_', '-')}",
+            dest=f"p_{key}",
+            type=float,
+            default=None,
+            help=f"{f.help}, {f.allowed()} (default {default}){only}".replace("%", "%%"),
+        )
+    for key, spec in _CONFIG_FLAGS.items():
+        g.add_argument(f"--{key.replace('_', '-')}", dest=f"c_{key}", default=None, **spec)
+
+
+def _read_settings_file(path: str) -> dict:
+    from jaxtma import io
+
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"--params {path}: is a folder, not a JSON file")
+    data = io._read_json(p, "cannot read the parameters")
+    if not isinstance(data, dict):
+        raise ValueError(f"--params {path}: top level must be a JSON object")
+    return data
+
+
+def filter_from_args(args, dtype):
+    """``(filter, params)`` from the parsed options (see the module docstring).
+
+    Raises:
+        ValueError: naming the flag, file or field at fault.
+        OSError: for an unreadable file.
+    """
+    from importlib import resources
+
+    from jaxtma import io
+
+    if args.params is not None and args.preset is not None:
+        raise ValueError("--params and --preset are exclusive: give one")
+    source = ""
+    if args.params is not None:
+        data, source = _read_settings_file(args.params), args.params
+    elif args.preset is not None:
+        names = io.preset_names()
+        if args.preset not in names:
+            raise ValueError(f"--preset {args.preset!r}: allowed {', '.join(names)}")
+        ref = resources.files("jaxtma.presets").joinpath(args.preset.replace("-", "_") + ".json")
+        data, source = json.loads(ref.read_text(encoding="utf-8")), f"preset {args.preset}"
+    else:
+        data = {"filter": args.filter or "ukf"}
+    kind = data.get("filter", "ukf") if isinstance(data, dict) else "ukf"
+    if args.filter is not None and kind != args.filter:
+        raise ValueError(
+            f"--filter {args.filter} but {source} holds {kind!r} settings; drop --filter or "
+            "choose settings of that filter"
+        )
+    overrides = {}
+    for key in _param_fields():
+        value = getattr(args, f"p_{key}", None)
+        if value is not None:
+            overrides[key] = value
+    for key in _CONFIG_FLAGS:
+        value = getattr(args, f"c_{key}", None)
+        if value is not None:
+            overrides[key] = value
+    cls = {c.kind: c for c in FILTER_CLASSES}.get(kind)
+    if cls is not None:
+        for key in overrides:
+            if key not in cls.schema.keys() and key not in cls._fields:
+                raise ValueError(
+                    f"--{key.replace('_', '-')} does not apply to the {kind} filter; its "
+                    f"parameters: {', '.join(cls.schema.keys())}; its options: "
+                    f"{', '.join(cls._fields)}"
+                )
+        given = (data.get("params") or {}) if isinstance(data.get("params"), dict) else {}
+        changes_detector = any(k in overrides for k in ("detector", "window"))
+        if changes_detector and given.get("threshold") is not None and "threshold" not in overrides:
+            raise ValueError(
+                f"--detector/--window change the detector of {source}, whose threshold "
+                f"{given['threshold']!r} was set for its own detector; give --threshold too"
+            )
+    return io.params_from_dict(data, overrides=overrides, dtype=dtype, source=source)
+
+
+def ensure_output_folder(path: str, flag: str) -> None:
+    """Raise ``ValueError`` unless the folder that will hold ``path`` exists."""
+    folder = Path(path).expanduser().resolve().parent
+    if not folder.is_dir():
+        raise ValueError(f"{flag} {path}: folder {folder} does not exist")

@@ -1,0 +1,6 @@
+"""Shipped filter settings as package data: ``<name>.json`` in the params JSON format.
+
+Load one by name with :func:`jaxtma.io.load_preset` (``"paper-defaults"``, ...) or on the
+command line with ``--preset NAME``; :func:`jaxtma.io.preset_names` lists them. Each file names
+its filter (``"filter": "ukf" | "ekf" | "imm"``) and how it was made.
+"""

@@ -1,0 +1,108 @@
+"""Statistics of Monte Carlo results: censored percentiles, bank summaries (hand-made cases)."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jaxtma import montecarlo as mc
+from jaxtma import stats, summary
+from jaxtma.filters import UKF
+from jaxtma.params import make_params
+
+
+def test_censored_percentile_hand_made():
+    s = np.array([50.0, 10.0, 40.0, 20.0, 30.0])
+    ok = np.ones(5, bool)
+    assert stats.censored_percentile(s, ok, 50) == 30.0
+    assert stats.censored_percentile(s, ok, 10) == pytest.approx(14.0)  # numpy's linear rule
+    assert stats.censored_percentile(s, ok, 90) == pytest.approx(np.percentile(s, 90))
+    cens = np.array([True, True, False, True, False])  # 40 and 30 censored: +inf
+    assert stats.censored_percentile(s, cens, 50) == 50.0  # sorted 10, 20, 50, inf, inf
+    assert stats.censored_percentile(s, cens, 40) == pytest.approx(38.0)  # 20 + 0.6 * 30
+    assert stats.censored_percentile(s, cens, 51) is None  # interpolates towards a censored run
+    assert stats.censored_percentile(s, cens, 90) is None
+    assert stats.censored_percentile(s, np.zeros(5, bool), 0) is None
+    assert stats.censored_percentile([], [], 50) is None
+    with pytest.raises(ValueError, match="q"):
+        stats.censored_percentile(s, ok, 101)
+
+
+def _hand_result():
+    F, n = 1, 4
+    z = np.zeros((F, n))
+    conv_sample = np.array(
+        [[[10, 10, 3, 12], [20, 15, 3, 25], [30, 20, 3, 601], [40, 25, 3, 601]]], np.int32
+    )
+    converged = np.array([[[1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 1, 0]]], bool)
+    s = summary.TrajectorySummary(
+        convergence_sample=conv_sample,
+        converged=converged,
+        k0=np.array([[3, 3, 300, 300]], np.int32),
+        soft_convergence=np.zeros((F, n, 4)),
+        position_rmse=np.array([[1.0, 2.0, np.nan, 3.0]]),
+        velocity_rmse=z + 0.5,
+        mean_nis=z + 3.0,
+        gate_fraction=z + 0.1,
+        detection_delay=np.array([[0, 0, 7, 0]], np.int32),
+        detected=np.array([[False, False, True, False]]),
+        false_alarms=np.array([[1, 0, 2, 0]], np.int32),
+        false_alarm_samples=np.array([[100, 100, 50, 50]], np.int32),
+        repairs=np.array([[0, 2, 0, 0]], np.int32),
+        nonfinite=np.array([[0, 0, 6, 0]], np.int32),
+    )
+    bank = jax.tree_util.tree_map(lambda v: np.asarray(v)[None], make_params())
+    return mc.BankResult(
+        summary=s,
+        maneuvering=np.array([False, False, True, True]),
+        histories=None,
+        filter=UKF(),
+        bank=bank,
+        num_runs=n,
+        num_samples=600,
+        first_index=0,
+        block_size=4,
+        num_blocks=1,
+        num_devices=1,
+        dtype="float64",
+        wall_time_s=0.0,
+        compile_time_s=0.0,
+    )
+
+
+def test_summarise_bank_censoring_and_pooling():
+    (st,) = stats.summarise_bank(_hand_result())
+    t = st["total"]
+    assert t["fraction_converged"] == 0.5
+    assert t["sample_median"] is None  # sorted 12, 25, inf, inf: median among the censored
+    assert t["sample_p10"] == pytest.approx(12.0 + 0.3 * 13.0)
+    assert t["delay_p10"] == pytest.approx(9.0 + 0.3 * 13.0)  # delays 9, 22
+    assert t["sample_p90"] is None
+    c = st["course"]
+    assert c["fraction_converged"] == 1.0
+    assert c["sample_median"] == 25.0
+    # Delays: 10-3, 20-3, 30-300, 40-300 -> -270, -260, 7, 17 -> median (-260 + 7) / 2.
+    assert c["delay_median"] == pytest.approx(-126.5)
+    assert st["position_rmse_mean"] == pytest.approx(2.0)  # the NaN is left out
+    assert st["maneuvering_runs"] == 2 and st["fraction_detected"] == 0.5
+    assert st["detection_delay_median"] == 7.0
+    assert st["false_alarm_rate"] == pytest.approx(3 / 300)  # pooled, not a mean of rates
+    assert st["repairs"] == 2 and st["runs_with_repairs"] == 1
+    assert st["nonfinite"] == 6 and st["runs_nonfinite"] == 1
+    assert st["params"]["sigma_bearing_deg"] == pytest.approx(0.33)
+    json.dumps(st, allow_nan=False)
+
+
+def test_compare_summaries_counts_gate_and_discrete_differences():
+    a = _hand_result().summary
+    b = a._replace(
+        gate_fraction=a.gate_fraction + np.array([[0.0, 0.1, 0.0, 0.0]]),
+        repairs=a.repairs + np.array([[0, 0, 0, 1]], np.int32),
+        position_rmse=a.position_rmse * (1 + 1e-10),
+    )
+    cmp = stats.compare_summaries(a, b)
+    assert cmp["pairs"] == 4
+    assert cmp["gate_differences"] == 1  # trajectory 1
+    assert cmp["discrete_differences"] == 1  # trajectory 3 (repairs)
+    assert cmp["max_rel_diff"] == pytest.approx(1e-10, rel=1e-3)
