@@ -306,7 +306,7 @@ def run(
     truth_fn = _truth_fn(T)
     bound_fn = jax.jit(crlb.posterior_crlb)
     compiled = {}
-    report = dict(
+    report: dict = dict(
         settings=dict(
             runs=N,
             samples=T,

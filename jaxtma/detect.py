@@ -22,6 +22,21 @@ Definitions:
   hard one as tau -> 0); straight-through: the hard value forward, the soft gradient backward.
 * Optional minimum on-time (``min_on`` samples, static, default 0 = the paper's behaviour,
   no hysteresis): once the hard gate opens it stays open for at least that many samples.
+* Quickest-change statistic (``statistic="ewma"``; the multivariate EWMA of Lowry et al.
+  1992): a turn biases the innovations with a consistent sign (the constant-velocity
+  prediction lags the turning target), which squaring throws away. With the normalised
+  innovation components ``y_i = nu_i / sqrt(S_ii)`` (range, bearing, elevation) and
+  ``e_i <- lambda e_i + (1 - lambda) y_i`` over fused samples (``e = 0`` at the start), the
+  statistic is ``(1 + lambda) / (1 - lambda) * sum_i w_i e_i^2``: each term is chi-square(1)
+  under no manoeuvre, and a persistent bias adds up over about ``1 / (1 - lambda)`` samples.
+  ``lambda`` (``forgetting``) and the weights ``w`` are array leaves (tunable, a turn shows
+  mostly in bearing); the default threshold is the chi-square(3) 99 % quantile (11.34). It is
+  kept because it closes part of the gap to the clairvoyant bound (README, tuning section);
+  a CUSUM of the NIS was tried and did no better than the window.
+* External gates: ``detector_step(..., external_gate=g)`` takes the gate from an input
+  sequence instead of the statistic (the statistic is still computed and reported). Feeding a
+  run's own hard gates back reproduces it bitwise; the clairvoyant schedule built from the
+  truth (:func:`clairvoyant_gates`) bounds what any detector driving Q inflation can reach.
 
 :func:`detector_step` is the one implementation of a detector step: the readable reference
 filters call it on scalars with the window as a ``(W,)`` array, and the batch-last fast kernel
@@ -36,18 +51,22 @@ import jax
 import jax.numpy as jnp
 from scipy.stats import chi2
 
-from jaxtma.params import DETECTORS, GATES, FilterConfig, check_int
+from jaxtma.params import DETECTORS, GATES, STATISTICS, FilterConfig, check_int
 
 if TYPE_CHECKING:
+    from jaxtyping import Array, ArrayLike, Bool, Float
+
     from jaxtma.params import FilterParams
 
 __all__ = [
     "DETECTORS",
     "GATES",
+    "STATISTICS",
     "SPEC_QUANTILES",
     "DetectorState",
     "chi2_quantile",
     "default_threshold",
+    "clairvoyant_gates",
     "detector_dof",
     "nis",
     "push_window",
@@ -90,7 +109,24 @@ def default_threshold(detector: str = "full", probability: float = 0.99, window:
     return chi2_quantile(probability, window * detector_dof(detector))
 
 
-def nis(innovation, innovation_cov, detector: str):
+def clairvoyant_gates(
+    onset: ArrayLike, end: ArrayLike, num_samples: int, margin: int, dtype=None
+) -> Float[Array, " T"]:
+    """The clairvoyant gate sequence ``(T,)`` of a manoeuvre ``onset .. end`` (sample numbers).
+
+    On at samples ``onset .. end + margin - 1``: the gate decided after sample k drives the
+    prediction into k + 1, so Q is inflated for the predictions into samples
+    ``onset + 1 .. end + margin`` (scenario 2: 301 .. 312 + margin). All off without a
+    manoeuvre (``onset`` = ``NO_MANEUVER``).
+    """
+    k = jnp.arange(1, num_samples + 1, dtype=jnp.int32)
+    on = (k >= onset) & (k < end + margin)
+    return on.astype(dtype or jnp.result_type(float))
+
+
+def nis(
+    innovation: Float[Array, " 3"], innovation_cov: Float[Array, "3 3"], detector: str
+) -> Float[Array, ""]:
     """NIS of one sample.
 
     Args:
@@ -135,7 +171,13 @@ def window_sum(window):
     return jnp.sum(window)
 
 
-def gate_value(statistic, full, threshold, temperature, gate: str):
+def gate_value(
+    statistic: Float[Array, "*shape"],
+    full: Bool[Array, "*shape"],
+    threshold: Float[ArrayLike, ""],
+    temperature: Float[ArrayLike, ""],
+    gate: str,
+) -> Float[Array, "*shape"]:
     """Gate ``g`` in [0, 1] from the window statistic.
 
     Args:
@@ -156,9 +198,11 @@ def gate_value(statistic, full, threshold, temperature, gate: str):
     return jnp.where(full, g, jnp.zeros_like(g))
 
 
-def process_noise_multiplier(gate, fudge):
+def process_noise_multiplier(
+    gate: Float[Array, "*shape"], fudge: Float[ArrayLike, ""]
+) -> Float[Array, "*shape"]:
     """``1 + (f - 1) g``: Q is multiplied by the fudge factor while the gate is on."""
-    return 1.0 + (fudge - 1.0) * gate
+    return jnp.asarray(1.0 + (fudge - 1.0) * gate)
 
 
 class DetectorState(NamedTuple):
@@ -170,12 +214,15 @@ class DetectorState(NamedTuple):
         num_fused: int32 count of fused updates so far.
         gate: gate decided at the last sample, used by the next prediction.
         hold: int32 samples left of the minimum on-time.
+        ewma: the three exponentially weighted means of the normalised innovations (zeros
+            unless ``statistic="ewma"``).
     """
 
     window: jax.Array | tuple
     num_fused: jax.Array
     gate: jax.Array
     hold: jax.Array
+    ewma: tuple
 
 
 def initial_detector(config: FilterConfig, dtype, batch_shape: tuple = ()) -> DetectorState:
@@ -183,34 +230,61 @@ def initial_detector(config: FilterConfig, dtype, batch_shape: tuple = ()) -> De
     zero = jnp.zeros(batch_shape, dtype)
     izero = jnp.zeros(batch_shape, jnp.int32)
     window = (zero,) * config.window if batch_shape else jnp.zeros((config.window,), dtype)
-    return DetectorState(window=window, num_fused=izero, gate=zero, hold=izero)
+    return DetectorState(window=window, num_fused=izero, gate=zero, hold=izero, ewma=(zero,) * 3)
 
 
 def detector_step(
-    config: FilterConfig, params: FilterParams, state: DetectorState, nis_value, fused, running
+    config: FilterConfig,
+    params: FilterParams,
+    state: DetectorState,
+    nis_value,
+    fused,
+    running,
+    external_gate=None,
+    normalised=None,
 ):
     """One detector step after the update of a sample.
 
     Args:
         config: static detector configuration.
-        params: ``threshold``, ``gate_temperature`` (scalar leaves).
+        params: ``threshold``, ``gate_temperature``, and for ``"ewma"`` ``forgetting`` and the
+            weights (scalar leaves).
         state: the carry.
         nis_value: NIS of this sample (any value where not fused: it is zeroed).
         fused: bool, the sample was fused.
         running: bool, the filter was running before this sample.
+        external_gate: if given, the gate of this sample (the statistic is still computed
+            and reported, but decides nothing).
+        normalised: ``(nu_R / sqrt(S_RR), nu_B / sqrt(S_BB), nu_E / sqrt(S_EE))``, the
+            innovation components over their standard deviations (``statistic="ewma"``).
 
     Returns:
         ``(state, nis, statistic, gate)``: the new carry, the NIS as reported (zero where not
-        fused), the window statistic and the gate that drives the next prediction.
+        fused), the statistic and the gate that drives the next prediction.
     """
     dtype = jnp.result_type(nis_value)
     sample_nis = jnp.where(fused, nis_value, jnp.zeros((), dtype))
     window = push_window(state.window, sample_nis, fused)
     num_fused = state.num_fused + fused.astype(jnp.int32)
-    statistic = window_sum(window)
+    ewma = state.ewma
+    if config.statistic == "ewma":
+        lam = params.forgetting
+        ewma = tuple(
+            jnp.where(fused, lam * e + (1.0 - lam) * y, e)
+            for e, y in zip(ewma, normalised, strict=True)
+        )
+        weights = (params.weight_range, params.weight_bearing, params.weight_elevation)
+        scale = (1.0 + lam) / (1.0 - lam)  # makes each term chi2(1) under no manoeuvre
+        statistic = scale * (
+            weights[0] * ewma[0] ** 2 + weights[1] * ewma[1] ** 2 + weights[2] * ewma[2] ** 2
+        )
+    else:
+        statistic = window_sum(window)
     full = num_fused >= config.window
     hold = state.hold
-    if config.detector == "off":
+    if external_gate is not None:
+        gate = jnp.asarray(external_gate, dtype)
+    elif config.detector == "off":
         gate = jnp.zeros_like(statistic)
     else:
         gate = gate_value(statistic, full, params.threshold, params.gate_temperature, config.gate)
@@ -218,9 +292,10 @@ def detector_step(
             opened = full & (statistic > params.threshold)
             hold = jnp.where(opened, config.min_on, jnp.maximum(state.hold - 1, 0))
             gate = jnp.maximum(gate, (hold > 0).astype(dtype))
-    # A sample that was not fused leaves the window, hence the gate, as it was.
-    gate = jnp.where(fused | ~running, gate, state.gate)
-    return DetectorState(window, num_fused, gate, hold), sample_nis, statistic, gate
+    if external_gate is None:
+        # A sample that was not fused leaves the window, hence the gate, as it was.
+        gate = jnp.where(fused | ~running, gate, state.gate)
+    return DetectorState(window, num_fused, gate, hold, ewma), sample_nis, statistic, gate
 
 
 # Tabulated for the docs and tests: chi-square quantiles quoted in the README.

@@ -212,11 +212,16 @@ class Paper(NamedTuple):
         maneuver_fraction: probability that a trajectory's target turns, in [0, 1].
         num_samples: run length the onset window is placed in (onsets 5T/12 .. 7T/12).
         dtype: floating dtype of the scenario leaves (default: the default float).
+        onset_window: ``None`` (the default window above) or ``(low, high)`` fractions of
+            ``num_samples`` for the onset (a variant family for generalisation checks).
+        observer_course_deg: the observer's course (90 = east, the paper's default).
     """
 
     maneuver_fraction: float = 0.5
     num_samples: int = 600
     dtype: Any = None
+    onset_window: tuple | None = None
+    observer_course_deg: float = 90.0
 
     @property
     def max_samples(self):
@@ -227,6 +232,16 @@ class Paper(NamedTuple):
         if not (0.0 <= mf <= 1.0):
             raise ValueError(f"maneuver_fraction = {self.maneuver_fraction!r}: allowed [0, 1]")
         _check_samples(self.num_samples)
+        if self.onset_window is not None:
+            lo, hi = self.onset_window
+            if not (0.0 < float(lo) <= float(hi) < 1.0):
+                raise ValueError(
+                    f"onset_window = {self.onset_window!r}: allowed 0 < low <= high < 1"
+                )
+        if not (-360.0 <= float(self.observer_course_deg) <= 360.0):
+            raise ValueError(
+                f"observer_course_deg = {self.observer_course_deg!r}: allowed [-360, 360]"
+            )
         return self
 
     def __call__(self, key) -> Scenario:
@@ -236,9 +251,17 @@ class Paper(NamedTuple):
         turning = d.bernoulli(self.maneuver_fraction)
         course = d.u(225.0 * _DEG, 285.0 * _DEG)
         next_course = course + d.sign() * d.u(20.0 * _DEG, 50.0 * _DEG)
-        onset = d.randint(max(3, (5 * T) // 12), max(3, (7 * T) // 12))
+        if self.onset_window is None:
+            first, last = (5 * T) // 12, (7 * T) // 12
+        else:
+            first, last = int(self.onset_window[0] * T), int(self.onset_window[1] * T)
+        onset = d.randint(max(3, first), max(3, last))
+        extra = {}
+        if self.observer_course_deg != 90.0:
+            extra["observer_course"] = jnp.asarray(self.observer_course_deg * _DEG, dt)
         return _scenario(
             dt,
+            **extra,
             target_range=d.u(2000.0, 4000.0),
             target_bearing=d.u(15.0 * _DEG, 75.0 * _DEG),
             target_elevation=d.u(30.0 * _DEG, 60.0 * _DEG),

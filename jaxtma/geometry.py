@@ -19,6 +19,11 @@ last axis (shape ``(..., 3)``).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from jaxtyping import Array, ArrayLike, Float
+
 import jax.numpy as jnp
 
 __all__ = [
@@ -39,7 +44,7 @@ __all__ = [
 _TWO_PI = 2.0 * jnp.pi
 
 
-def wrap_angle(angle):
+def wrap_angle(angle: ArrayLike) -> Float[Array, "*shape"]:
     """Wrap angles to (-pi, pi].
 
     ``round`` based rather than ``%`` based: it is exact for the small multiples of 2*pi seen
@@ -56,14 +61,16 @@ def wrap_angle(angle):
     return jnp.where(wrapped <= -jnp.pi, wrapped + _TWO_PI, wrapped)
 
 
-def wrap_to_2pi(angle):
+def wrap_to_2pi(angle: ArrayLike) -> Float[Array, "*shape"]:
     """Wrap angles to [0, 2*pi) (for reporting bearings and courses)."""
     angle = jnp.asarray(angle)
     wrapped = angle - _TWO_PI * jnp.floor(angle / _TWO_PI)
     return jnp.where(wrapped >= _TWO_PI, wrapped - _TWO_PI, wrapped)
 
 
-def polar_to_cartesian(range_, bearing_, elevation_):
+def polar_to_cartesian(
+    range_: ArrayLike, bearing_: ArrayLike, elevation_: ArrayLike
+) -> Float[Array, "*shape 3"]:
     """Range, bearing, elevation to a Cartesian vector (paper eqs. 31-33).
 
     Args:
@@ -85,7 +92,9 @@ def polar_to_cartesian(range_, bearing_, elevation_):
     )
 
 
-def cartesian_to_polar(vector):
+def cartesian_to_polar(
+    vector: Float[ArrayLike, "*shape 3"],
+) -> tuple[Float[Array, "*shape"], Float[Array, "*shape"], Float[Array, "*shape"]]:
     """Cartesian vector to (range, bearing, elevation) (paper eqs. 40-42).
 
     Args:
@@ -95,12 +104,15 @@ def cartesian_to_polar(vector):
         Tuple of three ``(...)`` arrays: range (m), bearing (rad, (-pi, pi]), elevation
         (rad, [0, pi]).
     """
+    vector = jnp.asarray(vector)
     x, y, z = vector[..., 0], vector[..., 1], vector[..., 2]
     horizontal = jnp.hypot(x, y)
     return jnp.sqrt(horizontal**2 + z**2), jnp.arctan2(x, y), jnp.arctan2(horizontal, z)
 
 
-def polar_to_cartesian_jacobian(range_, bearing_, elevation_):
+def polar_to_cartesian_jacobian(
+    range_: ArrayLike, bearing_: ArrayLike, elevation_: ArrayLike
+) -> Float[Array, "*shape 3 3"]:
     """Jacobian of :func:`polar_to_cartesian` with respect to ``(range, bearing, elevation)``.
 
     Used to propagate the measurement noise into the initial covariance.
@@ -108,6 +120,7 @@ def polar_to_cartesian_jacobian(range_, bearing_, elevation_):
     Returns:
         ``(..., 3, 3)``: rows x, y, z; columns d/dR, d/dB, d/dE.
     """
+    range_ = jnp.asarray(range_)
     sb, cb = jnp.sin(bearing_), jnp.cos(bearing_)
     se, ce = jnp.sin(elevation_), jnp.cos(elevation_)
     zero = jnp.zeros_like(range_ * sb)
@@ -119,32 +132,37 @@ def polar_to_cartesian_jacobian(range_, bearing_, elevation_):
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
-def bearing(vector):
+def bearing(vector: Float[ArrayLike, "*shape d"]) -> Float[Array, "*shape"]:
     """Bearing ``atan2(x, y)`` of ``(..., 3)`` (or ``(..., 2)``) vectors, in (-pi, pi]."""
+    vector = jnp.asarray(vector)
     return jnp.arctan2(vector[..., 0], vector[..., 1])
 
 
-def elevation(vector):
+def elevation(vector: Float[ArrayLike, "*shape 3"]) -> Float[Array, "*shape"]:
     """Elevation from the vertical (down) axis of ``(..., 3)`` vectors, in [0, pi]."""
+    vector = jnp.asarray(vector)
     return jnp.arctan2(jnp.hypot(vector[..., 0], vector[..., 1]), vector[..., 2])
 
 
-def course(velocity):
+def course(velocity: Float[ArrayLike, "*shape 3"]) -> Float[Array, "*shape"]:
     """Course ``atan2(vx, vy)`` of ``(..., 3)`` velocities, clockwise from north, (-pi, pi]."""
+    velocity = jnp.asarray(velocity)
     return jnp.arctan2(velocity[..., 0], velocity[..., 1])
 
 
-def speed(velocity):
+def speed(velocity: Float[ArrayLike, "*shape 3"]) -> Float[Array, "*shape"]:
     """3-D speed ``|v|`` of ``(..., 3)`` velocities."""
-    return jnp.sqrt(jnp.sum(velocity**2, axis=-1))
+    return jnp.sqrt(jnp.sum(jnp.asarray(velocity) ** 2, axis=-1))
 
 
-def pitch(velocity):
+def pitch(velocity: Float[ArrayLike, "*shape 3"]) -> Float[Array, "*shape"]:
     """Pitch from the vertical of ``(..., 3)`` velocities (pi/2 = horizontal), in [0, pi]."""
     return elevation(velocity)
 
 
-def velocity_from_course(speed_, course_, pitch_):
+def velocity_from_course(
+    speed_: ArrayLike, course_: ArrayLike, pitch_: ArrayLike
+) -> Float[Array, "*shape 3"]:
     """Velocity vector from speed, course and pitch (paper eqs. 23-24, 34-36, eq. 35 fixed).
 
     Returns:
@@ -153,7 +171,11 @@ def velocity_from_course(speed_, course_, pitch_):
     return polar_to_cartesian(speed_, course_, pitch_)
 
 
-def weighted_angle_mean(angles, weights, reference):
+def weighted_angle_mean(
+    angles: Float[Array, "*shape m"],
+    weights: Float[ArrayLike, " m"],
+    reference: Float[Array, "*shape"],
+) -> Float[Array, "*shape"]:
     """Weighted mean of angles, taken as offsets about a reference angle.
 
     The offsets ``wrap(angles - reference)`` are averaged with ``weights`` (which must sum to

@@ -18,6 +18,11 @@ Everything is written for one step and one trajectory; shapes are given without 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from jaxtyping import Array, ArrayLike, Float
+
 import jax.numpy as jnp
 
 from jaxtma import geometry
@@ -39,7 +44,7 @@ STATE_DIM = 6
 MEAS_DIM = 3
 
 
-def transition_matrix(dt):
+def transition_matrix(dt: Float[ArrayLike, ""]) -> Float[Array, "6 6"]:
     """Transition ``Phi`` of eq. 2 for an interval ``dt`` (scalar) -> ``(6, 6)``."""
     dt = jnp.asarray(dt)
     eye3 = jnp.eye(3, dtype=dt.dtype)
@@ -47,14 +52,14 @@ def transition_matrix(dt):
     return jnp.block([[eye3, zero3], [dt * eye3, eye3]])
 
 
-def noise_gain(dt):
+def noise_gain(dt: Float[ArrayLike, ""]) -> Float[Array, "6 3"]:
     """White-acceleration noise gain ``Gamma = [dt I3; dt^2/2 I3]`` -> ``(6, 3)``."""
     dt = jnp.asarray(dt)
     eye3 = jnp.eye(3, dtype=dt.dtype)
     return jnp.concatenate([dt * eye3, 0.5 * dt**2 * eye3], axis=0)
 
 
-def process_noise(dt, sigma_w):
+def process_noise(dt: Float[ArrayLike, ""], sigma_w: Float[ArrayLike, ""]) -> Float[Array, "6 6"]:
     """Process-noise covariance ``Q = sigma_w^2 Gamma Gamma^T`` -> ``(6, 6)``.
 
     Args:
@@ -62,16 +67,18 @@ def process_noise(dt, sigma_w):
         sigma_w: scalar white-acceleration standard deviation (m/s^2).
     """
     gamma = noise_gain(dt)
-    return sigma_w**2 * (gamma @ gamma.T)
+    return jnp.asarray(sigma_w**2 * (gamma @ gamma.T))
 
 
-def observer_input(observer_displacement):
+def observer_input(observer_displacement: Float[ArrayLike, " 3"]) -> Float[Array, " 6"]:
     """Own-ship input ``b = [0, 0, 0, -d_obs]`` -> ``(6,)`` from a ``(3,)`` displacement."""
     d = jnp.asarray(observer_displacement)
     return jnp.concatenate([jnp.zeros_like(d), -d])
 
 
-def predict_state(x, dt, observer_displacement):
+def predict_state(
+    x: Float[Array, " 6"], dt: Float[ArrayLike, ""], observer_displacement: Float[Array, " 3"]
+) -> Float[Array, " 6"]:
     """Deterministic part of eq. 1: ``Phi x + b``.
 
     Args:
@@ -86,13 +93,13 @@ def predict_state(x, dt, observer_displacement):
     return jnp.concatenate([v, r + dt * v - observer_displacement])
 
 
-def measure(x):
+def measure(x: Float[Array, "*shape 6"]) -> Float[Array, "*shape 3"]:
     """Measurement function ``h(x) = [R, B, E]`` (eqs. 3-5, 40-42) of a ``(6,)`` state."""
     range_, bearing_, elevation_ = geometry.cartesian_to_polar(x[..., 3:6])
     return jnp.stack([range_, bearing_, elevation_], axis=-1)
 
 
-def measurement_jacobian(x):
+def measurement_jacobian(x: Float[Array, " 6"]) -> Float[Array, "3 6"]:
     """Jacobian of :func:`measure` (paper eq. 7, in radians) -> ``(3, 6)``.
 
     Singular where the horizontal range is zero (bearing undefined) and at zero range.
@@ -110,6 +117,10 @@ def measurement_jacobian(x):
     )
 
 
-def measurement_noise(sigma_range, sigma_bearing, sigma_elevation):
+def measurement_noise(
+    sigma_range: Float[ArrayLike, ""],
+    sigma_bearing: Float[ArrayLike, ""],
+    sigma_elevation: Float[ArrayLike, ""],
+) -> Float[Array, "3 3"]:
     """Measurement-noise covariance ``R = diag(sR^2, sB^2, sE^2)`` -> ``(3, 3)`` (radians)."""
     return jnp.diag(jnp.stack([sigma_range, sigma_bearing, sigma_elevation]) ** 2)

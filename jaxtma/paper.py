@@ -183,7 +183,7 @@ def table_row(result: ScenarioResult) -> dict:
         int(s) if c else None
         for s, c in zip(result.single_sample, result.single_converged, strict=True)
     ]
-    mc = {"runs": int(result.mc_sample.shape[0])}
+    mc: dict = {"runs": int(result.mc_sample.shape[0])}
     for name, q in (("median", 50), ("p10", 10), ("p90", 90)):
         mc[name] = by_key(
             [

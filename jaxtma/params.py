@@ -72,12 +72,17 @@ __all__ = [
     "float_dtype",
     "DETECTORS",
     "GATES",
+    "STATISTICS",
+    "GATE_SOURCES",
 ]
 
 DEFAULT_SIGMA_W = 0.04
 #: Detector forms and gate forms of :class:`FilterConfig`.
 DETECTORS = ("full", "bearing", "off")
 GATES = ("hard", "soft", "straight_through")
+#: Detector statistics and gate sources of :class:`FilterConfig`.
+STATISTICS = ("window", "ewma")
+GATE_SOURCES = ("detector", "truth")
 
 # --------------------------------------------------------------------------------------------
 # Containers
@@ -97,6 +102,10 @@ class FilterParams(NamedTuple):
         sigma_range: assumed range noise std (m).
         sigma_bearing: assumed bearing noise std (rad).
         sigma_elevation: assumed elevation noise std (rad).
+        forgetting: ``lambda`` of the exponentially weighted mean of the normalised
+            innovations (``statistic="ewma"`` only).
+        weight_range, weight_bearing, weight_elevation: per-component weights of the EWMA
+            statistic (``statistic="ewma"`` only).
     """
 
     fudge: jax.Array
@@ -109,6 +118,10 @@ class FilterParams(NamedTuple):
     sigma_range: jax.Array
     sigma_bearing: jax.Array
     sigma_elevation: jax.Array
+    forgetting: jax.Array
+    weight_range: jax.Array
+    weight_bearing: jax.Array
+    weight_elevation: jax.Array
 
 
 class IMMParams(NamedTuple):
@@ -145,17 +158,30 @@ class FilterConfig(NamedTuple):
     fields; ``FilterConfig`` itself is what the per-trajectory ``run_filter`` functions take.
 
     Attributes:
-        detector: ``"full"`` (3-component NIS, default), ``"bearing"`` (paper eq. 20) or
-            ``"off"`` (no inflation; NIS still reported).
+        detector: NIS form: ``"full"`` (3-component NIS, default), ``"bearing"`` (paper eq. 20)
+            or ``"off"`` (no inflation; NIS still reported).
         gate: ``"hard"`` (paper), ``"soft"`` (sigmoid) or ``"straight_through"``.
-        window: sliding-window length in fused samples (paper: 5).
-        min_on: minimum number of samples the hard gate stays open once opened (0 = paper).
+        window: sliding-window length in fused samples (paper: 5); also the warm-up of every
+            statistic (the gate stays off until ``window`` samples have been fused).
+        min_on: minimum number of samples the gate stays open once opened (0 = paper).
+        statistic: ``"window"`` (the paper: the sum of the last ``window`` NIS) or ``"ewma"``
+            (a multivariate exponentially weighted mean of the signed, normalised innovations,
+            a quickest-change statistic for the bias a turn puts into them; see
+            :mod:`jaxtma.detect`).
+        gate_source: ``"detector"`` (the statistic decides) or ``"truth"``: the clairvoyant
+            schedule of the true manoeuvre (on for the predictions into samples onset + 1 ..
+            end + ``truth_margin``), a bound for detectors that drive Q inflation; it needs the
+            scenario, so it exists only in ``summaries`` (``run`` takes explicit ``gates``).
+        truth_margin: samples the clairvoyant gate stays on after the end of the turn.
     """
 
     detector: str = "full"
     gate: str = "hard"
     window: int = 5
     min_on: int = 0
+    statistic: str = "window"
+    gate_source: str = "detector"
+    truth_margin: int = 0
 
     def validate(self):
         """Check every field; returns ``self``. Raises ``ValueError`` naming the field."""
@@ -165,6 +191,11 @@ class FilterConfig(NamedTuple):
             raise ValueError(f"gate = {self.gate!r}: allowed {GATES}")
         check_int("window", self.window, 1, 1000)
         check_int("min_on", self.min_on, 0, 10000)
+        if self.statistic not in STATISTICS:
+            raise ValueError(f"statistic = {self.statistic!r}: allowed {STATISTICS}")
+        if self.gate_source not in GATE_SOURCES:
+            raise ValueError(f"gate_source = {self.gate_source!r}: allowed {GATE_SOURCES}")
+        check_int("truth_margin", self.truth_margin, 0, 10000)
         return self
 
 
@@ -298,18 +329,27 @@ def _unscented_fields() -> tuple[Field, ...]:
 UKF_SCHEMA = Schema(
     FilterParams,
     (
-        Field("fudge", "fudge", 10.0, 1.0, 1e6, scale="log", search=(1.0, 1e6),
-              help="Q multiplier while a manoeuvre is declared"),
+        Field("fudge", "fudge", 10.0, 1.0, 1e9, scale="log", search=(1.0, 1e8),
+              help="Q multiplier while a manoeuvre is declared (1e6 and up: in effect a "
+              "reset of the velocity covariance)"),
         Field("threshold", "threshold", None, 0.0, 1e6, low_open=True, scale="log",
               search=(5.0, 500.0), help="threshold c on the window statistic "
               "(default: chi-square 99 % quantile of the detector)"),
         Field("sigma_w", "sigma_w", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
-              scale="log", search=(0.005, 0.5), help="white-acceleration std of Q"),
+              scale="log", search=(0.005, 0.2), help="white-acceleration std of Q"),
         Field("gate_temperature", "gate_temperature", 1.0, 0.0, 1e6, low_open=True,
               scale="log", help="soft-gate temperature tau (statistic units)"),
-        *_unscented_fields()[:1],
-        *_unscented_fields()[1:],
+        *_unscented_fields(),
         *_measurement_fields(),
+        Field("forgetting", "forgetting", 0.8, 0.0, 1.0, low_open=True, high_open=True,
+              search=(0.3, 0.97), help="EWMA forgetting factor lambda of the normalised "
+              "innovations"),
+        Field("weight_range", "weight_range", 1.0, 0.0, 1e3, scale="log", search=(0.01, 10.0),
+              help="EWMA statistic weight of the range component"),
+        Field("weight_bearing", "weight_bearing", 1.0, 0.0, 1e3, scale="log",
+              search=(0.01, 10.0), help="EWMA statistic weight of the bearing component"),
+        Field("weight_elevation", "weight_elevation", 1.0, 0.0, 1e3, scale="log",
+              search=(0.01, 10.0), help="EWMA statistic weight of the elevation component"),
     ),
 )  # fmt: skip
 
@@ -344,7 +384,7 @@ IMM_SCHEMA = Schema(
         Field("rate_down", "rate_down", _DEFAULT_DOWN, 0.0, 100.0, "1/s", low_open=True,
               scale="log", search=(1e-3, 1.0), help="switching rate high -> quiet"),
         Field("initial_high_probability", "initial_high_probability", 0.1, 0.0, 1.0,
-              low_open=True, high_open=True, search=(1e-3, 0.999),
+              low_open=True, high_open=True, search=(1e-3, 0.5),
               help="probability of the high-noise model at initialisation"),
         *_unscented_fields(),
         *_measurement_fields(),
@@ -562,6 +602,10 @@ def make_params(
     sigma_range_m: float | None = 10.0,
     sigma_bearing_deg: float | None = 0.33,
     sigma_elevation_deg: float | None = 0.33,
+    forgetting: float | None = 0.8,
+    weight_range: float | None = 1.0,
+    weight_bearing: float | None = 1.0,
+    weight_elevation: float | None = 1.0,
     dtype=None,
 ) -> FilterParams:
     """Validated :class:`FilterParams` from user units (degrees for angle noise).
@@ -589,5 +633,9 @@ def make_params(
         sigma_range_m=sigma_range_m,
         sigma_bearing_deg=sigma_bearing_deg,
         sigma_elevation_deg=sigma_elevation_deg,
+        forgetting=forgetting,
+        weight_range=weight_range,
+        weight_bearing=weight_bearing,
+        weight_elevation=weight_elevation,
     )
     return from_user(UKF_SCHEMA, values, dtype=dtype)

@@ -91,7 +91,7 @@ def summarise_bank(result) -> list[dict]:
     out = []
     F = params_lib.bank_size(result.bank)
     for f in range(F):
-        entry = {"params": params_lib.to_user(result.filter.schema, result.bank, f)}
+        entry: dict = {"params": params_lib.to_user(result.filter.schema, result.bank, f)}
         samples = np.asarray(s.convergence_sample[f])
         conv = np.asarray(s.converged[f])
         k0 = np.asarray(s.k0[f])

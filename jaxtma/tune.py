@@ -88,6 +88,21 @@ __all__ = [
     "measure_gradient_cost",
     "default_optimizer",
     "optimise",
+    "multistart",
+    "Axis",
+    "SEARCH_NAMES",
+    "search_names",
+    "search_axes",
+    "sobol_points",
+    "search_coordinates",
+    "global_local",
+    "Constraints",
+    "DEFAULT_CONSTRAINTS",
+    "hard_metrics",
+    "objective",
+    "Candidate",
+    "SearchResult",
+    "search",
 ]
 
 #: Parameters tuned by default, per filter kind.
@@ -256,6 +271,28 @@ def reduce_delays(delay, maneuvering, settings: LossSettings, span, xp=jnp):
     return value
 
 
+def _relaxed_loss(filter, family, names, num_samples, settings):
+    """``loss(theta, base, keys, temperatures, gate_temperature)``: ``base`` traced, so one
+    compiled loss (and its gradient) serves every starting point."""
+    relaxed = filter.with_gate(settings.gate).validate()
+    span = settings.horizon or num_samples
+    has_tau = "gate_temperature" in filter.schema.container._fields
+
+    def loss(theta, base, keys, temperatures, gate_temperature):
+        params = from_unconstrained(filter.schema, theta, base, names)
+        if has_tau:
+            params = params._replace(
+                gate_temperature=jnp.asarray(gate_temperature, params.gate_temperature.dtype)
+            )
+        s, maneuvering = batch_summaries(
+            relaxed, keys, family, params, num_samples, temperatures, settings.horizon
+        )
+        delay = s.soft_convergence[:, 3] - s.k0.astype(theta.dtype)
+        return reduce_delays(delay, maneuvering, settings, span)
+
+    return loss
+
+
 def make_loss(
     filter,
     family,
@@ -280,23 +317,12 @@ def make_loss(
     names = tuple(names or DEFAULT_TUNED[filter.kind])
     check_names(filter.schema, names)
     settings = settings.validate()
-    relaxed = filter.with_gate(settings.gate).validate()
-    span = settings.horizon or num_samples
-    has_tau = "gate_temperature" in base._fields
+    loss = _relaxed_loss(filter, family, names, num_samples, settings)
 
-    def loss(theta, keys, temperatures, gate_temperature):
-        params = from_unconstrained(filter.schema, theta, base, names)
-        if has_tau:
-            params = params._replace(
-                gate_temperature=jnp.asarray(gate_temperature, params.gate_temperature.dtype)
-            )
-        s, maneuvering = batch_summaries(
-            relaxed, keys, family, params, num_samples, temperatures, settings.horizon
-        )
-        delay = s.soft_convergence[:, 3] - s.k0.astype(theta.dtype)
-        return reduce_delays(delay, maneuvering, settings, span)
+    def fixed(theta, keys, temperatures, gate_temperature):
+        return loss(theta, base, keys, temperatures, gate_temperature)
 
-    return loss
+    return fixed
 
 
 def value_and_grad(loss, mode: str = "forward"):
@@ -435,96 +461,517 @@ def optimise(
     Raises:
         ValueError: on bad settings, before anything is traced.
     """
+    base = filter.default_params() if base is None else base
+    (result,) = multistart(
+        filter, family, [base], names=names, num_samples=num_samples, runs=runs, steps=steps,
+        key=key, optimizer=optimizer, learning_rate=learning_rate,
+        fresh_batches=fresh_batches, settings=settings, mode=mode, average_last=average_last,
+        grad_cost=grad_cost, progress=progress,
+    )  # fmt: skip
+    return result
+
+
+def multistart(
+    filter,
+    family,
+    starts,
+    *,
+    names=None,
+    num_samples: int = 600,
+    runs: int = 32,
+    steps: int = 30,
+    key=None,
+    optimizer: optax.GradientTransformation | None = None,
+    learning_rate: float = 0.15,
+    fresh_batches: bool = True,
+    settings: LossSettings = DEFAULT_LOSS,
+    mode: str = "forward",
+    average_last: int | None = None,
+    grad_cost: float | None = None,
+    progress: bool = True,
+) -> list[TuneResult]:
+    """:func:`optimise` from several starting points, with one compiled step for all.
+
+    Every start sees the same training batches (the keys depend on the step only), so their
+    results are comparable. Arguments as :func:`optimise`; ``starts`` is a list of params.
+    """
     filter.validate()
     names = tuple(names or DEFAULT_TUNED[filter.kind])
-    check_names(filter.schema, names)
+    fields = check_names(filter.schema, names)
     settings = settings.validate()
     for nm, v, lo in (("runs", runs, 1), ("steps", steps, 1), ("num_samples", num_samples, 10)):
         params_lib.check_int(nm, v, lo)
     if mode not in MODES:
         raise ValueError(f"mode = {mode!r}: allowed {MODES}")
-    base = filter.default_params() if base is None else base
-    params_lib.check(filter.schema, base)
+    if not starts:
+        raise ValueError("starts is empty: need at least one starting point")
+    for b in starts:
+        params_lib.check(filter.schema, b)
     key = jax.random.PRNGKey(0) if key is None else key
-    dtype = jnp.asarray(getattr(base, filter.schema.fields[0].name)).dtype
+    dtype = jnp.asarray(getattr(starts[0], filter.schema.fields[0].name)).dtype
     tx = default_optimizer(learning_rate, steps) if optimizer is None else optimizer
 
-    loss = make_loss(filter, family, base, names=names, num_samples=num_samples, settings=settings)
+    loss = _relaxed_loss(filter, family, names, num_samples, settings)
     vg = value_and_grad(loss, mode)
 
     @jax.jit
-    def step(theta, opt_state, keys, temperatures, gate_temperature):
-        value, grad = vg(theta, keys, temperatures, gate_temperature)
+    def step(theta, base, opt_state, keys, temperatures, gate_temperature):
+        value, grad = vg(theta, base, keys, temperatures, gate_temperature)
         updates, opt_state = tx.update(grad, opt_state, theta)
         return optax.apply_updates(theta, updates), opt_state, value, grad
 
-    theta = to_unconstrained(filter.schema, base, names).astype(dtype)
-    opt_state = tx.init(theta)
+    loss_jit = jax.jit(loss)
     final_scale, final_tau = settings.temperature_scale, settings.gate_temperature
     start_scale, start_tau = settings.anneal_from or (final_scale, final_tau)
+    avg = max(1, steps // 4) if average_last is None else max(1, int(average_last))
 
     from tqdm.auto import tqdm
 
-    loss_jit = jax.jit(loss)
-    step_times = []
-    path, losses, norms = [np.asarray(theta)], [], []
-    forward_s = None
-    t0 = time.perf_counter()
-    with tqdm(total=steps, desc=f"tune {filter.kind}", disable=not progress) as bar:
-        for i in range(steps):
-            frac = i / max(steps - 1, 1)
-            scale = _geometric(start_scale, final_scale, frac)
-            tau = _geometric(start_tau, final_tau, frac)
-            start = i * runs if fresh_batches else 0
-            keys = montecarlo.trajectory_keys(key, start, runs)
-            temps, tau = violation_temperatures(scale, dtype), jnp.asarray(tau, dtype)
-            ts = time.perf_counter()
-            theta, opt_state, value, grad = step(theta, opt_state, keys, temps, tau)
-            value = float(value)
-            step_times.append(time.perf_counter() - ts)
-            if grad_cost is None and i == min(1, steps - 1):
-                # Cost of one gradient in forward passes, on this machine, after compiling.
-                jax.block_until_ready(loss_jit(theta, keys, temps, tau))
-                tf = time.perf_counter()
-                jax.block_until_ready(loss_jit(theta, keys, temps, tau))
-                forward_s = time.perf_counter() - tf
-            if not math.isfinite(value) or not bool(jnp.all(jnp.isfinite(theta))):
-                raise FloatingPointError(f"non-finite loss or parameters at step {i}")
-            path.append(np.asarray(theta))
-            losses.append(value)
-            norms.append(float(jnp.linalg.norm(grad)))
-            shown = from_unconstrained(filter.schema, theta, base, names)
-            bar.set_postfix_str(
-                f"loss {value:.3f} "
-                + " ".join(
-                    f"{f.key}={f.to_user(float(getattr(shown, f.name))):.4g}"
-                    for f in check_names(filter.schema, names)
+    results = []
+    measured_cost = grad_cost
+    with tqdm(total=steps * len(starts), desc=f"tune {filter.kind}", disable=not progress) as bar:
+        for base in starts:
+            base = base_cast(base, dtype)
+            theta = to_unconstrained(filter.schema, base, names).astype(dtype)
+            opt_state = tx.init(theta)
+            step_times, path, losses, norms = [], [np.asarray(theta)], [], []
+            forward_s = None
+            t0 = time.perf_counter()
+            for i in range(steps):
+                frac = i / max(steps - 1, 1)
+                scale = _geometric(start_scale, final_scale, frac)
+                tau = _geometric(start_tau, final_tau, frac)
+                keys = montecarlo.trajectory_keys(key, i * runs if fresh_batches else 0, runs)
+                temps, tau = violation_temperatures(scale, dtype), jnp.asarray(tau, dtype)
+                ts = time.perf_counter()
+                theta, opt_state, value, grad = step(theta, base, opt_state, keys, temps, tau)
+                value = float(value)
+                step_times.append(time.perf_counter() - ts)
+                if measured_cost is None and forward_s is None and i == min(1, steps - 1):
+                    # Cost of one gradient in forward passes, on this machine, after compiling.
+                    jax.block_until_ready(loss_jit(theta, base, keys, temps, tau))
+                    tf = time.perf_counter()
+                    jax.block_until_ready(loss_jit(theta, base, keys, temps, tau))
+                    forward_s = time.perf_counter() - tf
+                if not math.isfinite(value) or not bool(jnp.all(jnp.isfinite(theta))):
+                    raise FloatingPointError(f"non-finite loss or parameters at step {i}")
+                path.append(np.asarray(theta))
+                losses.append(value)
+                norms.append(float(jnp.linalg.norm(grad)))
+                shown = from_unconstrained(filter.schema, theta, base, names)
+                bar.set_postfix_str(
+                    f"loss {value:.3f} "
+                    + " ".join(
+                        f"{f.key}={f.to_user(float(getattr(shown, f.name))):.4g}" for f in fields
+                    )  # fmt: skip
+                )
+                bar.update(1)
+            seconds = time.perf_counter() - t0
+            if measured_cost is None:
+                timed = step_times[1:] if steps > 1 else step_times
+                assert forward_s is not None  # measured on step min(1, steps - 1)
+                measured_cost = float(np.median(timed) / forward_s)
+            theta_path = np.stack(path)
+            params = from_unconstrained(
+                filter.schema, jnp.asarray(theta_path[-avg:].mean(axis=0), dtype), base, names
+            )
+            user: dict[str, list[float]] = {f.key: [] for f in fields}
+            for th in theta_path:
+                p = from_unconstrained(filter.schema, jnp.asarray(th, dtype), base, names)
+                for f in fields:
+                    user[f.key].append(f.to_user(float(getattr(p, f.name))))
+            results.append(
+                TuneResult(
+                    filter=filter,
+                    params=params,
+                    names=names,
+                    theta_path=theta_path,
+                    path={n: np.asarray(v) for n, v in user.items()},
+                    loss=np.asarray(losses),
+                    grad_norm=np.asarray(norms),
+                    trajectory_steps=float(steps * runs * num_samples * measured_cost),
+                    grad_cost=float(measured_cost),
+                    seconds=seconds,
                 )
             )
-            bar.update(1)
-    seconds = time.perf_counter() - t0
-    if grad_cost is None:
-        grad_cost = float(np.median(step_times[1:] if steps > 1 else step_times) / forward_s)
-    theta_path = np.stack(path)
-    avg = max(1, steps // 4) if average_last is None else max(1, int(average_last))
-    params = from_unconstrained(
-        filter.schema, jnp.asarray(theta_path[-avg:].mean(axis=0), dtype), base, names
+    return results
+
+
+def base_cast(params, dtype):
+    """Every leaf of ``params`` as a scalar array of ``dtype``."""
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), params)
+
+
+# --------------------------------------------------------------------------------------------
+# Global search: a filter bank over the full ranges, then gradient refinement, then selection
+
+
+class Axis(NamedTuple):
+    """One continuous axis of a search, in user units.
+
+    Attributes:
+        key: the schema's user key.
+        low, high: the searched range.
+        log: sample and measure the axis on a log scale.
+    """
+
+    key: str
+    low: float
+    high: float
+    log: bool
+
+
+#: The parameters the search tunes, per filter kind and detector statistic.
+SEARCH_NAMES = {
+    ("ukf", "window"): ("fudge", "threshold", "sigma_w"),
+    ("ukf", "ewma"): (
+        "fudge", "threshold", "sigma_w", "forgetting", "weight_range", "weight_elevation",
+    ),
+    ("imm", None): ("sigma_w", "sigma_w_high", "rate_up", "rate_down", "initial_high_probability"),
+}  # fmt: skip
+SEARCH_NAMES[("ekf", "window")] = SEARCH_NAMES[("ukf", "window")]
+SEARCH_NAMES[("ekf", "ewma")] = SEARCH_NAMES[("ukf", "ewma")]
+
+
+def search_names(filter) -> tuple[str, ...]:
+    """Default searched keys of a filter value (:data:`SEARCH_NAMES`)."""
+    return SEARCH_NAMES[(filter.kind, getattr(filter, "statistic", None))]
+
+
+def search_axes(filter, names=None, ranges=None) -> tuple[Axis, ...]:
+    """Axes over the schema's full ``search`` ranges (log scale where the field spans decades).
+
+    Args:
+        filter: the filter value.
+        names: keys (default :func:`search_names`).
+        ranges: ``{key: (low, high)}`` overrides, in user units.
+    """
+    ranges = dict(ranges or {})
+    out = []
+    for f in check_names(filter.schema, names or search_names(filter)):
+        low, high = ranges.get(f.key, f.search if f.search is not None else (f.low, f.high))
+        f.check(low), f.check(high)
+        out.append(Axis(f.key, float(low), float(high), f.scale == "log"))
+    return tuple(out)
+
+
+def sobol_points(axes, n: int, seed: int = 0) -> np.ndarray:
+    """``(n, d)`` user values of a scrambled Sobol design over ``axes`` (log-uniform on log
+    axes): space-filling where a grid of the same size would repeat each axis' few levels."""
+    from scipy.stats import qmc
+
+    u = qmc.Sobol(len(axes), scramble=True, seed=seed).random(n)
+    out = np.empty_like(u)
+    for j, a in enumerate(axes):
+        if a.log:
+            out[:, j] = np.exp(np.log(a.low) + u[:, j] * (np.log(a.high) - np.log(a.low)))
+        else:
+            out[:, j] = a.low + u[:, j] * (a.high - a.low)
+    return out
+
+
+def search_coordinates(axes, values) -> np.ndarray:
+    """User values ``(..., d)`` as search coordinates (log10 on log axes)."""
+    values = np.asarray(values, float)
+    return np.stack(
+        [np.log10(values[..., j]) if a.log else values[..., j] for j, a in enumerate(axes)],
+        axis=-1,
     )
-    fields = check_names(filter.schema, names)
-    user = {f.key: [] for f in fields}
-    for th in theta_path:
-        p = from_unconstrained(filter.schema, jnp.asarray(th, dtype), base, names)
-        for f in fields:
-            user[f.key].append(f.to_user(float(getattr(p, f.name))))
-    return TuneResult(
-        filter=filter,
-        params=params,
-        names=names,
-        theta_path=theta_path,
-        path={n: np.asarray(v) for n, v in user.items()},
-        loss=np.asarray(losses),
-        grad_norm=np.asarray(norms),
-        trajectory_steps=float(steps * runs * num_samples * grad_cost),
-        grad_cost=float(grad_cost),
-        seconds=seconds,
+
+
+def global_local(score, refine, points, *, top: int = 3):
+    """The generic two-stage search: score a space-filling design, refine the best points.
+
+    Args:
+        score: ``(n, d) user values -> (n,)`` objective to minimise (the hard metric of a
+            filter bank, or any vectorised function).
+        refine: ``(d,) user values -> (d,) user values``, a local optimiser started there
+            (multi-start gradient descent).
+        points: ``(n, d)`` the global design (e.g. :func:`sobol_points`).
+        top: how many of the best points to refine.
+
+    Returns:
+        ``(best (d,), table)``: the best of the refined and global points by ``score``, and
+        a dict with the global scores, the refined points and their scores.
+    """
+    points = np.asarray(points, float)
+    scores = np.asarray(score(points), float)
+    order = np.argsort(scores)[: max(1, int(top))]
+    refined = np.stack([np.asarray(refine(points[i]), float) for i in order])
+    refined_scores = np.asarray(score(refined), float)
+    everything = np.concatenate([points[order], refined])
+    all_scores = np.concatenate([scores[order], refined_scores])
+    best = everything[int(np.argmin(all_scores))]
+    return best, {
+        "global_scores": scores,
+        "starts": points[order],
+        "refined": refined,
+        "refined_scores": refined_scores,
+    }
+
+
+class Constraints(NamedTuple):
+    """What a tuned setting must respect, judged with the hard metric on the same runs as a
+    reference setting (the paper's defaults).
+
+    Attributes:
+        false_alarm_rate: the largest allowed false-alarm rate (gate on, or for the IMM the
+            high-noise mode probability above 0.5, over straight-motion samples).
+        straight_p90_ratio: the straight targets' 90th percentile of the delay may be at most
+            this times the reference's.
+        penalty: the objective's cost per unit of violation (samples per relative excess):
+            large, so that a violating setting never wins while any feasible one exists.
+    """
+
+    false_alarm_rate: float = 0.01
+    straight_p90_ratio: float = 1.05
+    penalty: float = 1000.0
+
+
+def hard_metrics(result, member: int) -> dict:
+    """Mean delay, straight-target p90, false-alarm rate and more of one bank member of a
+    :class:`jaxtma.montecarlo.BankResult` (censored runs count at their bound)."""
+    s = result.summary
+    man = np.asarray(result.maneuvering, bool)
+    delay = (s.convergence_sample[member, :, 3] - s.k0[member]).astype(float)
+    fa_n = int(np.sum(s.false_alarm_samples[member]))
+    straight = delay[~man]
+    return {
+        "mean": float(delay.mean()),
+        "maneuvering_mean": float(delay[man].mean()) if man.any() else None,
+        "straight_p90": float(np.percentile(straight, 90)) if straight.size else 0.0,
+        "false_alarm_rate": float(np.sum(s.false_alarms[member]) / fa_n) if fa_n else 0.0,
+        "converged": float(np.mean(s.converged[member, :, 3])),
+        "nonfinite": int(np.sum(s.nonfinite[member])),
+    }
+
+
+def objective(metrics: dict, reference: dict, constraints: Constraints) -> float:
+    """Mean delay plus exact penalties for violated constraints (and for non-finite runs)."""
+    excess_fa = max(0.0, metrics["false_alarm_rate"] - constraints.false_alarm_rate)
+    p90_ref = max(reference["straight_p90"], 1.0)
+    excess_p90 = max(0.0, metrics["straight_p90"] / p90_ref - constraints.straight_p90_ratio)
+    bad = 1.0 if metrics["nonfinite"] else 0.0
+    return metrics["mean"] + constraints.penalty * (100.0 * excess_fa + excess_p90 + bad)
+
+
+class Candidate(NamedTuple):
+    """A setting found by :func:`search`, with its selection-set metrics.
+
+    Attributes:
+        filter: the filter value (static structure).
+        params: its parameters.
+        stage: ``"global"`` or ``"refined"``.
+        selection: :func:`hard_metrics` on the selection set.
+        objective: :func:`objective` on the selection set.
+    """
+
+    filter: Any
+    params: Any
+    stage: str
+    selection: dict
+    objective: float
+
+
+class SearchResult(NamedTuple):
+    """Result of :func:`search`.
+
+    Attributes:
+        best: the winning :class:`Candidate` (lowest selection objective).
+        candidates: every finalist, sorted by selection objective.
+        reference: the reference's selection metrics.
+        landscape: per structure, the global design ``{"filter", "axes", "points" (n, d),
+            "metrics": [dict], "objective" (n,)}`` (for plots).
+        refinements: :class:`TuneResult` per refined start.
+        cost: trajectory-steps per stage (gradients at their measured cost).
+        grid_equivalent: trajectory-steps a plain grid over the same ranges would need to
+            reach the winner's resolution (see :func:`search`).
+        seconds: wall time per stage.
+    """
+
+    best: Candidate
+    candidates: list
+    reference: dict
+    landscape: list
+    refinements: list
+    cost: dict
+    grid_equivalent: float
+    seconds: dict
+
+
+#: The default constraints (1 % false alarms, straight p90 within 5 % of the reference).
+DEFAULT_CONSTRAINTS = Constraints()
+
+#: ``fold_in`` constants deriving the stages' trajectory keys from the search key.
+GLOBAL_SALT, REFINE_SALT, SELECTION_SALT = 0x61, 0x62, 0x63
+
+
+def search(
+    structures,
+    family,
+    *,
+    key=None,
+    num_samples: int = 600,
+    points: int = 128,
+    global_runs: int = 64,
+    top: int = 2,
+    steps: int = 20,
+    refine_runs: int = 32,
+    selection_runs: int = 400,
+    reference=None,
+    constraints: Constraints = DEFAULT_CONSTRAINTS,
+    settings: LossSettings = DEFAULT_LOSS,
+    ranges=None,
+    budget: float | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> SearchResult:
+    """Find the best settings of several filter structures: global bank, gradient refinement,
+    selection on separate runs.
+
+    1. **Global stage.** For each structure (a filter value: kind, detector statistic,
+       window, ``min_on``...), a scrambled Sobol design of ``points`` settings over the full
+       search ranges (:func:`search_axes`, log scales where a parameter spans decades) runs as
+       one filter bank through :func:`jaxtma.montecarlo.run` (the UKF's batch-last kernel),
+       scored by the hard metric with the constraint penalties (:func:`objective`).
+    2. **Local stage.** The ``top`` best cells of each structure start a multi-start
+       gradient refinement (:func:`multistart`: optax, forward mode, the relaxed loss) of the
+       same parameters, differentiating ``filter.differentiable``.
+    3. **Selection.** Every global starting cell and every refined point, with the reference,
+       is run on ``selection_runs`` other trajectories; the lowest penalised mean delay wins.
+       Nothing here sees a held-out evaluation set: report the winner on one
+       (:func:`jaxtma.tuning_study.evaluate`).
+
+    Args:
+        structures: filter values to search (their static fields are enumerated by listing
+            several).
+        family: scenario family.
+        key: the search's PRNG key (stages use ``fold_in(key, GLOBAL_SALT)`` etc.).
+        num_samples: run length.
+        points: global design size per structure.
+        global_runs, refine_runs, selection_runs: trajectories per stage (per setting; per
+            step for the refinement).
+        top: refined starts per structure.
+        steps: optimiser steps per start.
+        reference: ``(filter, params)`` the constraints are relative to (default: the first
+            structure's defaults, i.e. the paper's detector for ``UKF()``).
+        constraints: :class:`Constraints`.
+        settings: the relaxed loss of the local stage.
+        ranges: ``{key: (low, high)}`` overrides of the search ranges.
+        budget: if given, ``points`` is scaled so that the global stage spends about 60 % of
+            this many trajectory-steps (the rest goes to refinement and selection).
+        seed: the Sobol scrambling seed.
+        progress: progress bars.
+
+    Returns:
+        :class:`SearchResult`. ``grid_equivalent``: a plain grid over the same ranges that
+        lands within the winner's distance of the best global cell on every axis (in search
+        coordinates) needs ``prod_i range_i / distance_i`` cells, at ``global_runs`` runs each.
+    """
+    from jaxtma import params as P
+
+    structures = list(structures)
+    if not structures:
+        raise ValueError("structures is empty: need at least one filter value")
+    for s in structures:
+        s.validate()
+    key = jax.random.PRNGKey(0) if key is None else key
+    if reference is None:
+        reference = (structures[0], structures[0].default_params())
+    if budget is not None:
+        if not (budget > 0 and math.isfinite(budget)):
+            raise ValueError(f"budget = {budget!r}: allowed a positive number of trajectory-steps")
+        points = max(8, int(0.6 * budget / (len(structures) * global_runs * num_samples)))
+    params_lib.check_int("points", points, 2)
+    params_lib.check_int("top", top, 1)
+    t_all = time.perf_counter()
+    cost = {"global": 0.0, "refine": 0.0, "selection": 0.0}
+    seconds = {}
+
+    # ---- global stage
+    t0 = time.perf_counter()
+    gkey = jax.random.fold_in(key, GLOBAL_SALT)
+    ref_run = montecarlo.run(gkey, family, reference[0].with_gate("hard"), reference[1],
+                             num_samples, global_runs, block_size=min(global_runs, selection_runs),
+                             progress=False)  # fmt: skip
+    ref_global = hard_metrics(ref_run, 0)
+    landscape, starts_by_structure = [], []
+    for s_i, filt in enumerate(structures):
+        axes = search_axes(filt, ranges=ranges)
+        pts = sobol_points(axes, points, seed + s_i)
+        members = [{a.key: float(v) for a, v in zip(axes, row, strict=True)} for row in pts]
+        bank = P.make_bank(filt, members)
+        res = montecarlo.run(gkey, family, filt.with_gate("hard"), bank, num_samples,
+                             global_runs, progress=progress)  # fmt: skip
+        cost["global"] += float(len(members) * global_runs * num_samples)
+        mets = [hard_metrics(res, f) for f in range(len(members))]
+        obj = np.array([objective(m, ref_global, constraints) for m in mets])
+        landscape.append(
+            {"filter": filt, "axes": axes, "points": pts, "metrics": mets, "objective": obj}
+        )
+        order = np.argsort(obj)[:top]
+        starts_by_structure.append([P.member(bank, int(i)) for i in order])
+    seconds["global"] = time.perf_counter() - t0
+
+    # ---- local stage
+    t0 = time.perf_counter()
+    refinements, finalists = [], []
+    for filt, starts in zip(structures, starts_by_structure, strict=True):
+        names = search_names(filt)
+        results = multistart(
+            filt.differentiable, family, starts, names=names, num_samples=num_samples,
+            runs=refine_runs, steps=steps, key=jax.random.fold_in(key, REFINE_SALT),
+            settings=settings, progress=progress,
+        )  # fmt: skip
+        refinements += results
+        cost["refine"] += sum(r.trajectory_steps for r in results)
+        finalists += [(filt, p, "global") for p in starts]
+        finalists += [(filt, r.params, "refined") for r in results]
+    seconds["refine"] = time.perf_counter() - t0
+
+    # ---- selection on other runs
+    t0 = time.perf_counter()
+    skey = jax.random.fold_in(key, SELECTION_SALT)
+    block = min(global_runs, selection_runs)  # the reference's global compilation serves
+    ref_sel = hard_metrics(
+        montecarlo.run(skey, family, reference[0].with_gate("hard"), reference[1], num_samples,
+                       selection_runs, block_size=block, progress=False), 0,
+    )  # fmt: skip
+    groups: dict = {}
+    for i, (filt, _, _) in enumerate(finalists):
+        groups.setdefault(filt, []).append(i)
+    metrics: dict = {}
+    for filt, idx in groups.items():
+        bank = P.stack([finalists[i][1] for i in idx])
+        res = montecarlo.run(skey, family, filt.with_gate("hard"), bank, num_samples,
+                             selection_runs, block_size=block, progress=progress)  # fmt: skip
+        cost["selection"] += float(len(idx) * selection_runs * num_samples)
+        for f, i in enumerate(idx):
+            metrics[i] = hard_metrics(res, f)
+    candidates = sorted(
+        (
+            Candidate(filt, p, stage, metrics[i], objective(metrics[i], ref_sel, constraints))
+            for i, (filt, p, stage) in enumerate(finalists)
+        ),
+        key=lambda c: c.objective,
     )
+    seconds["selection"] = time.perf_counter() - t0
+    seconds["total"] = time.perf_counter() - t_all
+    best = candidates[0]
+
+    # What a plain grid would need to land as close to the winner as the refinement did.
+    lands = next(l for l in landscape if l["filter"] == best.filter)
+    axes = lands["axes"]
+    win = search_coordinates(
+        axes, [P.to_user(best.filter.schema, best.params)[a.key] for a in axes]
+    )
+    grid = search_coordinates(axes, lands["points"])
+    nearest = grid[int(np.argmin(lands["objective"]))]
+    cells = 1.0
+    for j, a in enumerate(axes):
+        span = (math.log10(a.high) - math.log10(a.low)) if a.log else (a.high - a.low)
+        dist = max(abs(float(win[j] - nearest[j])), span / 32.0)
+        cells *= max(1.0, span / dist)
+    grid_equivalent = float(cells * global_runs * num_samples)
+    return SearchResult(best, candidates, ref_sel, landscape, refinements, cost, grid_equivalent,
+                        seconds)  # fmt: skip

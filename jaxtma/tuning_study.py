@@ -1,170 +1,117 @@
-"""The tuning study: grids as filter banks, held-out evaluation with the hard metric, tables.
+"""The tuning study: the clairvoyant bound, the search over every filter, held-out tables.
 
 Kept apart from the tuning library (:mod:`jaxtma.tune`). Everything here judges settings with
 the **hard** filter (``filter.with_gate("hard")``) and the **hard** convergence metric on
 trajectories the tuning never saw.
 
+* **Keys.** The search uses ``PRNGKey(seed)`` (its stages fold in their own salts: global
+  bank, refinement batches, selection set); the held-out evaluation uses
+  ``fold_in(PRNGKey(seed), HELD_OUT_SALT)``, trajectories nothing else sees. The clairvoyant
+  bound is chosen *on* the evaluation runs (it is a bound, not a setting one could use).
 * **Evaluation**: means of the total delay count a censored run at its censoring bound
   (``K + 1 - k0``, a lower bound; the fraction converged is reported beside it); percentiles
   are censored percentiles (``None`` when more than ``1 - q`` of the runs are censored);
   standard errors are ``std / sqrt(n)`` for means and bootstrap (200 resamples, fixed seed)
   for percentiles. All settings are evaluated on the *same* held-out keys, so differences
   are paired and quoted with their paired standard errors.
-* **Held-out keys**: training batches and grids use trajectories ``fold_in(PRNGKey(seed), i)``;
-  the held-out evaluation uses ``fold_in(fold_in(PRNGKey(seed), HELD_OUT_SALT), i)``.
-* **Compute** of a grid: ``cells x runs x samples`` trajectory-steps; the soft-loss grid (for
-  the rank correlation) is a diagnostic and is not charged.
+* **Gap closed**: ``(mean(default) - mean(setting)) / (mean(default) - mean(clairvoyant))`` on
+  the same runs.
+* **Compute**: trajectory-steps of filtering spent to find a setting (gradients at their
+  measured cost in forward passes; the clairvoyant's own grid on the evaluation runs).
 """
 
 from __future__ import annotations
 
+import json
 import math
+import time
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-import scipy.stats
 
-from jaxtma import metrics, montecarlo, stats, tune
+from jaxtma import families, montecarlo, stats, tune
 from jaxtma import params as params_lib
+from jaxtma.filters import EKF, IMM, UKF
 
 __all__ = [
     "HELD_OUT_SALT",
-    "GridResult",
-    "grid_axes",
-    "grid_search",
+    "PROFILES",
+    "structures",
+    "clairvoyant_bound",
     "evaluate",
     "compare",
-    "spearman",
+    "gap_closed",
     "format_table",
-    "Study",
-    "study",
+    "SearchStudy",
+    "search_study",
+    "generalisation",
+    "preset_dict",
 ]
 
-#: ``fold_in`` constant deriving the held-out evaluation key from the training key.
+#: ``fold_in`` constant deriving the held-out evaluation key from the study's key.
 HELD_OUT_SALT = 0x0E7A1
+_KIND_SALT = {"ukf": 1, "ekf": 2, "imm": 3}
 
 
-def spearman(a, b) -> float:
-    """Spearman rank correlation (average ranks for ties; ``scipy.stats.spearmanr``)."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if np.all(a == a[0]) or np.all(b == b[0]):
-        return float("nan")
-    return float(scipy.stats.spearmanr(a, b).statistic)
+def structures(kind: str, profile: str = "full") -> list:
+    """The static structures the search enumerates for one filter kind.
 
-
-class GridResult(NamedTuple):
-    """A grid over two of the filter's parameters.
-
-    Attributes:
-        names: the two user keys ``(row, column)``.
-        axes: ``(values_row (R,), values_column (C,))`` in user units.
-        hard: ``(R, C)`` mean hard total delay (censored at the bound) with the hard gate.
-        soft: ``(R, C)`` relaxed loss with the relaxed filter (NaN where not computed).
-        best: ``{key: value}`` of the cell with the smallest ``hard``.
-        spearman: rank correlation of ``soft`` and ``hard`` over the cells (NaN if no soft).
-        trajectory_steps: compute of the hard grid (cells x runs x samples).
+    ``full``: for the UKF and the EKF, the paper's window statistic (full and bearing-only NIS,
+    ``min_on`` 0 and 2) and the EWMA statistic (``min_on`` 0 and 2); the EKF (no batch-last
+    kernel: ten times slower) the window with ``min_on`` 2 and the EWMA; the IMM one structure.
+    ``quick`` keeps the two structures that won the full study for the UKF (window with
+    ``min_on`` 2, EWMA) and the EWMA for the EKF (each structure costs its own compilations).
     """
-
-    names: tuple
-    axes: tuple
-    hard: np.ndarray
-    soft: np.ndarray
-    best: dict
-    spearman: float
-    trajectory_steps: float
-
-
-def grid_axes(filter, size: int = 16, names=None) -> dict:
-    """A two-parameter grid over the schema's search ranges, log-spaced on log-scale fields.
-
-    Args:
-        filter: the filter value.
-        size: cells per axis.
-        names: two user keys (default: the filter's :data:`jaxtma.tune.DEFAULT_TUNED`).
-
-    Returns:
-        ``{key: (size,) values}`` in user units.
-    """
-    params_lib.check_int("grid size", size, 2)
-    names = tuple(names or tune.DEFAULT_TUNED[filter.kind])
-    out = {}
-    for f in tune.check_names(filter.schema, names):
-        lo, hi = f.search if f.search is not None else (f.low, f.high)
-        out[f.key] = np.geomspace(lo, hi, size) if f.scale == "log" else np.linspace(lo, hi, size)
+    if kind == "imm":
+        return [IMM()]
+    cls = {"ukf": UKF, "ekf": EKF}[kind]
+    if profile != "full":
+        quick = [cls(min_on=2), cls(statistic="ewma")]
+        return quick if kind == "ukf" else quick[1:]
+    if kind == "ekf":  # the slow vmapped reference: the UKF's best two structures only
+        return [cls(min_on=2), cls(statistic="ewma")]
+    out = [cls(detector=d, min_on=m) for d in ("full", "bearing") for m in (0, 2)]
+    out += [cls(statistic="ewma", min_on=m) for m in (0, 2)]
     return out
 
 
-def grid_search(
-    filter,
-    base_key,
+def clairvoyant_bound(
+    key,
     family,
-    base,
-    grid: dict,
     *,
-    num_runs: int = 32,
+    num_runs: int = 1000,
     num_samples: int = 600,
-    settings: tune.LossSettings | None = tune.DEFAULT_LOSS,
+    fudges=(10.0, 100.0, 1e3, 1e4, 1e6),
+    margins=(0, 1, 2, 3, 5),
+    sigma_ws=(0.01, 0.015, 0.02, 0.03, 0.04),
     progress: bool = True,
-) -> GridResult:
-    """Hard (and optionally relaxed) loss over every cell of a two-parameter grid, run as a
-    filter bank over the same ``num_runs`` trajectories (:func:`jaxtma.montecarlo.run`).
+):
+    """The clairvoyant gate's best ``(f, m, sigma_w)`` on the evaluation runs themselves.
 
-    Args:
-        filter: the filter value (run with its hard gate; the relaxed grid with
-            ``settings.gate``).
-        grid: ``{key_row: values, key_column: values}`` in user units.
-        settings: the relaxed loss for the soft grid; ``None`` skips it.
+    The gate is on exactly for the predictions into samples onset + 1 .. turn end + m
+    (``UKF(gate_source="truth", truth_margin=m)``), with Q multiplied by ``f`` there and
+    ``sigma_w`` everywhere: the limit of this schedule family for detectors that drive Q
+    inflation (a filter with a turn model can beat it).
+
+    Returns:
+        ``((filter, params), table, trajectory_steps)``: the best setting, ``[(m, fudge,
+        sigma_w, mean delay)]`` for every cell, and the compute spent.
     """
-    if len(grid) != 2:
-        raise ValueError(f"grid must have two keys, got {list(grid)}")
-    names = tuple(grid)
-    axes = tuple(np.asarray(grid[n], float) for n in names)
-    bank = params_lib.make_bank(filter, {n: list(a) for n, a in zip(names, axes, strict=True)},
-                                base=base)  # fmt: skip
-    hard_filter = filter.with_gate("hard")
-    res = montecarlo.run(
-        base_key, family, hard_filter, bank, num_samples, num_runs, progress=progress
-    )
-    delay = (res.summary.convergence_sample[..., 3] - res.summary.k0).astype(float)
-    hard = delay.mean(axis=1).reshape(axes[0].size, axes[1].size)
-    soft = np.full_like(hard, np.nan)
-    rho = float("nan")
-    if settings is not None:
-        settings = settings.validate()
-        sbank = bank
-        if "gate_temperature" in bank._fields:
-            sbank = bank._replace(
-                gate_temperature=jnp.full_like(bank.gate_temperature, settings.gate_temperature)
-            )
-        sres = montecarlo.run(
-            base_key,
-            family,
-            filter.with_gate(settings.gate),
-            sbank,
-            num_samples,
-            num_runs,
-            temperatures=tuple(np.asarray(metrics.BOUNDS) / settings.temperature_scale),
-            horizon=settings.horizon,
-            progress=progress,
-        )
-        sdelay = sres.summary.soft_convergence[..., 3] - sres.summary.k0
-        span = settings.horizon or num_samples
-        soft = np.asarray(
-            [tune.reduce_delays(d, sres.maneuvering, settings, span, xp=np) for d in sdelay]
-        ).reshape(hard.shape)
-        rho = spearman(soft.ravel(), hard.ravel())
-    i, j = np.unravel_index(np.argmin(hard), hard.shape)
-    return GridResult(
-        names=names,
-        axes=axes,
-        hard=hard,
-        soft=soft,
-        best={names[0]: float(axes[0][i]), names[1]: float(axes[1][j])},
-        spearman=rho,
-        trajectory_steps=float(hard.size * num_runs * num_samples),
-    )
+    table, best = [], None
+    for m in margins:
+        filt = UKF(gate_source="truth", truth_margin=int(m))
+        bank = params_lib.make_bank(filt, {"fudge": list(fudges), "sigma_w": list(sigma_ws)})
+        res = montecarlo.run(key, family, filt, bank, num_samples, num_runs, progress=progress)
+        for f in range(params_lib.bank_size(bank)):
+            mean = tune.hard_metrics(res, f)["mean"]
+            user = params_lib.to_user(filt.schema, bank, f)
+            table.append((int(m), user["fudge"], user["sigma_w"], mean))
+            if best is None or mean < best[0]:
+                best = (mean, filt, params_lib.member(bank, f))
+    assert best is not None
+    steps = float(len(table) * num_runs * num_samples)
+    return (best[1], best[2]), table, steps
 
 
 def _bootstrap_se(values, converged, q, rng, n=200):
@@ -290,189 +237,247 @@ def _opt(v, width, prec):
     return f"{v:{width}.{prec}f}" if v is not None else "-".rjust(width)
 
 
-def format_table(evaluation: dict, compute: dict | None = None) -> str:
+def gap_closed(evaluation: dict, label: str, default: str = "default", bound: str = "clairvoyant"):
+    """Fraction of the default-to-clairvoyant gap in mean delay that ``label`` closes."""
+    d = evaluation[default]["all"]["mean"]
+    b = evaluation[bound]["all"]["mean"]
+    x = evaluation[label]["all"]["mean"]
+    return (d - x) / (d - b) if d != b else None
+
+
+def format_table(evaluation: dict, compute: dict | None = None, default="default") -> str:
     """Plain-text table of an :func:`evaluate` result (delays in samples)."""
+    has_bound = "clairvoyant" in evaluation
     head = (
-        f"{'setting':<12} {'filter':>6} {'mean delay':>13} {'median':>13} "
-        f"{'p90':>13} {'conv':>5} {'str p90':>13} {'man mean':>13} {'FA rate':>8} "
-        f"{'det':>5} {'det med':>7} {'compute':>10}"
+        f"{'setting':<16} {'filter':>6} {'mean delay':>13} {'vs default':>13} {'man mean':>9} "
+        f"{'str p90':>8} {'FA rate':>8} {'det med':>7} {'conv':>5} {'compute':>9}"
+        + (f" {'gap':>6}" if has_bound else "")
     )
     lines = [head, "-" * len(head)]
     for label, r in evaluation.items():
         a, st, mn = r["all"], r["straight"], r["maneuvering"]
         comp = (compute or {}).get(label)
         dd = r["detection_delay_median"]
+        c = compare(evaluation, label, default) if label != default else None
+        rel = (
+            f"{100 * c['relative']:+6.1f}±{100 * c['relative_se']:4.1f}%"
+            if c and c["relative"] is not None and c["relative_se"] is not None
+            else "-".rjust(13)
+        )
+        gap = gap_closed(evaluation, label, default) if has_bound else None
         lines.append(
-            f"{label:<12} {r['filter'].kind:>6} "
-            f"{_fmt(a['mean'], a['mean_se'])} {_fmt(a['median'], a['median_se'])} "
-            f"{_fmt(a['p90'], a['p90_se'])} {a['fraction_converged']:5.3f} "
-            f"{_fmt(st.get('p90'), st.get('p90_se'))} {_fmt(mn.get('mean'), mn.get('mean_se'))} "
-            f"{_opt(r['false_alarm_rate'], 8, 4)} {_opt(r['fraction_detected'], 5, 2)} "
-            f"{(f'{dd:7.1f}' if dd is not None else '      -')} "
-            f"{(f'{comp:10.3g}' if comp is not None else '         -')}"
+            f"{label:<16} {r['filter'].kind:>6} {_fmt(a['mean'], a['mean_se'])} {rel:>13} "
+            f"{_opt(mn.get('mean'), 9, 1)} {_opt(st.get('p90'), 8, 1)} "
+            f"{_opt(r['false_alarm_rate'], 8, 4)} "
+            f"{(f'{dd:7.1f}' if dd is not None else '      -')} {a['fraction_converged']:5.3f} "
+            f"{(f'{comp:9.2g}' if comp is not None else '        -')}"
+            + ((f" {100 * gap:5.0f}%" if gap is not None else "      -") if has_bound else "")
         )
     return "\n".join(lines)
 
 
-# --------------------------------------------------------------------------------------------
-# The whole gradient study (what the notebook runs)
+#: Sizes of the study: ``quick`` (the default ``jaxtma tune``, a few minutes on 2 cores) and
+#: ``full`` (the README's figures and the shipped presets).
+PROFILES = {
+    "quick": dict(points=32, global_runs=48, top=1, steps=10, refine_runs=16,
+                  selection_runs=192, eval_runs=400, bound_runs=400, margins=(0, 2)),
+    "full": dict(points=160, global_runs=96, top=2, steps=20, refine_runs=32,
+                 selection_runs=576, eval_runs=1000, bound_runs=1000, margins=(0, 1, 2, 3, 5)),
+    "test": dict(points=4, global_runs=3, top=1, steps=1, refine_runs=2,
+                 selection_runs=3, eval_runs=4, bound_runs=4, margins=(0,)),
+}  # fmt: skip
 
 
-class Study(NamedTuple):
-    """Result of :func:`study`.
+class SearchStudy(NamedTuple):
+    """Result of :func:`search_study`.
 
     Attributes:
-        tuned: :class:`jaxtma.tune.TuneResult` of the default tuned names.
-        tuned_extra: :class:`jaxtma.tune.TuneResult` tuning also ``extra`` names, or None.
-        grid: :class:`GridResult` (None if ``grid_size`` is 0).
-        evaluation: :func:`evaluate` result with labels ``default``, ``tuned``, ``grid`` and
-            ``tuned+`` (where run).
-        comparisons: paired differences, ``{"tuned-default": ..., ...}``.
-        compute: trajectory-steps spent by each method (``default``: 0).
-        report: JSON-ready summary (no per-run lists).
+        searches: ``{kind: tune.SearchResult}`` per filter kind searched.
+        winners: ``{label: (filter, params)}`` of the tuned settings evaluated.
+        evaluation: :func:`evaluate` on the held-out runs (baselines, bound, tuned, preset).
+        compute: trajectory-steps per label.
+        clairvoyant_table: the bound's cells.
+        report: JSON-ready summary.
     """
 
-    tuned: tune.TuneResult
-    tuned_extra: tune.TuneResult | None
-    grid: GridResult | None
+    searches: dict
+    winners: dict
     evaluation: dict
-    comparisons: dict
     compute: dict
+    clairvoyant_table: list
     report: dict
 
 
-def study(
-    filter,
+def _best_of(result, predicate):
+    for c in result.candidates:
+        if predicate(c):
+            return c
+    return None
+
+
+def search_study(
+    kinds=("ukf", "imm", "ekf"),
     *,
-    family,
-    base=None,
-    grad_filter=None,
-    num_samples: int = 600,
-    runs: int = 32,
-    steps: int = 30,
-    grid_size: int = 8,
-    grid_runs: int | None = None,
-    eval_runs: int = 256,
+    family=None,
+    profile: str = "quick",
     seed: int = 0,
-    extra=(),
-    mode: str = "forward",
-    settings: tune.LossSettings = tune.DEFAULT_LOSS,
-    learning_rate: float = 0.15,
-    fresh_batches: bool = True,
-    soft_grid: bool = True,
+    num_samples: int = 600,
+    constraints: tune.Constraints = tune.DEFAULT_CONSTRAINTS,
     progress: bool = True,
-) -> Study:
-    """Tune, grid-search and evaluate on held-out seeds (hard filter, hard metric).
+    **overrides,
+) -> SearchStudy:
+    """Search every filter kind, then evaluate the winners on held-out runs.
+
+    Labels of the evaluation: ``default`` (the paper's detector, ``UKF()`` defaults),
+    ``no inflation`` (``fudge = 1``), ``imm default``, ``clairvoyant`` (the bound), one tuned
+    row per searched kind and, for the UKF, the best window-statistic setting apart
+    (``ukf window``) from the best overall (``ukf``); ``preset`` is the overall winner of the
+    selection objective (what ``jaxtma/presets/tuned_mixed.json`` ships).
 
     Args:
-        filter: the filter whose settings are evaluated (and grid-searched).
-        family: scenario family.
-        base: starting params (default the filter's).
-        grad_filter: the filter differentiated by the tuning loop (default ``filter``;
-            ``Vmapped(UKF())`` differentiates the readable reference instead of the fast kernel).
-        grid_size: cells per axis of the grid over the default tuned names (0 = none).
-        extra: names tuned in a second run beside the defaults.
+        kinds: filter kinds to search (``"ukf"``, ``"ekf"``, ``"imm"``).
+        family: scenario family (default ``families.mixed(0.5, num_samples)``).
+        profile: a key of :data:`PROFILES`; ``overrides`` replace its entries.
     """
-    filter.validate()
-    grad_filter = filter if grad_filter is None else grad_filter
-    base = filter.default_params() if base is None else base
-    default_names = tune.DEFAULT_TUNED[filter.kind]
-    extra = tuple(n for n in extra if n not in default_names)
-    tune.check_names(filter.schema, default_names + extra)
-    params_lib.check_int("eval_runs", eval_runs, 2)
+    if profile not in PROFILES:
+        raise ValueError(f"profile = {profile!r}: allowed {', '.join(PROFILES)}")
+    size = {**PROFILES[profile], **overrides}
+    family = families.mixed(0.5, num_samples) if family is None else family
     key = jax.random.PRNGKey(seed)
     held_out = jax.random.fold_in(key, HELD_OUT_SALT)
-    common = dict(
-        num_samples=num_samples,
-        runs=runs,
-        steps=steps,
-        key=key,
-        learning_rate=learning_rate,
-        fresh_batches=fresh_batches,
-        settings=settings,
-        mode=mode,
-        progress=progress,
-    )
-    tuned = tune.optimise(grad_filter, family, base, names=default_names, **common)
-    tuned_extra = (
-        tune.optimise(grad_filter, family, base, names=default_names + extra, **common)
-        if extra
-        else None
-    )
-    grid = None
-    if grid_size:
-        grid = grid_search(
-            filter,
-            key,
-            family,
-            base,
-            grid_axes(filter, grid_size),
-            num_runs=grid_runs or runs,
-            num_samples=num_samples,
-            settings=settings if soft_grid else None,
-            progress=progress,
-        )
-    labelled: dict[str, Any] = {"default": (filter, base), "tuned": (filter, tuned.params)}
-    if grid is not None:
-        labelled["grid"] = (filter, filter.make_params(**{**params_lib.to_user(filter.schema, base),
-                                                          **grid.best}))  # fmt: skip
-    if tuned_extra is not None:
-        labelled["tuned+"] = (filter, tuned_extra.params)
-    ev = evaluate(held_out, family, labelled, num_runs=eval_runs, num_samples=num_samples,
-                  progress=progress)  # fmt: skip
-    comparisons = {
-        f"{a}-{b}": compare(ev, a, b)
-        for a in labelled
-        for b in labelled
-        if a != b and (b == "default" or (a != "default" and b == "grid"))
+    t0 = time.perf_counter()
+    reference = (UKF(), UKF().default_params())
+    searches, winners, compute = {}, {}, {}
+    for kind in kinds:
+        res = tune.search(
+            structures(kind, profile), family, key=jax.random.fold_in(key, _KIND_SALT[kind]),
+            num_samples=num_samples, points=size["points"], global_runs=size["global_runs"],
+            top=size["top"], steps=size["steps"], refine_runs=size["refine_runs"],
+            selection_runs=size["selection_runs"], reference=reference,
+            constraints=constraints, seed=seed, progress=progress,
+        )  # fmt: skip
+        searches[kind] = res
+        winners[kind] = (res.best.filter, res.best.params)
+        compute[kind] = sum(res.cost.values())
+        if kind == "ukf":
+            w = _best_of(res, lambda c: c.filter.statistic == "window")
+            if w is not None:
+                winners["ukf window"] = (w.filter, w.params)
+                compute["ukf window"] = compute[kind]
+    overall = min(searches.values(), key=lambda r: r.best.objective).best
+    winners["preset"] = (overall.filter, overall.params)
+    compute["preset"] = sum(compute[k] for k in kinds)
+    (bound_f, bound_p), bound_table, bound_steps = clairvoyant_bound(
+        held_out, family, num_runs=size["bound_runs"], num_samples=num_samples,
+        margins=size["margins"], progress=progress,
+    )  # fmt: skip
+    imm = IMM()
+    labelled: dict[str, Any] = {
+        "default": reference,
+        "no inflation": (UKF(), UKF().make_params(fudge=1.0)),
+        "imm default": (imm, imm.default_params()),
+        "clairvoyant": (bound_f, bound_p),
+        **winners,
     }
-    compute = {"default": 0.0, "tuned": tuned.trajectory_steps}
-    if grid is not None:
-        compute["grid"] = grid.trajectory_steps
-    if tuned_extra is not None:
-        compute["tuned+"] = tuned_extra.trajectory_steps
+    compute = {"default": 0.0, "no inflation": 0.0, "imm default": 0.0,
+               "clairvoyant": bound_steps, **compute}  # fmt: skip
+    ev = evaluate(held_out, family, labelled, num_runs=size["eval_runs"],
+                  num_samples=num_samples, progress=progress)  # fmt: skip
+    seconds = time.perf_counter() - t0
 
     def lean(e):
         drop = ("delays", "converged", "maneuvering_mask", "filter")
-        return {k: v for k, v in e.items() if k not in drop} | {"filter": e["filter"].kind}
+        out = {k: v for k, v in e.items() if k not in drop}
+        out["filter"] = e["filter"].kind
+        out["config"] = dict(getattr(e["filter"], "filter", e["filter"])._asdict())
+        return out
 
     report = {
-        "settings": {
-            "filter": filter.kind,
-            "num_samples": num_samples,
-            "runs": runs,
-            "steps": steps,
-            "grid_size": grid_size,
-            "grid_runs": grid_runs or runs,
-            "eval_runs": eval_runs,
-            "seed": seed,
-            "mode": mode,
-            "learning_rate": learning_rate,
-            "fresh_batches": fresh_batches,
-            "loss": settings._asdict(),
-        },
+        "profile": profile,
+        "size": size,
+        "seed": seed,
+        "num_samples": num_samples,
+        "constraints": constraints._asdict(),
+        "seconds": seconds,
         "evaluation": {k: lean(v) for k, v in ev.items()},
-        "comparisons": comparisons,
+        "comparisons": {k: compare(ev, k, "default") for k in ev if k != "default"},
+        "gap_closed": {k: gap_closed(ev, k) for k in ev},
         "compute_trajectory_steps": compute,
-        "tuning": {
-            label: {
-                "names": list(r.names),
-                "loss": r.loss.tolist(),
-                "path": {n: v.tolist() for n, v in r.path.items()},
-                "grad_cost_forward_passes": r.grad_cost,
+        "clairvoyant": [dict(margin=m, fudge=f, sigma_w=s, mean_delay=d)
+                        for m, f, s, d in bound_table],  # fmt: skip
+        "searches": {
+            kind: {
+                "best": {"filter": r.best.filter.kind,
+                         "config": dict(r.best.filter._asdict()),
+                         "params": params_lib.to_user(r.best.filter.schema, r.best.params),
+                         "selection": r.best.selection, "objective": r.best.objective},
+                "reference_selection": r.reference,
+                "cost": r.cost,
+                "grid_equivalent": r.grid_equivalent,
                 "seconds": r.seconds,
+                "candidates": [
+                    {"config": dict(c.filter._asdict()), "stage": c.stage,
+                     "objective": c.objective, "selection": c.selection}
+                    for c in r.candidates
+                ],
             }
-            for label, r in (("tuned", tuned), ("tuned+", tuned_extra))
-            if r is not None
+            for kind, r in searches.items()
         },
+    }  # fmt: skip
+    return SearchStudy(searches, winners, ev, compute, bound_table, report)
+
+
+def generalisation(presets: dict, *, num_runs: int = 1000, num_samples: int = 600, seed: int = 0,
+                   progress: bool = True) -> dict:  # fmt: skip
+    """Each preset against the paper's defaults on other engagement families.
+
+    Families: ``paper`` (half manoeuvring), ``broad`` (robustness), ``scenario1``,
+    ``scenario2`` and a ``mixed`` variant with onsets anywhere in 25 %..75 % of the run and the
+    observer heading north. Held-out keys of the study.
+
+    Returns:
+        ``{family: {label: {mean, mean_se, fraction_converged, nonfinite, relative,
+        relative_se}}}``.
+    """
+    fams = {
+        "paper": families.get_family("paper", num_samples),
+        "broad": families.get_family("broad", num_samples),
+        "scenario1": families.get_family("scenario1", num_samples),
+        "scenario2": families.get_family("scenario2", num_samples),
+        "mixed variant": families.Paper(0.5, num_samples, None, (0.25, 0.75), 0.0).validate(),
     }
-    if grid is not None:
-        report["grid"] = {
-            "names": list(grid.names),
-            "axes": [a.tolist() for a in grid.axes],
-            "hard_mean_delay": grid.hard.tolist(),
-            "soft_loss": (grid.soft.tolist() if soft_grid else None),
-            "best": grid.best,
-            "spearman_soft_vs_hard": grid.spearman if soft_grid else None,
-        }
-    return Study(tuned, tuned_extra, grid, ev, comparisons, compute, report)
+    held_out = jax.random.fold_in(jax.random.PRNGKey(seed), HELD_OUT_SALT)
+    labelled = {"default": (UKF(), UKF().default_params()), **presets}
+    out: dict = {}
+    for name, fam in fams.items():
+        ev = evaluate(held_out, fam, labelled, num_runs=num_runs, num_samples=num_samples,
+                      progress=progress)  # fmt: skip
+        out[name] = {}
+        for label, r in ev.items():
+            c = compare(ev, label, "default") if label != "default" else None
+            out[name][label] = {
+                "mean": r["all"]["mean"],
+                "mean_se": r["all"]["mean_se"],
+                "median": r["all"]["median"],
+                "fraction_converged": r["all"]["fraction_converged"],
+                "nonfinite": r["nonfinite"],
+                "relative": c["relative"] if c else 0.0,
+                "relative_se": c["relative_se"] if c else 0.0,
+                "sample_median": stats.censored_percentile(
+                    np.asarray(r["delays"]) + (300 if name == "scenario2" else 3),
+                    np.asarray(r["converged"]), 50,
+                ),
+            }  # fmt: skip
+    return out
+
+
+def preset_dict(filter, params, *, about: str, evaluation: dict | None = None) -> dict:
+    """The params JSON of a shipped preset, with how it was made."""
+    from jaxtma import io
+
+    data = io.params_to_dict(filter, params)
+    data["about"] = about
+    if evaluation is not None:
+        data["evaluation"] = io.to_jsonable(evaluation)
+    json.dumps(data, allow_nan=False)
+    return data

@@ -1,7 +1,7 @@
 """Generate ``notebooks/tune_noise.ipynb`` (run: ``python notebooks/build_notebook.py``).
 
 The notebook's size is set at run time by ``JAXTMA_NB_SIZE`` = ``small`` (seconds; the tests),
-``medium`` or ``full`` (the committed outputs; several minutes on a 2-core CPU).
+``medium`` (the committed outputs; several minutes on a 2-core CPU) or ``full``.
 """
 
 from pathlib import Path
@@ -11,15 +11,17 @@ import nbformat as nbf
 CELLS = [
     (
         "md",
-        """# Tuning the manoeuvre detector by gradient descent
+        """# Tuning the manoeuvre detector: the global landscape and the refinement
 
-The paper fixes the fudge factor at 10 and leaves the chi-square threshold unsaid. Here
-`jaxtma.tune` learns both (and, optionally, the process noise `sigma_w` and the UKF's `alpha`)
-by gradient descent on a relaxed loss, the mean **soft convergence delay** of a batch of
-trajectories from a family mixing straight and manoeuvring targets, filtered with the **soft
-gate**. Everything is then judged on **held-out** trajectories with the **hard** filter and the
-**hard** metric, against the paper's defaults and against the best cell of a grid search run as
-a filter bank.
+The paper fixes the fudge factor at 10 and leaves the chi-square threshold unsaid. A gradient
+started at the paper's values stops in a flat basin near its start; the best settings lie
+decades away (fudge near 10^6: in effect a reset of the velocity covariance on detection).
+`jaxtma.tune.search` therefore runs a **global stage** first (a scrambled Sobol design over the
+full ranges, on log axes, run as one filter bank and scored with the **hard** metric), then a
+**multi-start gradient refinement** (optax, forward mode, on the soft loss) from the best
+cells, then a **selection** on separate runs. Everything is finally judged on **held-out**
+runs, beside the paper's defaults and the **clairvoyant** gate (on exactly over the true turn),
+the limit of detectors that drive Q inflation.
 
 Size: environment variable `JAXTMA_NB_SIZE` = `small` (used by the tests), `medium`, `full`.""",
     ),
@@ -28,80 +30,96 @@ Size: environment variable `JAXTMA_NB_SIZE` = `small` (used by the tests), `medi
         """import os
 import jax
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
 from jaxtma import families, metrics, scenario, tune, tuning_study
-from jaxtma.filters import UKF, Vmapped, base
-from jaxtma.params import make_params
+from jaxtma.filters import IMM, UKF, base
 
-SIZE = os.environ.get("JAXTMA_NB_SIZE", "full")
+SIZE = os.environ.get("JAXTMA_NB_SIZE", "medium")
 SIZES = {
-    "small": dict(num_samples=60, runs=2, steps=2, grid_size=2, grid_runs=2, eval_runs=4,
-                  extra=()),
-    "medium": dict(num_samples=600, runs=16, steps=20, grid_size=8, grid_runs=16,
-                   eval_runs=256, extra=("sigma_w", "alpha")),
-    "full": dict(num_samples=600, runs=32, steps=40, grid_size=16, grid_runs=32,
-                 eval_runs=1000, extra=("sigma_w", "alpha")),
+    "small": dict(T=80, points=6, global_runs=4, top=1, steps=2, refine_runs=2,
+                  selection_runs=4, eval_runs=6),
+    "medium": dict(T=600, points=64, global_runs=48, top=2, steps=12, refine_runs=16,
+                   selection_runs=192, eval_runs=400),
+    "full": dict(T=600, points=160, global_runs=96, top=2, steps=20, refine_runs=32,
+                 selection_runs=576, eval_runs=1000),
 }
 cfg = SIZES[SIZE]
-T = cfg["num_samples"]
+T = cfg.pop("T")
+eval_runs = cfg.pop("eval_runs")
 family = families.mixed(0.5, T)
-settings = tune.LossSettings(temperature_scale=50.0, horizon=None)
 print("size:", SIZE, cfg)""",
     ),
     (
         "md",
-        """## Tune, grid-search, evaluate
+        """## The search
 
-`tune.study` runs the optax loop (Adam, gradient clipping, cosine learning-rate decay, fresh
-batches each step, forward-mode gradients), the grid (hard filter on the training seeds, and
-the soft loss on the same cells for the rank correlation) and the held-out evaluation.""",
+Two UKF structures (the paper's window statistic with a minimum on-time of 2, and the EWMA
+statistic of signed normalised innovations) and the IMM, each over its full ranges.""",
     ),
     (
         "code",
-        """res = tuning_study.study(UKF(), grad_filter=Vmapped(UKF()), family=family,
-                         settings=settings, progress=False, **cfg)
-print(tuning_study.format_table(res.evaluation, res.compute))
-for name, c in res.comparisons.items():
-    print(f"{name:<15} {c['mean_diff']:+7.2f} ± {c['mean_diff_se']:.2f} samples "
-          f"({100 * c['relative']:+.1f} %)")
-print("Spearman(soft, hard) over the grid:", round(res.grid.spearman, 3))
-print("gradient cost (forward passes):", round(res.tuned.grad_cost, 2))""",
+        """structures = [UKF(min_on=2), UKF(statistic="ewma"), IMM()]
+res = tune.search(structures, family, num_samples=T, progress=False, **cfg)
+for c in res.candidates[:6]:
+    print(f"{c.filter.kind} {getattr(c.filter, 'statistic', '-'):6s} {c.stage:8s} "
+          f"selection mean delay {c.selection['mean']:6.1f}  objective {c.objective:7.1f}")
+print("cost (trajectory-steps):", {k: f"{v:.3g}" for k, v in res.cost.items()},
+      f"; a plain grid at the winner's resolution: {res.grid_equivalent:.3g}")""",
     ),
-    ("md", "## Landscape: hard metric and soft loss over the grid, with the optimiser's path"),
+    ("md", "## The global landscape over the full ranges, with the refinement paths"),
     (
         "code",
-        """g = res.grid
-fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
-for ax, data, title in ((axes[0], g.hard, "hard mean total delay (hard gate)"),
-                        (axes[1], g.soft, "soft loss (soft gate, soft delay)")):
-    m = ax.pcolormesh(g.axes[1], g.axes[0], data, shading="nearest", cmap="viridis",
-                      norm=plt.matplotlib.colors.LogNorm())
-    fig.colorbar(m, ax=ax, label="samples")
-    ax.set_yscale("log")
-    ax.plot(res.tuned.path["threshold"], res.tuned.path["fudge"], "w.-", lw=1, ms=3,
-            label="optimiser path")
-    ax.plot(res.tuned.path["threshold"][0], res.tuned.path["fudge"][0], "wo", label="start")
-    ax.plot(g.best["threshold"], g.best["fudge"], "r*", ms=12, label="grid best")
-    ax.set_xlabel("threshold c"); ax.set_ylabel("fudge f"); ax.set_title(title)
-axes[0].legend(loc="lower right", fontsize=8)""",
+        """fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), constrained_layout=True)
+for ax, lands in zip(axes, res.landscape[:2]):
+    names = [a.key for a in lands["axes"]]
+    i, j = names.index("fudge"), names.index("threshold")
+    obj = np.minimum(lands["objective"], np.percentile(lands["objective"], 90))
+    sc = ax.scatter(lands["points"][:, i], lands["points"][:, j], c=obj, cmap="viridis_r", s=28)
+    fig.colorbar(sc, ax=ax, label="hard objective (mean delay + penalties)")
+    for r in res.refinements:
+        if getattr(r.filter, "filter", r.filter) == lands["filter"]:
+            ax.plot(r.path["fudge"], r.path["threshold"], "r.-", lw=1, ms=3)
+            ax.plot(r.path["fudge"][-1], r.path["threshold"][-1], "r*", ms=12)
+    ax.plot(10.0, lands["filter"].default_params().threshold, "wo", mec="k", label="paper")
+    ax.set_xscale("log"); ax.set_yscale("log")
+    ax.set_xlabel("fudge f"); ax.set_ylabel("threshold c")
+    ax.set_title(f"{lands['filter'].statistic} statistic, min_on {lands['filter'].min_on}")
+    ax.legend(loc="upper left", fontsize=8)""",
     ),
-    ("md", "## Loss curve"),
     (
         "code",
-        """fig, ax = plt.subplots(figsize=(7, 3.5))
-ax.plot(res.tuned.loss, label="fudge, threshold")
-if res.tuned_extra is not None:
-    ax.plot(res.tuned_extra.loss, label="+ sigma_w, alpha")
-ax.set_xlabel("step"); ax.set_ylabel("soft mean delay (training batch)"); ax.legend()""",
+        """lands = res.landscape[2]
+names = [a.key for a in lands["axes"]]
+i, j = names.index("rate_up"), names.index("sigma_w_high")
+fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
+obj = np.minimum(lands["objective"], np.percentile(lands["objective"], 90))
+sc = ax.scatter(lands["points"][:, i], lands["points"][:, j], c=obj, cmap="viridis_r", s=28)
+fig.colorbar(sc, ax=ax, label="hard objective")
+for r in res.refinements:
+    if r.filter == lands["filter"]:
+        ax.plot(r.path["rate_up"], r.path["sigma_w_high"], "r.-", lw=1, ms=3)
+ax.set_xscale("log"); ax.set_yscale("log")
+ax.set_xlabel("rate quiet -> high (1/s)"); ax.set_ylabel("sigma_w of the high-noise model")
+ax.set_title("IMM")""",
     ),
-    ("md", "## Held-out convergence delays before and after tuning (hard metric)"),
+    ("md", "## Held-out evaluation against the paper's defaults and the clairvoyant bound"),
     (
         "code",
-        """ev = res.evaluation
-fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), constrained_layout=True)
+        """held_out = jax.random.fold_in(jax.random.PRNGKey(0), tuning_study.HELD_OUT_SALT)
+bound, cells, _ = tuning_study.clairvoyant_bound(held_out, family, num_runs=eval_runs,
+                                                  num_samples=T, margins=(0, 2), progress=False)
+labelled = {"default": (UKF(), UKF().default_params()), "clairvoyant": bound,
+            "search winner": (res.best.filter, res.best.params)}
+ev = tuning_study.evaluate(held_out, family, labelled, num_runs=eval_runs, num_samples=T,
+                           progress=False)
+print(tuning_study.format_table(ev))""",
+    ),
+    ("md", "## Held-out convergence delays (hard metric)"),
+    (
+        "code",
+        """fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), constrained_layout=True)
 man = np.asarray(ev["default"]["maneuvering_mask"])
 for ax, mask, title in ((axes[0], ~man, "straight targets"), (axes[1], man, "manoeuvring")):
     bins = np.linspace(0, T, 61)
@@ -111,7 +129,7 @@ for ax, mask, title in ((axes[0], ~man, "straight targets"), (axes[1], man, "man
     ax.set_yscale("log"); ax.set_xlabel("total convergence delay (samples)"); ax.set_title(title)
 axes[0].legend()""",
     ),
-    ("md", "## Scenario 2: errors against sample with default and tuned settings"),
+    ("md", "## Scenario 2: errors against sample, paper defaults and the search winner"),
     (
         "code",
         """onset = 300 if T >= 600 else T // 2
@@ -120,9 +138,10 @@ key = jax.random.PRNGKey(7)
 fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True, constrained_layout=True)
 names = ("course (deg)", "speed (m/s)", "elevation (deg)")
 bounds = (3.0, 1.0, 1.0)
-for label, params in (("default", make_params()), ("tuned", res.tuned.params)):
-    out, (truth, meas, est, info) = base.simulate_and_summarise(UKF(), key, scen, params, T,
-                                                                return_history=True)
+for label in ("default", "search winner"):
+    filt, params = labelled[label]
+    out, (truth, meas, est, info) = base.simulate_and_summarise(
+        filt.with_gate("hard"), key, scen, params, T, return_history=True)
     err = metrics.errors(truth.state, est.x)
     series = (np.degrees(err.course), np.asarray(err.speed), np.degrees(err.elevation))
     k = np.arange(1, T + 1)
@@ -138,11 +157,11 @@ axes[0].legend(fontsize=8); axes[-1].set_xlabel("sample")""",
         "md",
         """## Reading the results
 
-The tuned settings are judged only on held-out trajectories with the hard gate and the hard
-metric; all settings see the same trajectories, so differences are paired (standard errors in
-the comparison lines above). The compute column counts trajectory-steps of filtering, a
-gradient at its measured cost in forward passes. See the README's tuning section for the
-figures of the full run and what they say.""",
+The global design spans the full ranges, so the basin around f = 10^6 that a gradient from the
+paper's values never reaches is found by the bank itself; the refinement then polishes the best
+cells on the soft loss. The selection runs and the held-out runs are distinct: the table above
+is measured on trajectories neither stage saw. The README's tuning section has the figures of
+the full study (`jaxtma tune --study full`).""",
     ),
 ]
 

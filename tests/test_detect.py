@@ -216,3 +216,106 @@ def test_gate_no_retrace_over_values():
 
     for thr in (10.0, 20.0, 30.0):
         f(jnp.array(25.0), jnp.array(thr), jnp.array(0.5))
+
+
+# ------------------------------------------------------------- EWMA statistic, external gates
+
+
+def _numpy_ewma(y, fused, lam, weights, threshold, window):
+    """Independent numpy re-implementation of the EWMA statistic and its hard gate."""
+    e = np.zeros(3)
+    n = 0
+    stats, gates = [], []
+    for yk, fk in zip(y, fused, strict=True):
+        if fk:
+            e = lam * e + (1 - lam) * yk
+            n += 1
+        s = (1 + lam) / (1 - lam) * float(np.sum(np.asarray(weights) * e**2))
+        stats.append(s)
+        gates.append(float(s > threshold and n >= window))
+    return np.array(stats), np.array(gates)
+
+
+def _run_detector(config, params, y, fused, nis):
+    state = detect.initial_detector(config, jnp.float64)
+    stats, gates = [], []
+    for yk, fk, nk in zip(y, fused, nis, strict=True):
+        state, _, s, g = detect.detector_step(
+            config, params, state, jnp.asarray(nk), jnp.asarray(fk), jnp.asarray(True),
+            normalised=tuple(jnp.asarray(v) for v in yk),
+        )  # fmt: skip
+        stats.append(float(s))
+        gates.append(float(g))
+    return np.array(stats), np.array(gates)
+
+
+def test_ewma_statistic_matches_numpy_reference():
+    from jaxtma.params import FilterConfig, make_params
+
+    rng = np.random.default_rng(5)
+    y = rng.standard_normal((60, 3))
+    y[30:45, 1] += 1.5  # a turn biases the bearing innovations
+    fused = rng.uniform(size=60) > 0.1
+    nis = np.sum(y**2, axis=1)
+    weights = (0.3, 1.0, 0.05)
+    params = make_params(forgetting=0.85, weight_range=0.3, weight_elevation=0.05,
+                         threshold=9.0)  # fmt: skip
+    config = FilterConfig(statistic="ewma")
+    got_s, got_g = _run_detector(config, params, y, fused, nis)
+    ref_s, ref_g = _numpy_ewma(y, fused, 0.85, weights, 9.0, 5)
+    np.testing.assert_allclose(got_s, ref_s, rtol=1e-12)
+    np.testing.assert_array_equal(got_g, ref_g)
+    assert got_g[30:50].sum() > 0 and got_g[:30].sum() == 0  # the bias is detected
+    # Unit weights, no bias: each term is chi2(1), so the statistic averages about 3.
+    y0 = rng.standard_normal((20000, 3))
+    s0, _ = _numpy_ewma(y0, np.ones(20000, bool), 0.8, (1, 1, 1), 1e9, 5)
+    assert abs(np.mean(s0[100:]) - 3.0) < 0.15
+
+
+def test_ewma_soft_gate_tends_to_hard():
+    from jaxtma.params import FilterConfig, make_params
+
+    rng = np.random.default_rng(6)
+    y = rng.standard_normal((40, 3)) + np.array([0.0, 0.8, 0.0])
+    fused = np.ones(40, bool)
+    nis = np.sum(y**2, axis=1)
+    hard_s, hard_g = _run_detector(
+        FilterConfig(statistic="ewma"), make_params(threshold=6.0), y, fused, nis
+    )
+    assert np.min(np.abs(hard_s[5:] - 6.0)) > 1e-6  # no near-ties
+    _, soft_g = _run_detector(
+        FilterConfig(statistic="ewma", gate="soft"),
+        make_params(threshold=6.0, gate_temperature=1e-9), y, fused, nis,
+    )  # fmt: skip
+    np.testing.assert_allclose(soft_g, hard_g, atol=1e-12)
+    _, warm = _run_detector(
+        FilterConfig(statistic="ewma", gate="soft"),
+        make_params(threshold=6.0, gate_temperature=2.0), y, fused, nis,
+    )  # fmt: skip
+    assert np.any((warm > 0.01) & (warm < 0.99))
+
+
+def test_clairvoyant_gates_scenario2():
+    from jaxtma import scenario
+
+    onset, end = scenario.maneuver_window(scenario.scenario2())
+    assert (int(onset), int(end)) == (300, 312)
+    for m in (0, 3):
+        g = np.asarray(detect.clairvoyant_gates(onset, end, 600, m))
+        # On after samples 300 .. 311 + m: the predictions into samples 301 .. 312 + m.
+        on = np.flatnonzero(g) + 1
+        np.testing.assert_array_equal(on, np.arange(300, 312 + m))
+    none = detect.clairvoyant_gates(*scenario.maneuver_window(scenario.scenario1()), 600, 2)
+    assert float(jnp.sum(none)) == 0.0
+
+
+def test_external_gate_replaces_the_decision():
+    from jaxtma.params import FilterConfig, make_params
+
+    config, params = FilterConfig(), make_params()
+    state = detect.initial_detector(config, jnp.float64)
+    state, _, stat, gate = detect.detector_step(
+        config, params, state, jnp.asarray(100.0), jnp.asarray(True), jnp.asarray(True),
+        external_gate=jnp.asarray(0.25),
+    )  # fmt: skip
+    assert float(gate) == 0.25 and float(stat) == 100.0 and float(state.gate) == 0.25

@@ -287,3 +287,15 @@ def test_straight_through_gate_and_filter_bank_vmap():
         b = _reference(keys, scen, make_params()._replace(fudge=bank.fudge[f]), config, T)
         member = jax.tree_util.tree_map(lambda v, f=f: v[f], a)
         _assert_summaries_equal(member, b, rtol=1e-9)
+
+
+def test_ewma_and_clairvoyant_match_reference():
+    keys, scen = _batch(1, seed=12)
+    params = make_params(forgetting=0.9, threshold=15.0, fudge=1e6, weight_range=0.2)
+    for config in (
+        FilterConfig(statistic="ewma", min_on=2),
+        FilterConfig(gate_source="truth", truth_margin=2),
+    ):
+        a = _fast(keys, scen, params, config, T)
+        b = _reference(keys, scen, params, config, T)
+        _assert_summaries_equal(a, b, rtol=1e-9)

@@ -21,6 +21,7 @@ NOTEBOOK = ROOT / "notebooks" / "tune_noise.ipynb"
 KERNEL = "jaxtma-test-python"
 
 
+@pytest.mark.slow  # the search compiles a dozen programs: minutes even at the small size
 def test_tune_notebook_runs_small(tmp_path, monkeypatch):
     spec_dir = tmp_path / "kernels" / KERNEL
     spec_dir.mkdir(parents=True)
@@ -50,6 +51,6 @@ def test_tune_notebook_runs_small(tmp_path, monkeypatch):
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert not [o for o in outputs if o.get("output_type") == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.get("output_type") == "stream")
-    assert "size: small" in text and "Spearman" in text
+    assert "size: small" in text and "search winner" in text and "clairvoyant" in text
     images = [o for o in outputs if "image/png" in o.get("data", {})]
-    assert len(images) >= 4  # heat maps, loss curve, histograms, error plots
+    assert len(images) >= 4  # landscapes with refinement paths, histograms, error plots

@@ -184,3 +184,95 @@ def test_loss_kinds_and_float32_smoke():
             theta, KEYS, tune.violation_temperatures(10.0, jnp.float32), jnp.float32(3.0)
         )
         assert v.dtype == jnp.float32 and np.isfinite(float(v))
+
+
+# ------------------------------------------------------------------------- the global search
+
+
+def _landscape(u, y):
+    """Multimodal: a broad shallow basin at x = 1 (u = log10 x = 0), the global minimum two and a
+    half decades away in a narrow one (u = 2.5), a gentle bowl in y."""
+    return -0.5 * jnp.exp(-(u**2) / 0.5) - 1.0 * jnp.exp(-((u - 2.5) ** 2) / 0.1) + 0.05 * y**2
+
+
+def _descend(start, steps=300):
+    """Plain optax (Adam) on the landscape in search coordinates (log10 x, y)."""
+    grad = jax.jit(jax.grad(lambda z: _landscape(z[0], z[1])))
+    tx = optax.adam(0.02)
+    z = jnp.asarray(start, jnp.float64)
+    state = tx.init(z)
+    for _ in range(steps):
+        upd, state = tx.update(grad(z), state, z)
+        z = optax.apply_updates(z, upd)
+    return np.asarray(z)
+
+
+def test_search_recovers_a_global_optimum_two_decades_away():
+    axes = (tune.Axis("x", 1e-3, 1e3, True), tune.Axis("y", -1.0, 1.0, False))
+
+    def score(values):
+        z = tune.search_coordinates(axes, values)
+        return np.asarray(_landscape(jnp.asarray(z[:, 0]), jnp.asarray(z[:, 1])))
+
+    def refine(value):
+        z = _descend(tune.search_coordinates(axes, value[None])[0])
+        return np.array([10.0 ** z[0], z[1]])
+
+    best, table = tune.global_local(score, refine, tune.sobol_points(axes, 64, seed=1), top=3)
+    assert abs(math.log10(best[0]) - 2.5) < 0.02 and abs(best[1]) < 0.05
+    assert table["global_scores"].shape == (64,)
+    # Plain optax from the start x = 1 (two and a half decades away) stays in its basin.
+    local = _descend([0.0, 0.3])
+    assert abs(local[0]) < 0.3 and float(_landscape(*local)) > -0.6
+
+
+def test_sobol_points_cover_log_axes():
+    axes = (tune.Axis("fudge", 1.0, 1e8, True), tune.Axis("p", 0.1, 0.5, False))
+    pts = tune.sobol_points(axes, 256, seed=0)
+    assert pts.shape == (256, 2)
+    assert pts[:, 0].min() >= 1.0 and pts[:, 0].max() <= 1e8
+    # Log-uniform: every decade of the fudge axis holds about 1/8 of the points.
+    counts = np.histogram(np.log10(pts[:, 0]), bins=8, range=(0, 8))[0]
+    assert counts.min() >= 24 and counts.max() <= 40
+    assert np.all((pts[:, 1] >= 0.1) & (pts[:, 1] <= 0.5))
+
+
+def test_search_axes_and_objective():
+    axes = tune.search_axes(UKF(statistic="ewma"))
+    assert [a.key for a in axes] == list(tune.SEARCH_NAMES[("ukf", "ewma")])
+    assert axes[0] == tune.Axis("fudge", 1.0, 1e8, True)
+    assert [a.key for a in tune.search_axes(IMM())][2] == "rate_up"
+    with pytest.raises(ValueError, match="fudge"):
+        tune.search_axes(UKF(), ranges={"fudge": (0.5, 10.0)})
+    ref = {"mean": 40.0, "straight_p90": 28.0, "false_alarm_rate": 0.005, "nonfinite": 0}
+    c = tune.Constraints()
+    ok = {"mean": 30.0, "straight_p90": 29.0, "false_alarm_rate": 0.009, "nonfinite": 0}
+    assert tune.objective(ok, ref, c) == 30.0  # 29 / 28 = 1.036 < 1.05
+    wander = dict(ok, straight_p90=31.0)
+    alarms = dict(ok, false_alarm_rate=0.02)
+    assert tune.objective(wander, ref, c) > 60.0 and tune.objective(alarms, ref, c) > 1000.0
+
+
+def test_ewma_parameters_gradients_match_central_differences():
+    names = ("forgetting", "weight_range", "weight_bearing", "threshold")
+    filt = Vmapped(UKF(statistic="ewma"))
+    base = filt.make_params(threshold=6.0)
+    loss, theta, args = _loss(names, base=base, filt=filt)
+    _, g = jax.jit(tune.value_and_grad(loss, "forward"))(theta, *args)
+    fd = _central_differences(loss, theta, args)
+    assert np.abs(fd).max() > 1e-3, fd
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=2e-3, atol=1e-6 * np.abs(fd).max())
+
+
+@pytest.mark.slow
+def test_search_end_to_end_tiny():
+    res = tune.search(
+        [UKF(min_on=2), IMM()], FAMILY, num_samples=T, points=6, global_runs=4, top=1, steps=2,
+        refine_runs=2, selection_runs=4, progress=False,
+    )  # fmt: skip
+    assert len(res.landscape) == 2 and res.landscape[0]["points"].shape == (6, 3)
+    assert len(res.candidates) == 4  # a global start and its refinement, per structure
+    objs = [c.objective for c in res.candidates]
+    assert objs == sorted(objs) and res.best is res.candidates[0]
+    assert res.cost["global"] == 2 * 6 * 4 * T and res.cost["refine"] > 0
+    assert res.grid_equivalent > 0 and res.seconds["total"] > 0

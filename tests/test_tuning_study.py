@@ -1,15 +1,15 @@
-"""Tests of jaxtma.tuning_study: grids as banks, held-out evaluation, paired comparisons, the
-study and ``jaxtma tune`` end to end (small sizes)."""
+"""Tests of jaxtma.tuning_study: structures, held-out evaluation, the clairvoyant bound, paired
+comparisons and ``jaxtma tune`` end to end (small sizes)."""
 
 import json
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxtma import families, tune, tuning_study
+from jaxtma import montecarlo as mc
 from jaxtma.filters import IMM, UKF
 from jaxtma.params import make_params
 
@@ -18,43 +18,17 @@ FAMILY = families.mixed(0.5, T)
 SMOOTH = tune.LossSettings(temperature_scale=10.0, gate_temperature=3.0, horizon=None)
 
 
-def test_spearman_against_closed_forms():
-    x = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
-    assert tuning_study.spearman(x, x**3) == pytest.approx(1.0)
-    assert tuning_study.spearman(x, -x) == pytest.approx(-1.0)
-    # 1 - 6 sum d^2 / (n (n^2 - 1)) with ranks [1,2,3,4,5] vs [2,1,4,3,5]: d^2 sum = 4.
-    assert tuning_study.spearman(x, [2, 1, 4, 3, 5]) == pytest.approx(1 - 6 * 4 / (5 * 24))
-
-
-def test_grid_axes_follow_the_schema():
-    g = tuning_study.grid_axes(UKF(), 4)
-    assert list(g) == ["fudge", "threshold"]
-    np.testing.assert_allclose(g["fudge"], np.geomspace(1.0, 1e6, 4))
-    gi = tuning_study.grid_axes(IMM(), 3)
-    assert list(gi) == ["sigma_w_high", "rate_up"]
-    with pytest.raises(ValueError, match="grid size"):
-        tuning_study.grid_axes(UKF(), 1)
+def test_structures_enumerate_the_static_choices():
+    full = tuning_study.structures("ukf")
+    assert UKF(min_on=2) in full and UKF(detector="bearing") in full
+    assert UKF(statistic="ewma", min_on=2) in full and len(set(full)) == 6
+    assert tuning_study.structures("imm") == [IMM()]
+    assert len(tuning_study.structures("ukf", "quick")) == 2
 
 
 @pytest.mark.slow
-def test_grid_and_evaluation_plumbing():
+def test_evaluation_clairvoyant_and_gap_closed():
     base = make_params()
-    grid = tuning_study.grid_search(
-        UKF(),
-        jax.random.PRNGKey(1),
-        FAMILY,
-        base,
-        {"fudge": [1.0, 10.0], "threshold": [25.0, 35.0]},
-        num_runs=4,
-        num_samples=T,
-        settings=SMOOTH,
-        progress=False,
-    )
-    chex.assert_shape(grid.hard, (2, 2))
-    assert np.all(np.isfinite(grid.soft)) and np.all(np.isfinite(grid.hard))
-    assert np.isnan(grid.spearman) or -1.0 <= grid.spearman <= 1.0
-    assert grid.best["fudge"] in (1.0, 10.0) and grid.best["threshold"] in (25.0, 35.0)
-    assert grid.trajectory_steps == 4 * 4 * T
     imm = IMM()
     settings = {
         "default": (UKF(), base),
@@ -72,24 +46,40 @@ def test_grid_and_evaluation_plumbing():
     assert ev["imm"]["maneuvering_mask"] == ev["default"]["maneuvering_mask"]
     c = tuning_study.compare(ev, "other", "default")
     assert c["mean_diff"] == pytest.approx(np.mean(np.asarray(ev["other"]["delays"]) - d))
-    table = tuning_study.format_table(ev)
-    assert "default" in table and "imm" in table
+    (cf, cp), cells, steps = tuning_study.clairvoyant_bound(
+        jax.random.PRNGKey(2), FAMILY, num_runs=8, num_samples=T, fudges=(10.0, 1e3),
+        margins=(0, 2), sigma_ws=(0.02,), progress=False,
+    )  # fmt: skip
+    assert cf.gate_source == "truth" and len(cells) == 4 and steps == 4 * 8 * T
+    assert min(c[3] for c in cells) == pytest.approx(
+        tune.hard_metrics(mc.run(jax.random.PRNGKey(2), FAMILY, cf, cp, T, 8, progress=False), 0)[
+            "mean"
+        ]
+    )
+    ev2 = tuning_study.evaluate(jax.random.PRNGKey(2), FAMILY,
+                                {**settings, "clairvoyant": (cf, cp)}, num_runs=8,
+                                num_samples=T, progress=False)  # fmt: skip
+    assert tuning_study.gap_closed(ev2, "clairvoyant") == pytest.approx(1.0)
+    assert tuning_study.gap_closed(ev2, "default") == pytest.approx(0.0)
+    table = tuning_study.format_table(ev2)
+    assert "default" in table and "imm" in table and "gap" in table
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["ukf", "imm"])
-def test_cli_tune_end_to_end(tmp_path, kind):
+def test_cli_tune_end_to_end(tmp_path):
     from jaxtma import cli, io
 
-    out, js = tmp_path / "tuned.json", tmp_path / "eval.json"
+    out, js, preset = tmp_path / "tuned.json", tmp_path / "study.json", tmp_path / "p.json"
     rc = cli.main(
-        ["tune", "--filter", kind, "--runs", "2", "--steps", "2", "--samples", str(T), "--grid",
-         "2", "--eval-runs", "4", "--params-out", str(out), "--json", str(js), "--quiet"]
+        ["tune", "--filter", "imm", "--study", "test", "--samples", "320", "--params-out",
+         str(out), "--json", str(js), "--preset-out", str(preset), "--quiet"]
     )  # fmt: skip
     assert rc == 0
     filt, params = io.load_params(out)
-    assert filt.kind == kind
-    data = json.loads(out.read_text())
-    assert set(data["evaluation"]["table"]) == {"default", "tuned", "grid"}
-    assert "spearman_soft_vs_hard" in json.loads(js.read_text())["grid"]
-    assert cli.main(["tune", "--runs", "0"]) == 2
+    assert filt.kind == "imm"
+    f2, _ = io.load_params(preset)
+    assert f2 == filt and "about" in json.loads(preset.read_text())
+    report = json.loads(js.read_text())
+    assert {"default", "clairvoyant", "imm", "preset"} <= set(report["evaluation"])
+    assert report["gap_closed"]["clairvoyant"] == pytest.approx(1.0)
+    assert cli.main(["tune", "--samples", "10"]) == 2

@@ -759,3 +759,35 @@ def test_gradient_through_filter_is_finite(run2):
     chex.assert_tree_all_finite(g)
     for name in ("fudge", "threshold", "sigma_w", "gate_temperature"):
         assert float(getattr(g, name)) != 0.0, name
+
+
+# ------------------------------------------------------------------ external gate sequences
+
+
+def test_own_hard_gates_fed_back_reproduce_the_run_bitwise(run2):
+    truth, meas, est_h, info_h = run2
+    est_g, info_g = _run_gated(P_DEFAULT, meas, info_h.gate)
+    for a, b in ((est_g.x, est_h.x), (est_g.P, est_h.P), (info_g.nis, info_h.nis)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(info_g.gate), np.asarray(info_h.gate))
+    # Another sequence changes the run: the input is wired in.
+    est_z, _ = _run_gated(P_DEFAULT, meas, jnp.zeros_like(info_h.gate))
+    assert float(jnp.max(jnp.abs(est_z.x - est_h.x))) > 1e-3
+
+
+_run_gated = jax.jit(lambda p, m, g: ukf.run_filter(p, m, FilterConfig(), g))
+
+
+def test_truth_gate_source_needs_the_sequence(run2):
+    _, meas, _, _ = run2
+    from jaxtma.filters import UKF
+
+    with pytest.raises(ValueError, match="gates="):
+        UKF(gate_source="truth").run(P_DEFAULT, meas)
+    for cfg, field in (
+        (FilterConfig(statistic="cusum"), "statistic"),
+        (FilterConfig(gate_source="oracle"), "gate_source"),
+        (FilterConfig(truth_margin=-1), "truth_margin"),
+    ):
+        with pytest.raises(ValueError, match=field):
+            ukf.run_filter(P_DEFAULT, meas, cfg)

@@ -1,17 +1,16 @@
-"""``jaxtma tune``: gradient-based tuning of a filter's parameters, and its evaluation.
+"""``jaxtma tune``: find the best settings of the UKF, the EKF and the IMM, and report them on
+held-out runs.
 
-Tunes the chosen filter (``--filter ukf|ekf|imm``; default parameters: fudge and threshold for
-the UKF and EKF, the high-noise model's ``sigma_w_high`` and ``rate_up`` for the IMM) on training
-trajectories of a scenario family with the relaxed loss (soft gate, soft convergence delay),
-grid-searches the same two parameters as a filter bank, and evaluates the filter's defaults,
-the tuned and the grid-best settings on held-out trajectories with the hard filter and the hard
-metric. The UKF's gradients run through its readable reference (``Vmapped(UKF())``).
-Writes the tuned settings (``--params-out``, the
-:func:`jaxtma.io.save_params` format, evaluation under ``"evaluation"``) and the full study
-(``--json``), and prints the evaluation table.
+A thin layer over :func:`jaxtma.tuning_study.search_study`: for each filter kind, a global
+filter bank over the full parameter ranges and the enumerated static structures, multi-start
+gradient refinement (optax, forward mode) of the best cells, selection on separate runs under
+the constraints (false alarms <= 1 % of straight samples, straight-target p90 within 5 % of the
+paper defaults'); then the held-out evaluation against the paper's defaults, no inflation, the
+IMM's defaults and the clairvoyant bound. Prints the table, writes the winner
+(``--params-out``; the shipped preset with ``--preset-out``) and the study (``--json``).
 
-The defaults finish in a few minutes on a 2-core CPU. Bigger settings (for the figures in the
-README): ``--runs 32 --steps 40 --grid 16 --eval-runs 1000 --tune sigma_w,alpha``.
+Sizes: ``--study quick`` (default: a few minutes on 2 cores) and ``--study full`` (the README's
+figures and the shipped presets). ``--filter all`` (default) searches every kind.
 """
 
 from __future__ import annotations
@@ -24,151 +23,113 @@ from jaxtma.cli import options
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--runs", type=int, default=32, help="trajectories per step (32)")
-    parser.add_argument("--steps", type=int, default=30, help="optimiser steps (30)")
     parser.add_argument(
-        "--family",
-        default="mixed",
-        help="scenario family: mixed (default), paper, scenario1, scenario2",
+        "--filter",
+        default="all",
+        choices=("all", *options.FILTER_KINDS),
+        help="filter kind to search (default all)",
     )
     parser.add_argument(
-        "--maneuver-fraction",
-        type=float,
-        default=0.5,
-        help="fraction of manoeuvring targets of the mixed family (0.5)",
+        "--study", default="quick", choices=("quick", "full", "test"), help="size (quick)"
     )
     parser.add_argument("--samples", type=int, default=600, help="run length T (600)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the study (0)")
+    parser.add_argument("--eval-runs", type=int, default=None, help="held-out trajectories")
+    parser.add_argument("--params-out", default="tuned.json", help="the winner (params JSON)")
     parser.add_argument(
-        "--grid",
-        type=int,
-        default=8,
-        help="grid size per axis (8; 16 for the full study; 0 = no grid)",
+        "--preset-out", default=None, help="also write the winner as a preset (with its report)"
     )
     parser.add_argument(
-        "--grid-runs", type=int, default=None, help="trajectories per grid cell (default: --runs)"
+        "--ukf-preset-out", default=None, help="write the best UKF-detector setting as a preset"
     )
     parser.add_argument(
-        "--eval-runs", type=int, default=256, help="held-out trajectories for the evaluation (256)"
+        "--generalise",
+        action="store_true",
+        help="also evaluate the winners on other families (paper, broad, scenarios 1 and 2, "
+        "a mixed variant with other onsets and observer course)",
     )
-    parser.add_argument(
-        "--mode", choices=("forward", "reverse"), default="forward", help="gradient mode (forward)"
-    )
-    parser.add_argument(
-        "--tune", default="", help="extra parameters tuned in a second run, e.g. sigma_w,alpha"
-    )
-    parser.add_argument("--loss", choices=("mean", "quantile", "post_maneuver"), default="mean")
-    parser.add_argument("--quantile", type=float, default=0.9, help="for --loss quantile")
-    parser.add_argument(
-        "--temperature-scale",
-        type=float,
-        default=50.0,
-        help="soft-violation temperatures = bounds / this (50)",
-    )
-    parser.add_argument(
-        "--gate-temperature",
-        type=float,
-        default=1.0,
-        help="soft gate temperature (1.0, statistic units)",
-    )
-    parser.add_argument(
-        "--horizon",
-        type=int,
-        default=0,
-        help="samples counted by the soft convergence from k0 (0 = all, the default)",
-    )
-    parser.add_argument("--lr", type=float, default=0.15, help="peak learning rate (0.15)")
-    parser.add_argument(
-        "--crn", action="store_true", help="common random numbers: one fixed training batch"
-    )
-    parser.add_argument(
-        "--no-soft-grid", action="store_true", help="skip the soft-loss grid (rank correlation)"
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    options.add_filter_arguments(parser, flags=False)
-    parser.add_argument("--params-out", default="tuned.json", help="tuned settings (JSON)")
-    parser.add_argument("--json", default=None, help="full study (JSON)")
+    parser.add_argument("--json", default=None, help="the full study (JSON)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
 def main(args) -> int:
-    import jax
+    from jaxtma.params import check_int
 
-    jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-
-    from jaxtma import families, io, tune, tuning_study
-    from jaxtma.filters import UKF, Vmapped
-
-    extra = tuple(n.strip() for n in args.tune.split(",") if n.strip())
     try:
-        settings = tune.LossSettings(
-            kind=args.loss,
-            quantile=args.quantile,
-            temperature_scale=args.temperature_scale,
-            gate_temperature=args.gate_temperature,
-            horizon=args.horizon or None,
-        ).validate()
-        filt, base = options.filter_from_args(args, jnp.float64)
-        family = families.by_name(
-            args.family, args.samples, maneuver_fraction=args.maneuver_fraction
-        )
-        for name in ("runs", "steps", "eval_runs"):
-            if getattr(args, name) < 1:
-                raise ValueError(
-                    f"--{name.replace('_', '-')} = {getattr(args, name)}: allowed >= 1"
-                )
-        if args.grid < 0 or args.grid == 1:
-            raise ValueError(f"--grid = {args.grid}: allowed 0 or >= 2")
-        result = tuning_study.study(
-            filt,
-            family=family,
-            base=base,
-            grad_filter=Vmapped(filt) if isinstance(filt, UKF) else filt,
-            num_samples=args.samples,
-            runs=args.runs,
-            steps=args.steps,
-            grid_size=args.grid,
-            grid_runs=args.grid_runs,
-            eval_runs=args.eval_runs,
-            seed=args.seed,
-            extra=extra,
-            mode=args.mode,
-            settings=settings,
-            learning_rate=args.lr,
-            fresh_batches=not args.crn,
-            soft_grid=not args.no_soft_grid,
-            progress=not args.quiet,
-        )
+        check_int("--samples", args.samples, 320, 100_000)
+        check_int("--seed", args.seed, 0, 2**32 - 1)
+        if args.eval_runs is not None:
+            check_int("--eval-runs", args.eval_runs, 2, 10**7)
+        for flag in ("params_out", "preset_out", "ukf_preset_out", "json"):
+            path = getattr(args, flag)
+            if path is not None:
+                options.ensure_output_folder(path, "--" + flag.replace("_", "-"))
     except ValueError as err:
         print(f"jaxtma tune: error: {err}", file=sys.stderr)
         return 2
-    report = result.report
-    report["family"] = {"name": args.family, "maneuver_fraction": args.maneuver_fraction}
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxtma import io, tuning_study
+
+    kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
+    overrides = {} if args.eval_runs is None else {"eval_runs": args.eval_runs}
+    study = tuning_study.search_study(
+        kinds,
+        profile=args.study,
+        seed=args.seed,
+        num_samples=args.samples,
+        progress=not args.quiet,
+        **overrides,
+    )
+    ev = study.evaluation
+    print(tuning_study.format_table(ev, study.compute))
+    best_filter, best_params = study.winners["preset"]
+    summary = {k: v for k, v in study.report["evaluation"]["preset"].items()}
     io.save_params(
         args.params_out,
-        filt,
-        result.tuned.params,
-        extra={
-            "evaluation": {
-                "table": report["evaluation"],
-                "comparisons": report["comparisons"],
-                "compute_trajectory_steps": report["compute_trajectory_steps"],
-            }
-        },
+        best_filter,
+        best_params,
+        extra={"evaluation": summary, "study": args.study},
     )
+    print(f"winner ({best_filter.kind}) written to {args.params_out}", file=sys.stderr)
+    about = (
+        f"jaxtma tune --study {args.study} --seed {args.seed}: the winner of the search over "
+        f"{', '.join(kinds)} on the mixed family (half manoeuvring), selected on separate runs "
+        "under the constraints, evaluated on held-out runs (evaluation below)."
+    )
+    if args.preset_out:
+        data = tuning_study.preset_dict(best_filter, best_params, about=about,
+                                        evaluation=summary)  # fmt: skip
+        io.atomic_write_text(args.preset_out, json.dumps(data, indent=2) + "\n")
+        print(f"preset written to {args.preset_out}", file=sys.stderr)
+    if args.ukf_preset_out and "ukf" in study.winners:
+        f, p = study.winners["ukf"]
+        data = tuning_study.preset_dict(
+            f, p, about=about.replace("the winner of", "the best UKF detector of"),
+            evaluation={k: v for k, v in study.report["evaluation"]["ukf"].items()},
+        )  # fmt: skip
+        io.atomic_write_text(args.ukf_preset_out, json.dumps(data, indent=2) + "\n")
+        print(f"UKF preset written to {args.ukf_preset_out}", file=sys.stderr)
+    if args.generalise:
+        presets = {"preset": study.winners["preset"]}
+        if "ukf" in study.winners:
+            presets["ukf"] = study.winners["ukf"]
+        runs = study.report["size"]["eval_runs"]
+        gen = tuning_study.generalisation(
+            presets, num_runs=runs, num_samples=args.samples, seed=args.seed,
+            progress=not args.quiet,
+        )  # fmt: skip
+        study.report["generalisation"] = gen
+        print(f"\nOther families ({runs} held-out runs each; mean delay ± se, vs the defaults):")
+        for fam, rows in gen.items():
+            cells = [
+                f"{label} {r['mean']:6.1f}±{r['mean_se'] or 0:.1f} ({100 * r['relative']:+.0f}%, "
+                f"conv {r['fraction_converged']:.3f}, nonfinite {r['nonfinite']})"
+                for label, r in rows.items()
+            ]
+            print(f"  {fam:<14} " + "; ".join(cells))
     if args.json:
-        io.atomic_write_text(args.json, json.dumps(io.to_jsonable(report), indent=2) + "\n")
-    print(tuning_study.format_table(result.evaluation, result.compute))
-    for name, c in result.comparisons.items():
-        se = c["mean_diff_se"]
-        rel = c["relative"]
-        p90 = c["straight_p90_relative"]
-        print(
-            f"{name:<15} mean delay diff {c['mean_diff']:+7.2f} ± {se:.2f} samples "
-            f"({100 * rel:+.1f} %), straight p90 "
-            + (f"{100 * p90:+.1f} %" if p90 is not None else "n/a")
-        )
-    if result.grid is not None and not args.no_soft_grid:
-        print(f"Spearman(soft loss, hard metric) over the grid: {result.grid.spearman:.3f}")
-    print(f"tuned settings written to {args.params_out}", file=sys.stderr)
+        io.atomic_write_text(args.json, json.dumps(io.to_jsonable(study.report), indent=2) + "\n")
     return 0

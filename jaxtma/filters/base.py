@@ -15,7 +15,8 @@ separate params container of array leaves (:mod:`jaxtma.params`). Every filter o
   in the fast kernel, nowhere else;
 * its parameter schema (``schema``), ``make_params(**user_values)`` (validated, with the
   filter's own derived defaults) and ``default_params()``;
-* ``with_gate(gate)``: the same filter with another gate form (the relaxed filter of tuning).
+* ``with_gate(gate)``: the same filter with another gate form (the relaxed filter of tuning);
+  ``differentiable``: the filter value that tuning differentiates in its place.
 
 The scaffold, written once here: the track bookkeeping (stage, first sample, time and observer
 of the estimate: :class:`TrackState`, :func:`begin_track`, :func:`advance_track`), the
@@ -61,6 +62,7 @@ __all__ = [
     "TrackState",
     "TrackStep",
     "Vmapped",
+    "ReferenceBatch",
     "PLACEHOLDER_STATE",
     "PLACEHOLDER_MEASUREMENT",
     "REFERENCE_SUB_BATCH",
@@ -77,6 +79,7 @@ __all__ = [
     "simulate_and_summarise",
     "vmap_summaries",
     "vmap_histories",
+    "truth_gates",
     "value_semantics",
 ]
 
@@ -138,6 +141,9 @@ class Filter(Protocol):
     def validate(self) -> Any: ...
 
     def with_gate(self, gate: str) -> Any: ...
+
+    @property
+    def differentiable(self) -> Any: ...
 
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> Any: ...
 
@@ -408,12 +414,15 @@ def detector_filter_step(
         config: static detector configuration.
         params: filter parameters (scalar leaves, dtype of the measurements).
         state: the carry.
-        inputs: ``(time, z (3,), observer (3,))``.
+        inputs: ``(time, z (3,), observer (3,))``, or with a fourth entry, the external gate of
+            this sample (it replaces the detector's decision; see
+            :func:`jaxtma.detect.detector_step`).
 
     Returns:
         ``(state, (Estimates, StepInfo))`` of this sample.
     """
-    time, z, observer = inputs
+    time, z, observer = inputs[:3]
+    external_gate = inputs[3] if len(inputs) > 3 else None
     dtype = state.x.dtype
     R = measurement_noise(params)
     tr = begin_track(state.track, time, z, observer, R)
@@ -429,9 +438,13 @@ def detector_filter_step(
     x_new = jnp.where(tr.initialising, tr.x_init, jnp.where(tr.running, x_new, state.x))
     P_new = jnp.where(tr.initialising, tr.P_init, jnp.where(tr.running, P_new, state.P))
 
+    normalised = None
+    if config.statistic == "ewma":
+        sd = jnp.sqrt(jnp.diagonal(Pyy))
+        normalised = tuple(nu[i] / sd[i] for i in range(3))
     det, sample_nis, statistic, gate = detect.detector_step(
         config, params, state.detector, detect.nis(nu, Pyy, config.detector), tr.fused,
-        tr.running,
+        tr.running, external_gate, normalised,
     )  # fmt: skip
     track = advance_track(state.track, tr, time, observer)
     out = step_outputs(
@@ -470,25 +483,39 @@ def cast_params(params, dtype):
     return jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
 
 
-def scan_filter(step, carry, measurements: Measurements):
-    """``lax.scan`` of ``step(carry, (time, z, observer))`` over a measurement sequence.
+def scan_filter(step, carry, measurements: Measurements, gates=None):
+    """``lax.scan`` of ``step(carry, (time, z, observer[, gate]))`` over a measurement sequence.
 
     Time and observer positions are cast to the dtype of ``measurements.z``.
+
+    Args:
+        step: one-sample step.
+        carry: initial carry.
+        measurements: ``(T, ...)`` leaves.
+        gates: optional ``(T,)`` external gate sequence (passed as the fourth input).
 
     Returns:
         The stacked per-sample outputs of ``step``.
     """
     dtype = measurements.z.dtype
-    _, outputs = jax.lax.scan(
-        step,
-        carry,
-        (
-            measurements.time.astype(dtype),
-            measurements.z,
-            measurements.observer_position.astype(dtype),
-        ),
+    xs: tuple = (
+        measurements.time.astype(dtype),
+        measurements.z,
+        measurements.observer_position.astype(dtype),
     )
+    if gates is not None:
+        xs = xs + (jnp.asarray(gates, dtype),)
+    _, outputs = jax.lax.scan(step, carry, xs)
     return outputs
+
+
+def truth_gates(filter, scen, num_samples: int, dtype):
+    """The clairvoyant gates ``(T,)`` of ``scen`` for a filter with ``gate_source="truth"``,
+    else ``None``."""
+    if getattr(filter, "gate_source", "detector") != "truth":
+        return None
+    onset, end = scenario_lib.maneuver_window(scen)
+    return detect.clairvoyant_gates(onset, end, num_samples, filter.truth_margin, dtype)
 
 
 def simulate_and_summarise(
@@ -503,7 +530,8 @@ def simulate_and_summarise(
     """
     temperatures = summary.DEFAULT_TEMPERATURES if temperatures is None else temperatures
     truth, meas = scenario_lib.simulate(key, scen, num_samples)
-    est, info = filter.run(params, meas)
+    gates = truth_gates(filter, scen, num_samples, meas.z.dtype)
+    est, info = filter.run(params, meas) if gates is None else filter.run(params, meas, gates)
     result = summary.summarise(truth, est, info, scen, temperatures, horizon)
     if return_history:
         return result, (truth, meas, est, info)
@@ -531,6 +559,20 @@ def vmap_summaries(filter, keys, scenarios, params, num_samples, temperatures=No
 def vmap_histories(filter, params, measurements: Measurements):
     """``(Estimates, StepInfo)`` with leading axes ``(B, T)`` from ``vmap(filter.run)``."""
     return jax.vmap(lambda m: filter.run(params, m))(measurements)
+
+
+class ReferenceBatch:
+    """Mixin: the batched methods of a filter without a batch-last kernel ``vmap`` its ``run``."""
+
+    __slots__ = ()
+
+    def summaries(
+        self, keys, scenarios, params, num_samples: int, temperatures=None, horizon=None
+    ) -> summary.TrajectorySummary:
+        return vmap_summaries(self, keys, scenarios, params, num_samples, temperatures, horizon)
+
+    def histories(self, params, measurements):
+        return vmap_histories(self, params, measurements)
 
 
 class _VmappedFields(NamedTuple):
@@ -561,6 +603,10 @@ class Vmapped(_VmappedFields):
     def with_gate(self, gate: str):
         return Vmapped(self.filter.with_gate(gate))
 
+    @property
+    def differentiable(self):
+        return self
+
     def make_params(self, *, dtype=None, prefix: str = "", **values):
         return self.filter.make_params(dtype=dtype, prefix=prefix, **values)
 
@@ -573,8 +619,18 @@ class Vmapped(_VmappedFields):
     def step(self, params, state, inputs):
         return self.filter.step(params, state, inputs)
 
-    def run(self, params, measurements):
-        return self.filter.run(params, measurements)
+    def run(self, params, measurements, gates=None):
+        if gates is None:
+            return self.filter.run(params, measurements)
+        return self.filter.run(params, measurements, gates)
+
+    @property
+    def gate_source(self):
+        return getattr(self.filter, "gate_source", "detector")
+
+    @property
+    def truth_margin(self):
+        return getattr(self.filter, "truth_margin", 0)
 
     def summaries(self, keys, scenarios, params, num_samples, temperatures=None, horizon=None):
         return vmap_summaries(

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import jax
 
-from jaxtma import geometry, models, summary
+from jaxtma import geometry, models
 from jaxtma.filters import base
 from jaxtma.filters.base import Estimates, StepInfo
 from jaxtma.filters.ukf import _DetectorFilter, _run
@@ -94,7 +94,7 @@ def run_filter(
 
 
 @base.value_semantics
-class EKF(_DetectorFilter):
+class EKF(base.ReferenceBatch, _DetectorFilter):
     """The EKF baseline with the sliding-window detector, as a filter value.
 
     Fields and parameters as :class:`jaxtma.filters.UKF`; batched methods ``vmap``
@@ -104,14 +104,3 @@ class EKF(_DetectorFilter):
     __slots__ = ()
     kind = "ekf"
     _update = staticmethod(update)
-
-    def summaries(
-        self, keys, scenarios, params, num_samples: int,
-        temperatures=summary.DEFAULT_TEMPERATURES, horizon=None,
-    ) -> summary.TrajectorySummary:  # fmt: skip
-        return base.vmap_summaries(
-            self, keys, scenarios, params, num_samples, temperatures, horizon
-        )
-
-    def histories(self, params, measurements):
-        return base.vmap_histories(self, params, measurements)

@@ -346,7 +346,8 @@ def _predict(x, P, dt, disp, q_var):
 
 
 def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
-    time, z, obs = inputs
+    time, z, obs = inputs[:3]
+    external_gate = inputs[3] if len(inputs) > 3 else None
     dtype = time.dtype
     z = (z[0], z[1], z[2])
     obs = (obs[0], obs[1], obs[2])
@@ -514,8 +515,11 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
         nis = nu[1] * nu[1] / Pyy[_k(1, 1)]
     else:
         nis = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+    normalised = None
+    if config.statistic == "ewma":
+        normalised = tuple(nu[a] / jnp.sqrt(Pyy[_k(a, a)]) for a in range(3))
     detector, nis, statistic, gate = detect.detector_step(
-        config, params, state.detector, nis, fused, running
+        config, params, state.detector, nis, fused, running, external_gate, normalised
     )
 
     storing = valid & (stage == 0)
@@ -566,7 +570,10 @@ def _unpack(packed, n: int, axis: int):
 
 
 def filter_batch(
-    params: FilterParams, measurements: Measurements, config: FilterConfig = FilterConfig()
+    params: FilterParams,
+    measurements: Measurements,
+    config: FilterConfig = FilterConfig(),
+    gates=None,
 ):
     """Run the fast UKF over a batch and return full histories.
 
@@ -574,12 +581,15 @@ def filter_batch(
         params: filter parameters (scalar leaves, or ``(B,)`` per trajectory).
         measurements: ``time (B, T)``, ``z (B, T, 3)``, ``observer_position (B, T, 3)``.
         config: static filter choices.
+        gates: optional ``(B, T)`` external gate sequences (as ``ukf.run_filter``'s).
 
     Returns:
         ``(Estimates, StepInfo)`` with leading axes ``(B, T)``, equal to
         ``jax.vmap(ukf.run_filter, (None, 0, None))(params, measurements, config)``.
     """
     config = FilterConfig(*config).validate()
+    if config.gate_source == "truth" and gates is None:
+        raise ValueError("gate_source = 'truth' needs the gate sequences: pass gates=")
     dtype = measurements.z.dtype
     params = _cast_params(params, dtype)
     B = measurements.z.shape[0]
@@ -588,6 +598,8 @@ def filter_batch(
         jnp.transpose(measurements.z, (1, 2, 0)),
         jnp.transpose(measurements.observer_position.astype(dtype), (1, 2, 0)),
     )
+    if gates is not None:
+        xs = xs + (jnp.swapaxes(jnp.asarray(gates, dtype), 0, 1),)
 
     def body(state, inputs):
         state, out = _step(params, config, state, inputs)
@@ -698,7 +710,11 @@ def run_summaries(
     def body(carry, inputs):
         state, acc = carry
         k, time, z, obs, true_state = inputs
-        state, out = _step(params, config, state, (time, z, obs))
+        external = None
+        if config.gate_source == "truth":
+            # The clairvoyant schedule (detect.clairvoyant_gates), built per sample.
+            external = ((k >= onset) & (k < end + config.truth_margin)).astype(dtype)
+        state, out = _step(params, config, state, (time, z, obs, external))
         x = out.x
         tv = [true_state[i] for i in range(3)]
         tr = [true_state[i] for i in range(3, 6)]

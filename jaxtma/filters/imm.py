@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxtma import detect, models, summary
+from jaxtma import detect, models
 from jaxtma import params as params_lib
 from jaxtma.filters import base, ekf, ukf
 from jaxtma.filters.base import Estimates, StepInfo
@@ -276,7 +276,7 @@ class IMMConfig(NamedTuple):
 
 
 @base.value_semantics
-class IMM(IMMConfig):
+class IMM(base.ReferenceBatch, IMMConfig):
     """Two-model IMM (quiet and high-noise constant velocity) as a filter value.
 
     Parameters: :class:`jaxtma.params.IMMParams`; batched methods ``vmap`` ``run``.
@@ -296,6 +296,10 @@ class IMM(IMMConfig):
 
     def with_gate(self, gate: str):
         del gate  # mode probabilities are smooth already
+        return self
+
+    @property
+    def differentiable(self):
         return self
 
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> IMMParams:
@@ -328,14 +332,3 @@ class IMM(IMMConfig):
         dtype = measurements.z.dtype
         params = base.cast_params(params, dtype)
         return run_modes(params, modes_of(params), measurements, self)
-
-    def summaries(
-        self, keys, scenarios, params, num_samples: int,
-        temperatures=summary.DEFAULT_TEMPERATURES, horizon=None,
-    ) -> summary.TrajectorySummary:  # fmt: skip
-        return base.vmap_summaries(
-            self, keys, scenarios, params, num_samples, temperatures, horizon
-        )
-
-    def histories(self, params, measurements):
-        return base.vmap_histories(self, params, measurements)

@@ -155,30 +155,42 @@ def run_filter(
     params: FilterParams,
     measurements: Measurements,
     config: FilterConfig = FilterConfig(),
+    gates=None,
 ) -> tuple[Estimates, StepInfo]:
     """Run the UKF with manoeuvre detection over one measurement sequence.
 
     Args:
         params: filter parameters (array leaves; differentiable).
         measurements: ``time (T,)``, ``z (T, 3)`` (NaN = missing), ``observer_position (T, 3)``.
-        config: static choices (detector, gate, window, min_on); a :class:`UKF` value is one.
+        config: static choices (detector, gate, window, min_on, ...); a :class:`UKF` value is
+            one.
+        gates: optional ``(T,)`` external gate sequence: ``gates[k]`` replaces the detector's
+            decision after sample ``k`` (it drives the prediction into ``k + 1``). Required
+            when ``config.gate_source == "truth"`` (build it with
+            :func:`jaxtma.detect.clairvoyant_gates`).
 
     Returns:
         ``(Estimates, StepInfo)``, every leaf with leading axis ``T``. The dtype follows
         ``measurements.z``.
     """
-    return _run(update, params, measurements, config)
+    return _run(update, params, measurements, config, gates)
 
 
-def _run(update_fn, params, measurements, config):
+def _run(update_fn, params, measurements, config, gates=None):
     config = FilterConfig(*config).validate()  # an unknown detector/gate must raise
+    if config.gate_source == "truth" and gates is None:
+        raise ValueError(
+            "gate_source = 'truth' needs the gate sequence: pass gates= (see "
+            "jaxtma.detect.clairvoyant_gates); summaries() builds it from the scenario"
+        )
     dtype = measurements.z.dtype
     params = base.cast_params(params, dtype)
 
     def step(state, inputs):
         return base.detector_filter_step(update_fn, config, params, state, inputs)
 
-    return base.scan_filter(step, base.initial_detector_state(config, dtype), measurements)
+    carry = base.initial_detector_state(config, dtype)
+    return base.scan_filter(step, carry, measurements, gates)
 
 
 class _DetectorFilter(FilterConfig):
@@ -194,8 +206,17 @@ class _DetectorFilter(FilterConfig):
     def with_gate(self, gate: str):
         return self._replace(gate=gate)
 
+    @property
+    def differentiable(self):
+        """The filter value tuning differentiates: this one (its own kernel)."""
+        return self
+
     def user_defaults(self) -> dict:
-        """Defaults that follow the configuration: the threshold of this detector/window."""
+        """Defaults that follow the configuration: the threshold of this detector, window and
+        statistic (chi-square 99 % of the window's ``window * m`` dof; chi-square(3) 99 % for
+        the EWMA statistic)."""
+        if self.statistic == "ewma":
+            return {"threshold": detect.chi2_quantile(0.99, 3)}
         return {"threshold": detect.default_threshold(self.detector, 0.99, self.window)}
 
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> FilterParams:
@@ -215,8 +236,8 @@ class _DetectorFilter(FilterConfig):
     def step(self, params, state, inputs):
         return base.detector_filter_step(self._update, self, params, state, inputs)
 
-    def run(self, params, measurements):
-        return _run(self._update, params, measurements, self)
+    def run(self, params, measurements, gates=None):
+        return _run(self._update, params, measurements, self, gates)
 
     @staticmethod
     def _update(x, P, z, params):
@@ -237,8 +258,14 @@ class UKF(_DetectorFilter):
     kind = "ukf"
     _update = staticmethod(update)
 
-    def run(self, params, measurements):
-        return run_filter(params, measurements, self)
+    @property
+    def differentiable(self):
+        """``Vmapped(self)``: tuning differentiates the readable reference, whose forward-mode
+        gradients cost less than the batch-last kernel's (measured in benchmarks/)."""
+        return base.Vmapped(self)
+
+    def run(self, params, measurements, gates=None):
+        return run_filter(params, measurements, self, gates)
 
     def summaries(
         self, keys, scenarios, params, num_samples: int,
@@ -250,7 +277,7 @@ class UKF(_DetectorFilter):
             keys, scenarios, params, self, num_samples, temperatures, horizon
         )
 
-    def histories(self, params, measurements):
+    def histories(self, params, measurements, gates=None):
         from jaxtma.filters import fast_ukf
 
-        return fast_ukf.filter_batch(params, measurements, self)
+        return fast_ukf.filter_batch(params, measurements, self, gates)
