@@ -3,7 +3,9 @@
 Cases: scenario 1, scenario 2, a scenario family and the matched truth (scenario 1's geometry
 with the target's random acceleration ``sigma_accel`` equal to the filters' ``sigma_w``: the
 filters' own model, where consistency and the bound are targets). The rows are labelled
-``(filter, params)`` pairs (filter values of :mod:`jaxtma.filters`).
+``(filter, params)`` pairs (filter values of :mod:`jaxtma.filters`); a row whose filter has
+``gate_source="truth"`` (the clairvoyant gate) gets its gates from each run's true manoeuvre,
+and with it every row reports the fraction of the default-to-clairvoyant gap it closes.
 
 Every filter sees the same trajectories (trajectory ``i`` has key ``fold_in(seed_key, i)``;
 family scenarios use the engine's ``fold_in(key_i, SCENARIO_SALT)``), so the comparisons are
@@ -34,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtma import consistency, crlb, montecarlo, scenario, stats, summary
+from jaxtma.filters import base
 
 __all__ = ["CASES", "SETTLE_SAMPLE", "DEFAULT_AT", "run", "format_case"]
 
@@ -75,7 +78,11 @@ def _case_scenarios(case, keys, family, sigma_w, dtype):
 def _batch_fn(filt, num_samples):
     def fn(keys, scens, params):
         truth, meas = montecarlo.simulate_batch(keys, scens, num_samples)
-        est, info = filt.histories(params, meas)
+        if getattr(filt, "gate_source", "detector") == "truth":
+            gates = jax.vmap(lambda s: base.truth_gates(filt, s, num_samples, meas.z.dtype))(scens)
+            est, info = filt.histories(params, meas, gates)
+        else:
+            est, info = filt.histories(params, meas)
 
         def metrics_one(truth, est, info, scen):
             summ = summary.summarise(truth, est, info, scen)
@@ -127,6 +134,7 @@ def _metrics(out, bound, at, elapsed, num_runs, num_samples, use_delay):
     return dict(
         convergence_measure="delay" if use_delay else "sample",
         convergence_median=_pct(values, conv, 50),
+        convergence_mean=float(np.mean(values)),
         convergence_p10=_pct(values, conv, 10),
         convergence_p90=_pct(values, conv, 90),
         fraction_converged=float(conv.mean()),
@@ -243,6 +251,9 @@ def _table(label, results, at):
     for k in at:
         head += f" {'pos@' + str(k):>13} {'vel@' + str(k):>13}"
     head += f" {'ANEES':>7} {'out%':>5} {'steps/s':>9}"
+    gaps = "gap_closed" in next(iter(results.values()))
+    if gaps:
+        head += f" {'gap':>5}"
     lines.append(head)
     for name, r in results.items():
         conv = (
@@ -260,6 +271,9 @@ def _table(label, results, at):
             f" {r['anees_mean']:>7.2f} {100 * r['anees_fraction_outside']:>4.0f}%"
             f" {r['throughput_steps_per_s']:>9.0f}"
         )
+        if gaps:
+            g = r["gap_closed"]
+            row += f" {100 * g:>4.0f}%" if g is not None else "     -"
         lines.append(row)
     return "\n".join(lines)
 
@@ -275,6 +289,8 @@ def run(
     seed: int = 0,
     at=DEFAULT_AT,
     out_dir=None,
+    reference: str = "ukf-full",
+    bound_row: str = "clairvoyant",
     progress: bool = True,
 ) -> tuple[str, dict]:
     """Run the comparison.
@@ -287,6 +303,9 @@ def run(
         runs, num_samples, seed: Monte Carlo size and seed.
         at: samples at which RMSE is tabled.
         out_dir: folder for figures (None: no figures).
+        reference, bound_row: labels of the paper-default row and of the clairvoyant row; when
+            both are present every row gets ``gap_closed``, the fraction of the gap in mean
+            convergence (sample or delay, censored runs at their bound) that it closes.
 
     Returns:
         ``(text, report)``: the printed tables and verdicts, and the JSON-ready report.
@@ -351,6 +370,11 @@ def run(
                 f"{case:>9} {name:<12} {elapsed:6.2f} s  median convergence "
                 f"{_fmt(results[name]['convergence_median'])}",
             )
+        if reference in results and bound_row in results:
+            d0 = results[reference]["convergence_mean"]
+            b0 = results[bound_row]["convergence_mean"]
+            for r in results.values():
+                r["gap_closed"] = (d0 - r["convergence_mean"]) / (d0 - b0) if d0 != b0 else None
         all_results[case] = (results, bound, label)
         tables.append(
             _table(

@@ -436,8 +436,8 @@ def generalisation(presets: dict, *, num_runs: int = 1000, num_samples: int = 60
     observer heading north. Held-out keys of the study.
 
     Returns:
-        ``{family: {label: {mean, mean_se, fraction_converged, nonfinite, relative,
-        relative_se}}}``.
+        ``{family: {label: {mean, mean_se, median, fraction_converged, nonfinite, relative,
+        relative_se}}}`` (delays in samples; ``median`` censoring-aware).
     """
     fams = {
         "paper": families.get_family("paper", num_samples),
@@ -463,11 +463,7 @@ def generalisation(presets: dict, *, num_runs: int = 1000, num_samples: int = 60
                 "nonfinite": r["nonfinite"],
                 "relative": c["relative"] if c else 0.0,
                 "relative_se": c["relative_se"] if c else 0.0,
-                "sample_median": stats.censored_percentile(
-                    np.asarray(r["delays"]) + (300 if name == "scenario2" else 3),
-                    np.asarray(r["converged"]), 50,
-                ),
-            }  # fmt: skip
+            }
     return out
 
 

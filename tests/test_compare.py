@@ -37,7 +37,9 @@ def test_scenario2_verdict_paired():
 
 def test_tiny_run_every_filter_kind(tmp_path):
     rows = {name: (f, f.default_params()) for name, f in
-            (("ukf", UKF()), ("ekf", EKF()), ("imm", IMM()))}  # fmt: skip
+            (("ukf-full", UKF()), ("ekf", EKF()), ("imm", IMM()))}  # fmt: skip
+    bound = UKF(gate_source="truth", truth_margin=2)
+    rows["clairvoyant"] = (bound, bound.make_params(fudge=1000.0, sigma_w=0.015))
     text, report = compare.run(
         rows,
         cases=("scenario2", "family"),
@@ -53,4 +55,9 @@ def test_tiny_run_every_filter_kind(tmp_path):
         for name in rows:
             r = report["cases"][case]["filters"][name]
             assert r["nonfinite"] == 0 and r["rmse_at"]["310"]["position_m"] > 0
-    assert report["settings"]["filters"] == {"ukf": "ukf", "ekf": "ekf", "imm": "imm"}
+    assert report["settings"]["filters"] == {
+        "ukf-full": "ukf", "ekf": "ekf", "imm": "imm", "clairvoyant": "ukf"
+    }  # fmt: skip
+    fam = report["cases"]["family"]["filters"]
+    assert fam["clairvoyant"]["gap_closed"] == pytest.approx(1.0)
+    assert fam["ukf-full"]["gap_closed"] == pytest.approx(0.0)

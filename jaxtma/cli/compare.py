@@ -3,8 +3,10 @@
 A thin layer over :func:`jaxtma.compare.run`. Rows: ``ukf-full`` (sliding-window detector on
 the full innovation, the default), ``ukf-bearing`` (bearing-only detector, its own 99 %
 threshold), ``ekf`` (same detector as ``ukf-full``), ``imm`` (two constant-velocity models at
-their defaults; its ``gate`` is the high-noise mode probability) and ``tuned`` (the settings of
-``--params FILE`` or ``--preset NAME``, whatever filter they name).
+their defaults; its ``gate`` is the high-noise mode probability), ``clairvoyant`` (the UKF with
+Q inflated exactly over each run's true turn: the bound for detectors that drive Q inflation;
+every row then reports the fraction of the default-to-bound gap it closes) and ``tuned`` (the
+settings of ``--params FILE`` or ``--preset NAME``, whatever filter they name).
 """
 
 from __future__ import annotations
@@ -15,8 +17,12 @@ import sys
 
 from jaxtma.cli import options
 
-FILTER_NAMES = ("ukf-full", "ukf-bearing", "ekf", "imm", "tuned")
-DEFAULT_FILTERS = ("ukf-full", "ukf-bearing", "ekf", "imm")
+FILTER_NAMES = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant", "tuned")
+DEFAULT_FILTERS = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant")
+#: The clairvoyant gate's settings: the best of its schedule family on the tuning study's
+#: held-out mixed runs (``jaxtma tune --study full``: f = 1000, margin 2, sigma_w 0.015).
+CLAIRVOYANT = dict(fudge=1000.0, sigma_w=0.015)
+CLAIRVOYANT_MARGIN = 2
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -97,6 +103,10 @@ def _rows(names, args, dtype):
             filt = EKF()
         elif name == "imm":
             filt = IMM()
+        elif name == "clairvoyant":
+            filt = UKF(gate_source="truth", truth_margin=CLAIRVOYANT_MARGIN)
+            rows[name] = (filt, filt.make_params(dtype=dtype, **CLAIRVOYANT))
+            continue
         else:
             rows[name] = options.filter_from_args(args, dtype)
             continue
