@@ -109,3 +109,24 @@ def test_default_filter_converges_near_paper(sid):
     else:
         assert 300 < median <= 400
     assert result.mc_converged[:, 3].mean() >= 0.95
+
+
+# The one regression check pinned to the code's own output: the paper reproduction at seed 0
+# must stay bitwise identical (values of the first release, unchanged since).
+PINNED = {
+    1: ([10, 9, 3, 10], [22, 21, 19, 11, 14, 17, 21, 23, 20, 25, 21, 15],
+        [-9.630593056939071, -2.557153491747914, 0.1467034145059179, -7281.18536670441,
+         -45.94456562625525, 2120.755640171129]),
+    2: ([384, 300, 300, 384], [377, 389, 353, 376, 451, 393, 391, 384, 388, 392, 378, 379],
+        [-9.359449542522215, 3.44842662521078, 0.14853837768886308, -7206.66969786718,
+         1718.6932369660678, 2120.686759618795]),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("sid", [1, 2])
+def test_paper_reproduction_is_pinned_bitwise(sid):
+    r = paper.reproduce_scenario(sid, UKF(), make_params(), seed=0, runs=12, num_samples=600)
+    single, mc_total, last = PINNED[sid]
+    assert r.single_sample.tolist() == single
+    assert r.mc_sample[:, 3].tolist() == mc_total
+    assert r.single_estimate[-1].tolist() == last  # exact floats
