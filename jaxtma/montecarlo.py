@@ -388,7 +388,7 @@ def run(
     key_d = jax.device_put(base_key, replicated)
     bank_d = jax.device_put(bank, replicated)
 
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     bar = tqdm(
         total=num_runs, desc=f"mc {filter.kind}", unit="traj", disable=not progress,

@@ -525,7 +525,7 @@ def multistart(
     start_scale, start_tau = settings.anneal_from or (final_scale, final_tau)
     avg = max(1, steps // 4) if average_last is None else max(1, int(average_last))
 
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     results = []
     measured_cost = grad_cost

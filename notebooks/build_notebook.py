@@ -75,9 +75,14 @@ print("cost (trajectory-steps):", {k: f"{v:.3g}" for k, v in res.cost.items()},
 for ax, lands in zip(axes, res.landscape[:2]):
     names = [a.key for a in lands["axes"]]
     i, j = names.index("fudge"), names.index("threshold")
-    obj = np.minimum(lands["objective"], np.percentile(lands["objective"], 90))
-    sc = ax.scatter(lands["points"][:, i], lands["points"][:, j], c=obj, cmap="viridis_r", s=28)
-    fig.colorbar(sc, ax=ax, label="hard objective (mean delay + penalties)")
+    mean = np.array([m["mean"] for m in lands["metrics"]])
+    feasible = lands["objective"] <= mean + 1e-9  # no constraint penalty
+    sc = ax.scatter(lands["points"][feasible, i], lands["points"][feasible, j],
+                    c=mean[feasible], cmap="viridis_r", s=28,
+                    norm=plt.matplotlib.colors.LogNorm())
+    ax.scatter(lands["points"][~feasible, i], lands["points"][~feasible, j], marker="x",
+               c="0.6", s=18, label="violates a constraint")
+    fig.colorbar(sc, ax=ax, label="hard mean delay (samples)")
     for r in res.refinements:
         if getattr(r.filter, "filter", r.filter) == lands["filter"]:
             ax.plot(r.path["fudge"], r.path["threshold"], "r.-", lw=1, ms=3)
@@ -94,9 +99,14 @@ for ax, lands in zip(axes, res.landscape[:2]):
 names = [a.key for a in lands["axes"]]
 i, j = names.index("rate_up"), names.index("sigma_w_high")
 fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
-obj = np.minimum(lands["objective"], np.percentile(lands["objective"], 90))
-sc = ax.scatter(lands["points"][:, i], lands["points"][:, j], c=obj, cmap="viridis_r", s=28)
-fig.colorbar(sc, ax=ax, label="hard objective")
+mean = np.array([m["mean"] for m in lands["metrics"]])
+feasible = lands["objective"] <= mean + 1e-9
+sc = ax.scatter(lands["points"][feasible, i], lands["points"][feasible, j], c=mean[feasible],
+                cmap="viridis_r", s=28, norm=plt.matplotlib.colors.LogNorm())
+ax.scatter(lands["points"][~feasible, i], lands["points"][~feasible, j], marker="x", c="0.6",
+           s=18, label="violates a constraint")
+fig.colorbar(sc, ax=ax, label="hard mean delay (samples)")
+ax.legend(fontsize=8)
 for r in res.refinements:
     if r.filter == lands["filter"]:
         ax.plot(r.path["rate_up"], r.path["sigma_w_high"], "r.-", lw=1, ms=3)
