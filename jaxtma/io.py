@@ -65,12 +65,15 @@ validated by the filter's schema before anything is traced.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
+import stat
 import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -90,7 +93,16 @@ __all__ = [
     "write_log",
     "shift_origin",
     "track_table",
+    "format_track_rows",
     "write_track",
+    "iter_log",
+    "LogChunk",
+    "LogLimits",
+    "LIMITS_FLOAT64",
+    "LIMITS_FLOAT32",
+    "log_limits",
+    "check_output_path",
+    "atomic_writer",
     "filter_to_dict",
     "filter_from_dict",
     "params_to_dict",
@@ -152,30 +164,128 @@ class LogError(ValueError):
 
 
 # --------------------------------------------------------------------------------------------
-# Atomic writes
+# Output files: path checks and atomic writes
 
 
-def atomic_write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temporary file in the same folder + rename).
+def check_output_path(path, *, inputs=(), flag: str = "output") -> Path:
+    """Check a file that is about to be written; returns the path that will be replaced.
+
+    Rules (the same for every file the command line writes):
+
+    * a path ending in ``/`` is refused (it names a folder, not a file), and so is a folder;
+    * a symbolic link is followed: the file it points to is the one replaced (atomically), and
+      the link is kept;
+    * anything that exists and is not a regular file (a FIFO, a device, a socket) is refused;
+    * a path that is, or resolves to, one of ``inputs`` (the same file by ``os.path.samefile``,
+      so hard links and symlinks count) is refused: an output never overwrites an input;
+    * the folder must exist and be writable.
 
     Raises:
-        OSError: if the folder does not exist or is not writable; ``path`` is then unchanged.
+        ValueError: for a refused path (the message names ``flag`` and why).
+        OSError: (``FileNotFoundError``, ``PermissionError``) for a missing or read-only
+            folder.
     """
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    text = os.fspath(path)
+    label = f"{flag} {text}" if flag else text
+    if text == "":
+        raise ValueError(f"{flag}: empty path; give a file name")
+    if text.endswith(("/", os.sep)) or (os.altsep and text.endswith(os.altsep)):
+        raise ValueError(f"{label}: ends with '/'; give a file name, not a folder")
+    target = Path(os.path.realpath(text))
     try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
-            fh.write(text)
+        st = os.stat(target)
+    except FileNotFoundError:
+        st = None
+    if st is not None:
+        if stat.S_ISDIR(st.st_mode):
+            raise ValueError(f"{label}: is a folder; give a file name")
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(
+                f"{label}: is not a regular file (a FIFO, device or socket); refusing to write "
+                "to it"
+            )
+    for source in inputs:
+        if source is None:
+            continue
+        same = os.path.realpath(os.fspath(source)) == str(target)
+        if not same and st is not None:
+            try:
+                same = os.path.samefile(os.fspath(source), target)
+            except OSError:
+                same = False
+        if same:
+            raise ValueError(
+                f"{label}: is the input {os.fspath(source)}; choose another output file"
+            )
+    folder = target.parent
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{label}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise PermissionError(f"{label}: folder {folder} is not writable")
+    return target
+
+
+def _umask() -> int:
+    """The process umask (read from /proc where possible: ``os.umask`` has to set it to read)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_writer(path, *, inputs=(), flag: str = "output", binary: bool = False):
+    """Context manager: a file handle (text, or bytes with ``binary``) whose content replaces
+    ``path`` atomically on exit.
+
+    The text goes to a temporary file in the destination's folder (the symlink target's, for a
+    link), which is flushed, fsynced and renamed over the destination only when the ``with``
+    block ends without an exception; on any exception it is deleted and the destination is
+    left as it was (so nothing partial is ever visible). The new file gets the mode of the file
+    it replaces, or ``0666`` less the umask for a new file (as ``open`` would give it);
+    ownership is the writer's. The path is checked first (:func:`check_output_path`).
+
+    Raises:
+        ValueError, OSError: see :func:`check_output_path`; OSError from writing.
+    """
+    target = check_output_path(path, inputs=inputs, flag=flag)
+    try:
+        mode = stat.S_IMODE(os.stat(target).st_mode)
+    except FileNotFoundError:
+        mode = 0o666 & ~_umask()
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        opened = os.fdopen(fd, "wb") if binary else os.fdopen(fd, "w", newline="", encoding="utf-8")
+        with opened as fh:
+            yield fh
             fh.flush()
+            os.fchmod(fh.fileno(), mode)
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except BaseException:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
         raise
+
+
+def atomic_write_text(path, text: str, *, inputs=(), flag: str = "output") -> None:
+    """Write ``text`` to ``path`` atomically (see :func:`atomic_writer`: every file the command
+    line writes goes through it).
+
+    Raises:
+        ValueError: for a refused path (:func:`check_output_path`).
+        OSError: if the folder does not exist or is not writable; ``path`` is then unchanged.
+    """
+    with atomic_writer(path, inputs=inputs, flag=flag) as fh:
+        fh.write(text)
 
 
 def _csv_text(header, rows) -> str:
@@ -194,8 +304,67 @@ def _formatter(dtype):
 # Recorded logs
 
 
+class LogLimits(NamedTuple):
+    """Physical limits of a recorded log, checked row by row by the reader.
+
+    Attributes:
+        range_m: allowed ``[low, high]`` measured range (m).
+        time_step_s: allowed ``[low, high]`` interval between consecutive rows (s).
+        observer_m: largest ``|observer_x_m|``, ``|observer_y_m|``, ``|observer_z_m|`` (m).
+    """
+
+    range_m: tuple[float, float]
+    time_step_s: tuple[float, float]
+    observer_m: float
+
+
+#: Limits of a log filtered in float64: ranges 1 m to 1000 km, time steps 10 ms to one hour,
+#: navigation coordinates within 1e8 m (the simulator's limit; about 1e-8 m resolution left).
+LIMITS_FLOAT64 = LogLimits(range_m=(1.0, 1e6), time_step_s=(0.01, 3600.0), observer_m=1e8)
+#: Limits in float32 (24-bit significand): ranges from 10 m, steps up to 5 minutes; beyond
+#: these the filters' covariances are too ill-conditioned for float32 (measured).
+LIMITS_FLOAT32 = LogLimits(range_m=(10.0, 1e6), time_step_s=(0.01, 300.0), observer_m=1e8)
+
+
+def log_limits(dtype=None) -> LogLimits:
+    """:data:`LIMITS_FLOAT32` for a float32 ``dtype``, else :data:`LIMITS_FLOAT64`."""
+    if dtype is not None and np.dtype(dtype) == np.float32:
+        return LIMITS_FLOAT32
+    return LIMITS_FLOAT64
+
+
+class LogChunk(NamedTuple):
+    """Consecutive validated rows of a recorded log (numpy float64, the values as read).
+
+    Attributes:
+        first_row: 1-based data row number of the first row.
+        line: ``(n,)`` int file line of each row.
+        time: ``(n,)`` s, as in the file (no origin shift).
+        z: ``(n, 3)`` range m, bearing rad in (-pi, pi], elevation rad from the vertical;
+            NaN where a cell was empty.
+        observer_position: ``(n, 3)`` m, as in the file.
+    """
+
+    first_row: int
+    line: np.ndarray
+    time: np.ndarray
+    z: np.ndarray
+    observer_position: np.ndarray
+
+
+_FLOAT32_STEP_TOLERANCE = 1e-3
+#: Rows per chunk of :func:`iter_log` (and of ``jaxtma track``'s filter).
+DEFAULT_CHUNK_ROWS = 4096
+_MESSAGE_TEXT = 40  # characters of a cell quoted in a message
+
+
 def _where(row: int, line: int, column: str) -> str:
     return f"row {row} (line {line}), column {column}"
+
+
+def _quote(text: str) -> str:
+    """``repr`` of a cell, capped (a runaway cell must not flood the message)."""
+    return params_lib._short(text, _MESSAGE_TEXT)
 
 
 def _parse_cell(text: str, row: int, line: int, column: str, *, optional: bool) -> float:
@@ -203,14 +372,14 @@ def _parse_cell(text: str, row: int, line: int, column: str, *, optional: bool) 
     if s.lower() in _MISSING_TEXT:
         if optional:
             return math.nan
-        what = "empty" if s == "" else f"{s!r}"
+        what = "empty" if s == "" else _quote(s)
         raise LogError(f"{_where(row, line, column)}: value is {what}; a number is required")
     try:
         v = float(s)
     except ValueError:
-        raise LogError(f"{_where(row, line, column)}: {s!r} is not a number") from None
+        raise LogError(f"{_where(row, line, column)}: {_quote(s)} is not a number") from None
     if not math.isfinite(v):
-        raise LogError(f"{_where(row, line, column)}: {s!r} is not a finite number")
+        raise LogError(f"{_where(row, line, column)}: {_quote(s)} is not a finite number")
     return v
 
 
@@ -227,7 +396,9 @@ def _check_range(v, low, high, row, line, column, unit, *, low_open=False):
         )
 
 
-def read_log(path, *, elevation_from_horizontal: bool = False, dtype=None) -> Measurements:
+def read_log(
+    path, *, elevation_from_horizontal: bool = False, dtype=None, recentre: bool = False
+) -> Measurements:
     """Read and validate a recorded sonar log (see the module docstring for the format).
 
     Args:
@@ -236,7 +407,11 @@ def read_log(path, *, elevation_from_horizontal: bool = False, dtype=None) -> Me
             [-90, 90], positive below the horizon (deeper); converted to the paper's
             convention ``90 - E``.
         dtype: float dtype of the result; default the JAX default float (float64 when x64 is
-            enabled).
+            enabled). The limits checked are :func:`log_limits` of it.
+        recentre: return times from the first row's and observer positions from the first
+            row's (the shift is made in float64, before the cast to ``dtype``: with float32
+            and epoch times or large navigation coordinates, ask for it here, since casting
+            first loses the differences the filter needs).
 
     Returns:
         :class:`Measurements`: ``time (T,)`` s, ``z (T, 3)`` range m, bearing rad in (-pi, pi],
@@ -247,36 +422,54 @@ def read_log(path, *, elevation_from_horizontal: bool = False, dtype=None) -> Me
         LogError: naming the row (1-based data row), the file line and the column.
         OSError: if the file cannot be read.
     """
+    chunks = list(iter_log(path, elevation_from_horizontal=elevation_from_horizontal, dtype=dtype))
+    time = np.concatenate([c.time for c in chunks])
+    z = np.concatenate([c.z for c in chunks])
+    observer = np.concatenate([c.observer_position for c in chunks])
+    if recentre:
+        time, observer = time - time[0], observer - observer[0]
+    dtype = dtype or jnp.result_type(float)
+    return Measurements(
+        time=jnp.asarray(time, dtype=dtype),
+        z=jnp.asarray(z, dtype=dtype),
+        observer_position=jnp.asarray(observer, dtype=dtype),
+    )
+
+
+def iter_log(
+    path,
+    *,
+    elevation_from_horizontal: bool = False,
+    dtype=None,
+    chunk_rows: int = DEFAULT_CHUNK_ROWS,
+):
+    """Read a recorded log as a stream of validated :class:`LogChunk` s (bounded memory).
+
+    Every row is checked as it is read (format in the module docstring; limits
+    :func:`log_limits` of ``dtype``); the counts (at least 3 rows, 2 of them complete) are
+    checked at the end of the file. A consumer that writes as it reads must therefore write to
+    a temporary file and keep it only once the iteration has finished (``jaxtma track`` does).
+    With ``dtype`` float32, times shifted to the first row's must also stay strictly
+    increasing once cast to float32.
+
+    Yields:
+        :class:`LogChunk` of at most ``chunk_rows`` rows.
+
+    Raises:
+        LogError: (during the iteration) naming the file, the row, the line and the column.
+        OSError: if the file cannot be read.
+    """
     try:
-        return _read_log(Path(path), elevation_from_horizontal, dtype)
+        yield from _iter_log(Path(path), elevation_from_horizontal, dtype, int(chunk_rows))
     except LogError as err:
         raise LogError(f"{path}: {err}") from None
     except UnicodeDecodeError as err:
         raise LogError(
             f"{path}: not a UTF-8 text file ({err.reason} at byte {err.start})"
         ) from None
-    except csv.Error as err:
-        raise LogError(f"{path}: malformed CSV ({err})") from None
 
 
-def _read_log(path: Path, elevation_from_horizontal: bool, dtype) -> Measurements:
-    with open(path, newline="", encoding="utf-8-sig") as fh:
-        reader = csv.reader(fh)
-        header = None
-        header_line = 0
-        records = []
-        for cells in reader:
-            if not cells or all(c.strip() == "" for c in cells):
-                continue
-            if cells[0].lstrip().startswith("#"):
-                continue
-            if header is None:
-                header = [c.strip().lower() for c in cells]
-                header_line = reader.line_num
-                continue
-            records.append((reader.line_num, cells))
-    if header is None:
-        raise LogError(f"no header line; required columns: {', '.join(LOG_COLUMNS)}")
+def _header_index(header, header_line):
     index = {}
     for i, name in enumerate(header):
         if name in LOG_COLUMNS:
@@ -289,12 +482,14 @@ def _read_log(path: Path, elevation_from_horizontal: bool, dtype) -> Measurement
             f"line {header_line}: missing column(s) {', '.join(missing)} in the header; "
             f"required: {', '.join(LOG_COLUMNS)}"
         )
-    if len(records) < 3:
-        raise LogError(
-            f"{len(records)} data row(s); at least 3 are needed (the filter initialises "
-            "from two complete rows and updates from the third)"
-        )
+    return [index[c] for c in LOG_COLUMNS]
 
+
+def _iter_log(path: Path, elevation_from_horizontal: bool, dtype, chunk_rows: int):
+    if path.is_dir():
+        raise LogError("is a folder, not a CSV file")
+    limits = log_limits(dtype)
+    float32 = dtype is not None and np.dtype(dtype) == np.float32
     if elevation_from_horizontal:
         elevation_range, elevation_unit = _ELEVATION_H_RANGE, "deg from the horizontal"
     else:
@@ -302,52 +497,200 @@ def _read_log(path: Path, elevation_from_horizontal: bool, dtype) -> Measurement
         elevation_unit = (
             "deg from the vertical (angles from the horizontal: --elevation-from-horizontal)"
         )
-    values = np.empty((len(records), len(LOG_COLUMNS)), dtype=np.float64)
-    previous_time = -math.inf
-    for r, (line, cells) in enumerate(records):
-        row = r + 1
-        if len(cells) > len(header):
-            raise LogError(
-                f"row {row} (line {line}): {len(cells)} cells but the header has {len(header)}"
-            )
-        for j, column in enumerate(LOG_COLUMNS):
-            k = index[column]
-            if k >= len(cells):
-                raise LogError(f"{_where(row, line, column)}: the row has only {len(cells)} cells")
-            values[r, j] = _parse_cell(
-                cells[k], row, line, column, optional=column in MEASUREMENT_COLUMNS
-            )
-        t, rng, brg, elev = values[r, :4].tolist()
-        if not t > previous_time:
-            raise LogError(
-                f"{_where(row, line, TIME)}: {t!r} is not after the previous row's "
-                f"{previous_time!r}; time must be strictly increasing"
-            )
-        previous_time = t
-        _check_range(rng, 0.0, math.inf, row, line, "range_m", "m", low_open=True)
-        _check_range(brg, *_BEARING_RANGE, row, line, "bearing_deg", "deg")
-        _check_range(elev, *elevation_range, row, line, "elevation_deg", elevation_unit)
-
-    complete = np.all(np.isfinite(values[:, 1:4]), axis=1)
-    if int(complete.sum()) < 2:
+    checker = _RowChecker(
+        limits, elevation_range, elevation_unit, float32, elevation_from_horizontal
+    )
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        reader = csv.reader(fh)
+        header_cells = None
+        header_line = 0
+        columns = None
+        rows = 0
+        block_lines: list[int] = []
+        block_values: list[list[float]] = []
+        previous_line = 0
+        while True:
+            start = previous_line + 1
+            try:
+                cells = next(reader)
+            except StopIteration:
+                break
+            except csv.Error as err:
+                raise LogError(
+                    f"line {start}: malformed CSV ({_quote(str(err))[1:-1]}); "
+                    f"unterminated quote from line {start}?"
+                ) from None
+            line = reader.line_num
+            previous_line = line
+            if not cells:
+                continue
+            if line != start:
+                raise LogError(
+                    f"line {start}: unterminated quote from line {start} (a quoted cell runs "
+                    f"to line {line}); cells must not span lines"
+                )
+            c0 = cells[0]
+            if not c0 or c0[0] in " \t#":  # (cheap test first: most rows start with a digit)
+                s0 = c0.lstrip()
+                if s0.startswith("#") or (not s0 and all(c.strip() == "" for c in cells)):
+                    continue
+            if header_cells is None:
+                header_cells = [c.strip().lower() for c in cells]
+                header_line = line
+                columns = _header_index(header_cells, header_line)
+                width = len(header_cells)
+                last_column = max(columns)
+                continue
+            rows += 1
+            if len(cells) > width:
+                raise LogError(
+                    f"row {rows} (line {line}): {len(cells)} cells but the header has {width}"
+                )
+            if len(cells) <= last_column:
+                for column, k in zip(LOG_COLUMNS, columns, strict=True):
+                    if k >= len(cells):
+                        raise LogError(
+                            f"{_where(rows, line, column)}: the row has only {len(cells)} cells"
+                        )
+            try:
+                values = [float(cells[k]) for k in columns]
+                total = sum(values)
+                fast = total - total == 0.0  # all finite (NaN and inf take the slow path)
+            except ValueError:
+                fast = False
+            if not fast:  # empty, missing, non-numeric or non-finite cells: exact messages
+                values = [
+                    _parse_cell(cells[k], rows, line, c, optional=c in MEASUREMENT_COLUMNS)
+                    for c, k in zip(LOG_COLUMNS, columns, strict=True)
+                ]
+            block_values.append(values)
+            block_lines.append(line)
+            if len(block_values) == chunk_rows:
+                yield checker.chunk(rows - len(block_values) + 1, block_lines, block_values)
+                block_lines, block_values = [], []
+        if header_cells is None:
+            raise LogError(f"no header line; required columns: {', '.join(LOG_COLUMNS)}")
+        if block_values:
+            final = checker.chunk(rows - len(block_values) + 1, block_lines, block_values)
+        else:
+            final = None
+    if rows < 3:
         raise LogError(
-            f"{int(complete.sum())} complete row(s) (range_m, bearing_deg and "
+            f"{rows} data row(s); at least 3 are needed (the filter initialises "
+            "from two complete rows and updates from the third)"
+        )
+    if checker.complete < 2:
+        raise LogError(
+            f"{checker.complete} complete row(s) (range_m, bearing_deg and "
             "elevation_deg all present); at least 2 are needed to initialise the filter"
         )
+    if final is not None:
+        yield final
 
-    elevation_deg = values[:, 3]
-    if elevation_from_horizontal:
-        elevation_deg = 90.0 - elevation_deg
-    bearing = np.deg2rad(values[:, 2])
-    bearing = bearing - 2.0 * np.pi * np.round(bearing / (2.0 * np.pi))
-    bearing = np.where(bearing <= -np.pi, bearing + 2.0 * np.pi, bearing)
-    z = np.stack([values[:, 1], bearing, np.deg2rad(elevation_deg)], axis=-1)
-    dtype = dtype or jnp.result_type(float)
-    return Measurements(
-        time=jnp.asarray(values[:, 0], dtype=dtype),
-        z=jnp.asarray(z, dtype=dtype),
-        observer_position=jnp.asarray(values[:, 4:7], dtype=dtype),
-    )
+
+class _RowChecker:
+    """Validates blocks of parsed rows (vectorised), carrying the previous row across blocks.
+
+    The first bad row of a block is then re-checked cell by cell, so that the message (and the
+    order of the checks) is the same whatever the block boundaries.
+    """
+
+    def __init__(self, limits, elevation_range, elevation_unit, float32, from_horizontal):
+        self.limits = limits
+        self.elevation_range = elevation_range
+        self.elevation_unit = elevation_unit
+        self.float32 = float32
+        self.from_horizontal = from_horizontal
+        self.previous_time = -math.inf
+        self.origin = None
+        self.previous_time32 = -math.inf
+        self.complete = 0
+
+    def chunk(self, first_row: int, lines, values) -> LogChunk:
+        v = np.asarray(values, dtype=np.float64)
+        t = v[:, 0]
+        previous = np.concatenate([[self.previous_time], t[:-1]])
+        step = t - previous
+        lo_r, hi_r = self.limits.range_m
+        lo_s, hi_s = self.limits.time_step_s
+        lo_e, hi_e = self.elevation_range
+        rng, brg, elev = v[:, 1], v[:, 2], v[:, 3]
+        with np.errstate(invalid="ignore"):
+            bad = np.isinf(v).any(axis=1) | np.isnan(v[:, [0, 4, 5, 6]]).any(axis=1)
+            bad |= ~(step > 0)
+            first = np.isinf(previous)
+            bad |= ~first & ((step < lo_s) | (step > hi_s))
+            bad |= (rng < lo_r) | (rng > hi_r)
+            bad |= (brg < _BEARING_RANGE[0]) | (brg > _BEARING_RANGE[1])
+            bad |= (elev < lo_e) | (elev > hi_e)
+            bad |= (np.abs(v[:, 4:7]) > self.limits.observer_m).any(axis=1)
+        if self.origin is None:
+            self.origin = float(t[0])
+        t32 = None
+        if self.float32:
+            # The filter sees float32 steps of the recentred times: they must stay positive
+            # and within 0.1 % of the true steps (epoch times are recentred first, in float64).
+            t32 = (t - self.origin).astype(np.float32)
+            step32 = np.diff(np.concatenate([[self.previous_time32], t32]).astype(np.float64))
+            with np.errstate(invalid="ignore"):
+                off = np.abs(step32 - step) > _FLOAT32_STEP_TOLERANCE * np.abs(step)
+            bad |= ~(step32 > 0) | (~first & off)
+        if bad.any():
+            i = int(np.argmax(bad))
+            self._explain(first_row + i, lines[i], v[i], float(previous[i]), t32, i)
+            raise AssertionError("unreachable: a bad row without a message")  # pragma: no cover
+        self.previous_time = float(t[-1])
+        if t32 is not None:
+            self.previous_time32 = float(t32[-1])
+        self.complete += int(np.isfinite(v[:, 1:4]).all(axis=1).sum())
+        elevation_deg = v[:, 3]
+        if self.from_horizontal:
+            elevation_deg = 90.0 - elevation_deg
+        bearing = np.deg2rad(brg)
+        bearing = bearing - 2.0 * np.pi * np.round(bearing / (2.0 * np.pi))
+        bearing = np.where(bearing <= -np.pi, bearing + 2.0 * np.pi, bearing)
+        return LogChunk(
+            first_row=first_row,
+            line=np.asarray(lines, dtype=np.int64),
+            time=t,
+            z=np.stack([rng, bearing, np.deg2rad(elevation_deg)], axis=-1),
+            observer_position=v[:, 4:7],
+        )
+
+    def _explain(self, row, line, v, previous, t32, i):
+        """Raise the message for one bad row, checks in column order."""
+        for j, column in enumerate(LOG_COLUMNS):  # (the parser refuses these first)
+            x = float(v[j])
+            if math.isinf(x) or (math.isnan(x) and column not in MEASUREMENT_COLUMNS):
+                raise LogError(f"{_where(row, line, column)}: {x!r} is not a finite number")
+        t = float(v[0])
+        if not t > previous:
+            raise LogError(
+                f"{_where(row, line, TIME)}: {t!r} is not after the previous row's "
+                f"{previous!r}; time must be strictly increasing"
+            )
+        lo_s, hi_s = self.limits.time_step_s
+        step = t - previous
+        if not math.isinf(previous) and (step < lo_s or step > hi_s):
+            raise LogError(
+                f"{_where(row, line, TIME)}: time step {step:g} s from the previous row is out "
+                f"of range: allowed [{lo_s:g}, {hi_s:g}] s"
+                + (" in float32 (float64 allows more)" if self.float32 else "")
+            )
+        unit_r = "m" + (" in float32 (float64 allows more)" if self.float32 else "")
+        _check_range(float(v[1]), *self.limits.range_m, row, line, "range_m", unit_r)
+        _check_range(float(v[2]), *_BEARING_RANGE, row, line, "bearing_deg", "deg")
+        _check_range(float(v[3]), *self.elevation_range, row, line, "elevation_deg",
+                     self.elevation_unit)  # fmt: skip
+        for j, column in enumerate(OBSERVER_COLUMNS):
+            bound = self.limits.observer_m
+            _check_range(float(v[4 + j]), -bound, bound, row, line, column, "m")
+        if t32 is not None:
+            raise LogError(
+                f"{_where(row, line, TIME)}: {t!r} is {t - self.origin:.17g} s after the first "
+                f"row, where float32 cannot hold the step {step:g} s from the previous row "
+                f"to {100 * _FLOAT32_STEP_TOLERANCE:g} %; use --dtype float64"
+            )
 
 
 def shift_origin(measurements: Measurements, dtype=None) -> Measurements:
@@ -356,7 +699,8 @@ def shift_origin(measurements: Measurements, dtype=None) -> Measurements:
     The filter uses only time differences and observer displacements (its state is relative),
     so its output is unchanged, but float32 keeps its resolution on epoch times and large
     navigation coordinates. The shift is done in float64 (numpy), then cast to ``dtype``
-    (default: the input's dtype).
+    (default: the input's dtype). The input must still hold the differences: float64 (or
+    :func:`read_log` with ``recentre=True``); a float32 input has already lost them.
     """
     t = np.asarray(measurements.time, dtype=np.float64)
     obs = np.asarray(measurements.observer_position, dtype=np.float64)
@@ -393,6 +737,26 @@ def write_log(path, measurements: Measurements, *, elevation_from_horizontal: bo
 # Track output
 
 
+def _angles(x):
+    # Op by op, not under jit: a fused computation rounds differently (range by an ulp), and
+    # the written track must not depend on how it was computed.
+    v, r = x[:, :3], x[:, 3:]
+    rng, brg, elev = geometry.cartesian_to_polar(r)
+    return geometry.wrap_to_2pi(geometry.course(v)), rng, geometry.wrap_to_2pi(brg), elev
+
+
+def _track_angles(x):
+    """Course, range, bearing, elevation (rad) of ``x (T, 6)`` float64, as numpy float64.
+
+    Rows are padded to a power of two (at least 256): each array operation compiles once per
+    shape, so a stream of chunks and its shorter last chunk compile at most twice.
+    """
+    T = x.shape[0]
+    size = max(256, 1 << max(T - 1, 0).bit_length())
+    padded = np.concatenate([x, np.ones((size - T, x.shape[1]), x.dtype)]) if size > T else x
+    return tuple(np.asarray(a, dtype=np.float64)[:T] for a in _angles(padded))
+
+
 def track_table(measurements: Measurements, estimates: Estimates, info: StepInfo) -> np.ndarray:
     """Per-sample track table ``(T, len(TRACK_COLUMNS))`` float64, NaN = empty cell.
 
@@ -403,9 +767,9 @@ def track_table(measurements: Measurements, estimates: Estimates, info: StepInfo
     init = np.asarray(info.initialised, dtype=bool)
     fused = np.asarray(info.fused, dtype=bool)
     v, r = x[:, :3], x[:, 3:]
-    course = np.rad2deg(np.asarray(geometry.wrap_to_2pi(geometry.course(v)), dtype=np.float64))
-    rng, brg, elev = geometry.cartesian_to_polar(r)
-    brg = np.rad2deg(np.asarray(geometry.wrap_to_2pi(brg), dtype=np.float64))
+    course, rng, brg, elev = _track_angles(x)
+    course = np.rad2deg(course)
+    brg = np.rad2deg(brg)
     # Rounding can put 359.99999999999997 at 360.0 after the degree conversion.
     course = np.where(course >= 360.0, course - 360.0, course)
     brg = np.where(brg >= 360.0, brg - 360.0, brg)
@@ -437,32 +801,56 @@ def track_table(measurements: Measurements, estimates: Estimates, info: StepInfo
     )
 
 
+def format_track_rows(time, table, dtype, time_dtype=np.float64) -> str:
+    """CSV text (no header) of track rows: ``time (n,)`` and :func:`track_table` ``(n, 22)``.
+
+    Floats as the module docstring says (``repr`` of float64, 9 significant digits for a
+    float32 ``dtype``; ``time`` by ``time_dtype``); non-finite cells empty; the fused flag
+    and a hard gate as integers.
+    """
+
+    def column(values, kind):
+        values = np.asarray(values, dtype=np.float64)
+        fmt = "{:.9g}".format if np.dtype(kind) == np.float32 else repr
+        cells = list(map(fmt, values.tolist()))  # map, not a lambda per cell: 2e7 cells/1e6 rows
+        for i in np.flatnonzero(~np.isfinite(values)).tolist():
+            cells[i] = ""
+        return cells
+
+    table = np.asarray(table, dtype=np.float64)
+    if table.shape[0] == 0:
+        return ""
+    fused, maneuver = TRACK_COLUMNS.index("fused"), TRACK_COLUMNS.index("maneuver")
+    out = [column(time, time_dtype)]
+    for j in range(1, len(TRACK_COLUMNS)):
+        if j == fused:
+            out.append(["1" if v else "0" for v in table[:, j].tolist()])
+        elif j == maneuver:
+            gate = table[:, j]
+            cells = column(gate, dtype)
+            for i in np.flatnonzero((gate == 0.0) | (gate == 1.0)).tolist():
+                cells[i] = str(int(gate[i]))
+            out.append(cells)
+        else:
+            out.append(column(table[:, j], dtype))
+    return "\n".join(map(",".join, zip(*out, strict=True))) + "\n"
+
+
 def write_track(path, measurements: Measurements, estimates: Estimates, info: StepInfo):
     """Write the per-sample track CSV (columns :data:`TRACK_COLUMNS`), atomically.
 
     Args:
-        path: output CSV.
-        measurements: the log the filter ran on (its ``time`` is written).
+        path: output CSV (checked by :func:`check_output_path`).
+        measurements: the log the filter ran on (its ``time`` is written, formatted by its
+            dtype: pass the float64 times as read to keep epoch times exact).
         estimates: ``run_filter`` estimates, ``x (T, 6)``, ``P (T, 6, 6)``.
         info: ``run_filter`` step info.
     """
     table = track_table(measurements, estimates, info)
-    fmt = _formatter(estimates.x.dtype)
-    time_fmt = _formatter(measurements.time.dtype)
-    flag_cols = {TRACK_COLUMNS.index("fused")}
-    maneuver = TRACK_COLUMNS.index("maneuver")
-
-    def cells(row):
-        out = [time_fmt(row[0])]
-        for j in range(1, len(row)):
-            v = row[j]
-            if j in flag_cols or (j == maneuver and v in (0.0, 1.0)):
-                out.append(str(int(v)))
-            else:
-                out.append(fmt(v))
-        return out
-
-    atomic_write_text(path, _csv_text(TRACK_COLUMNS, (cells(r) for r in table.tolist())))
+    text = format_track_rows(
+        measurements.time, table, estimates.x.dtype, time_dtype=measurements.time.dtype
+    )
+    atomic_write_text(path, ",".join(TRACK_COLUMNS) + "\n" + text)
 
 
 # --------------------------------------------------------------------------------------------
@@ -606,15 +994,16 @@ def params_from_dict(
     return filt, params
 
 
-def save_params(path, filter, params, extra: dict | None = None):
-    """Write a parameter JSON (atomic); ``extra`` top-level keys are added via
-    :func:`to_jsonable` and ignored by :func:`load_params`."""
+def save_params(path, filter, params, extra: dict | None = None, *, inputs=()):
+    """Write a parameter JSON (atomic, :func:`atomic_write_text`; ``inputs``: files it must not
+    replace); ``extra`` top-level keys are added via :func:`to_jsonable` and ignored by
+    :func:`load_params`."""
     data = params_to_dict(filter, params)
     for key, value in (extra or {}).items():
         if key in data:
             raise ValueError(f"extra key {key!r} clashes with the parameter sections")
         data[key] = to_jsonable(value)
-    atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
+    atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n", inputs=inputs)
 
 
 def _read_json(path: Path, what: str):
@@ -626,7 +1015,7 @@ def _read_json(path: Path, what: str):
         return json.loads(text)
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
-    except (ValueError, OverflowError) as err:  # e.g. an integer beyond the digit limit
+    except (ValueError, OverflowError, RecursionError) as err:  # e.g. a 5000-digit integer
         raise ValueError(f"{path}: {what}: {str(err)[:200]}") from None
 
 

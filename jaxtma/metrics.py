@@ -6,10 +6,15 @@ Definitions (README, "Conventions"; the paper's section 4):
   courses), speed error ``| |v_hat| - |v| |`` (3-D speed) and elevation error (wrapped
   difference of the elevation of the estimated and true relative positions). Radians, m/s.
 * Acceptance bounds: course 3 deg, speed 1 m/s, elevation 1 deg (:data:`BOUNDS`, radians).
+* A non-finite error (a NaN or infinite estimate) is a violation: ``NaN > bound`` is False, so
+  the test is ``not (error <= bound)``, and a run whose estimates go non-finite is censored,
+  never reported converged.
 * Counted samples ``k0 .. K`` (sample numbers from 1; ``K`` the last). The convergence sample
   is the last violating sample + 1, or ``k0`` if none violates. If ``K`` violates the run is
   censored: ``converged`` is False and the returned sample (``K + 1``) must not be reported as
-  a number. The total uses the union of the three violations.
+  a number. A run with no counted sample at all (``k0 > K``: a manoeuvre onset after the last
+  sample) is censored too: nothing was observed from which it could have converged. The total
+  uses the union of the three violations.
 * Convergence delay = convergence sample - k0.
 * Soft convergence time: with per-sample violation probabilities ``p_k``,
   ``T = k0 + sum_{k>=k0} (1 - prod_{j>=k} (1 - p_j))``, computed in log space from violation
@@ -79,9 +84,11 @@ def errors(true_state, estimated_state) -> Errors:
 
 
 def violations(err: Errors, bounds=BOUNDS):
-    """``(T, 3)`` bool: the error of each quantity exceeds its bound."""
+    """``(T, 3)`` bool: the error of each quantity exceeds its bound, or is not finite."""
+    # ``not (e <= b)`` rather than ``e > b``: a NaN error must count as a violation.
     return jnp.stack(
-        [err.course > bounds[0], err.speed > bounds[1], err.elevation > bounds[2]], axis=-1
+        [~(err.course <= bounds[0]), ~(err.speed <= bounds[1]), ~(err.elevation <= bounds[2])],
+        axis=-1,
     )
 
 
@@ -93,14 +100,15 @@ def convergence_sample(violated, k0):
         k0: first counted sample number (scalar int, traced is fine).
 
     Returns:
-        ``(sample, converged)``: int32 absolute sample number (``T + 1`` if censored) and bool.
+        ``(sample, converged)``: int32 absolute sample number (``T + 1`` if censored by a
+        violation at ``T``; ``k0`` if ``k0 > T``) and bool (False in both censored cases).
     """
     T = violated.shape[-1]
     samples = jnp.arange(1, T + 1, dtype=jnp.int32)
     counted = violated & (samples >= k0)
     last = jnp.max(jnp.where(counted, samples, 0), axis=-1)
     sample = jnp.where(last > 0, last + 1, jnp.asarray(k0, jnp.int32))
-    return sample.astype(jnp.int32), ~counted[..., -1]
+    return sample.astype(jnp.int32), ~counted[..., -1] & (jnp.asarray(k0) <= T)
 
 
 def convergence(err: Errors, k0, bounds=BOUNDS) -> Convergence:

@@ -12,6 +12,10 @@ Choices:
 * Percentiles of convergence samples treat censored runs as +infinity; a percentile that
   depends on a censored run is ``None`` (JSON ``null``), see
   :func:`jaxtma.stats.censored_percentile`.
+* Errors exist only where an estimate does: the single run's errors and the Monte Carlo
+  per-sample error percentiles (the figures' median and band) are NaN before initialisation
+  (sample 1), and a percentile at a sample counts only the runs initialised there. The
+  convergence tables are unaffected (they count from sample 3).
 * The experiment receives a filter value and runs its readable per-trajectory ``run`` under
   ``vmap`` (the reference path), whatever batched kernel the filter has, so the tables are
   reproducible bit for bit at a seed.
@@ -20,6 +24,7 @@ Choices:
 from __future__ import annotations
 
 import time
+import warnings
 from functools import partial
 from typing import NamedTuple
 
@@ -55,13 +60,13 @@ class ScenarioResult(NamedTuple):
     onset: int | None
     single_sample: np.ndarray  # (4,) int
     single_converged: np.ndarray  # (4,) bool
-    single_errors: np.ndarray  # (T, 3) course deg, speed m/s, elevation deg
+    single_errors: np.ndarray  # (T, 3) course deg, speed m/s, elevation deg; NaN before init
     single_truth: scenario_lib.Truth
     single_estimate: np.ndarray  # (T, 6)
     single_initialised: np.ndarray  # (T,)
     mc_sample: np.ndarray  # (N, 4)
     mc_converged: np.ndarray  # (N, 4)
-    mc_error_percentiles: np.ndarray  # (3 [5, 50, 95], T, 3)
+    mc_error_percentiles: np.ndarray  # (3 [5, 50, 95], T, 3); over initialised runs, NaN if none
     mc_gate_fraction: float
     mc_repairs: int
     mc_nonfinite: int
@@ -94,10 +99,10 @@ def _single_run(filter, key, scen, params, num_samples):
 def _mc_block(filter, keys, scen, params, num_samples):
     # Scenario and params are traced: both scenarios share one compiled block.
     def one(key):
-        res, (truth, _, est, _) = base.simulate_and_summarise(
+        res, (truth, _, est, info) = base.simulate_and_summarise(
             filter, key, scen, params, num_samples, return_history=True
         )
-        return res, metrics.errors(truth.state, est.x)
+        return res, metrics.errors(truth.state, est.x), info.initialised
 
     return jax.vmap(one)(keys)
 
@@ -135,21 +140,34 @@ def reproduce_scenario(
         filter, jax.random.fold_in(key, 0), scen, params, num_samples
     )
     single_err = metrics.errors(truth.state, est.x)
+    single_errors = _errors_user_units(single_err)
+    # No estimate exists before initialisation (sample 1): no error there, in any figure.
+    single_errors[~np.asarray(info.initialised)] = np.nan
 
     mc_base = jax.random.fold_in(key, 1)
-    summaries, errs = [], []
+    summaries, errs, inits = [], [], []
     block_size = max(1, min(block_size, runs))
     for first in range(0, runs, block_size):
         count = min(block_size, runs - first)
         keys = montecarlo.trajectory_keys(mc_base, first, block_size)
-        res, err = _mc_block(filter, keys, scen, params, num_samples)
+        res, err, initialised = _mc_block(filter, keys, scen, params, num_samples)
         summaries.append(jax.tree_util.tree_map(lambda a, c=count: np.asarray(a)[:c], res))
         errs.append(_errors_user_units(err)[:count])
+        inits.append(np.asarray(initialised)[:count])
         if progress is not None:
             progress(first + count, runs)
     mc = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *summaries)
     errors_all = np.concatenate(errs)
+    initialised_all = np.concatenate(inits)
     pct = np.percentile(errors_all, [5, 50, 95], axis=0)
+    # Percentiles over the runs that have an estimate at each sample (NaN where none has):
+    # recomputed only for samples where some run has none, so the others stay as they were.
+    partial = ~initialised_all.all(axis=0)
+    if partial.any():
+        masked = np.where(initialised_all[:, partial, None], errors_all[:, partial], np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN samples (sample 1)
+            pct[:, partial] = np.nanpercentile(masked, [5, 50, 95], axis=0)
 
     onset, _ = scenario_lib.maneuver_window(scen)
     maneuvering = bool(scenario_lib.has_maneuver(scen))
@@ -159,7 +177,7 @@ def reproduce_scenario(
         onset=int(onset) if maneuvering else None,
         single_sample=np.asarray(single.convergence_sample),
         single_converged=np.asarray(single.converged),
-        single_errors=_errors_user_units(single_err),
+        single_errors=single_errors,
         single_truth=jax.tree_util.tree_map(np.asarray, truth),
         single_estimate=np.asarray(est.x),
         single_initialised=np.asarray(info.initialised),

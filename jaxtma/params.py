@@ -563,21 +563,44 @@ def make_params(
     sigma_bearing_deg: float | None = 0.33,
     sigma_elevation_deg: float | None = 0.33,
     dtype=None,
+    filter=None,
 ) -> FilterParams:
     """Validated :class:`FilterParams` from user units (degrees for angle noise).
 
     ``threshold`` defaults to the ``threshold_probability`` chi-square quantile of
-    ``window * m`` dof for ``detector`` (m = 3 full, 1 bearing-only). Prefer
-    ``UKF(detector=...).make_params(...)``, whose threshold follows the filter itself.
+    ``window * m`` dof for the detector (m = 3 full, 1 bearing-only): that of ``filter`` (a
+    UKF or EKF value, or a :class:`FilterConfig`) if given, else of ``detector`` and
+    ``window``. The threshold is a number in the result: params built for one detector and run
+    with another keep it, so build them for the filter that runs them
+    (``make_params(filter=f)``, or ``f.make_params(...)``, whose threshold follows ``f``).
 
     Raises:
-        ValueError: naming the field and its allowed range.
+        ValueError: naming the field and its allowed range; or if ``detector`` or ``window``
+            is given with a ``filter`` whose own differs.
     """
     from jaxtma import detect
 
+    if filter is not None:
+        if not isinstance(filter, FilterConfig):
+            raise ValueError(
+                f"filter = {type(filter).__name__}: allowed a UKF or EKF value or a FilterConfig "
+                "(the IMM has no threshold: IMM().make_params)"
+            )
+        for name, given, default in (("detector", detector, "full"), ("window", window, 5)):
+            own = getattr(filter, name)
+            if given != default and given != own:
+                raise ValueError(
+                    f"{name} = {given!r} contradicts filter.{name} = {own!r}: give one of them"
+                )
+        detector, window = filter.detector, filter.window
     config = FilterConfig(detector=detector, window=window).validate()
     if threshold is None:
-        threshold = detect.default_threshold(config.detector, threshold_probability, config.window)
+        try:
+            threshold = detect.default_threshold(
+                config.detector, threshold_probability, config.window
+            )
+        except ValueError as err:
+            raise ValueError(f"threshold_{err}") from None
     values = dict(
         fudge=fudge,
         threshold=threshold,

@@ -227,7 +227,13 @@ def gate_figure(mean_gates, title: str = "", path=None):
 
 
 def save(fig, path):
-    """Write ``fig`` to ``path`` as PNG and close it."""
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    """Write ``fig`` to ``path`` as PNG (atomically, :func:`jaxtma.io.atomic_writer`) and
+    close it."""
+    from jaxtma import io
+
+    try:
+        with io.atomic_writer(path, binary=True) as fh:
+            fig.savefig(fh, format="png", dpi=110)
+    finally:
+        plt.close(fig)
     return path

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtma import geometry
+from jaxtma.params import check_int
 
 __all__ = [
     "Scenario",
@@ -348,10 +349,15 @@ def maneuver_window(scenario: Scenario):
         when there is no manoeuvre.
     """
 
+    dtype = jnp.result_type(scenario.dt)
+
     def steps(delta, rate):
         dur = jnp.where(rate > 0, jnp.abs(delta) / jnp.where(rate > 0, rate, 1) / scenario.dt, 0)
-        # A tiny tolerance keeps exact multiples (35/3 is not one) from rounding up a step.
-        return jnp.ceil(dur - 1e-9).astype(jnp.int32)
+        # A tolerance keeps exact multiples (35/3 is not one) from rounding up a step: 1e-9 in
+        # float64; in float32 (resolution 1.2e-7, several roundings in delta / rate / dt) 1e-5
+        # relative, so a turn of 30 deg at 3 deg/s ends after 10 steps in both.
+        tol = 1e-9 if dtype == jnp.float64 else 1e-5 * jnp.maximum(dur, 1.0)
+        return jnp.ceil(dur - tol).astype(jnp.int32)
 
     n = jnp.maximum(
         jnp.maximum(
@@ -382,7 +388,11 @@ def simulate(key: jax.Array, scenario: Scenario, num_samples: int) -> tuple[Trut
 
     Returns:
         ``(Truth, Measurements)`` with leading axis ``T``.
+
+    Raises:
+        ValueError: if ``num_samples`` is not an integer >= 1 (before anything is traced).
     """
+    num_samples = check_int("num_samples", num_samples, 1)
     dtype = scenario.dt.dtype
     dt = scenario.dt
     samples = jnp.arange(1, num_samples + 1, dtype=jnp.int32)

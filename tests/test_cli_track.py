@@ -16,7 +16,7 @@ import pytest
 from jaxtma import cli, geometry, io, scenario
 from jaxtma import params as params_lib
 from jaxtma.cli import track as cli_track
-from jaxtma.filters import UKF, ukf
+from jaxtma.filters import UKF, base, ukf
 from jaxtma.params import FilterConfig
 from jaxtma.scenario import Measurements
 
@@ -184,11 +184,12 @@ def test_params_file_and_flags(tmp_path, sim, monkeypatch):
     class Stop(Exception):
         pass
 
-    def spy(filt, params, measurements):
-        seen.update(params=params, config=filt, dtype=measurements.z.dtype)
+    def spy(filt, params, chunks, chunk_length):
+        seen.update(params=params, config=filt, dtype=next(iter(chunks)).z.dtype)
         raise Stop
+        yield  # a generator, as stream_filter
 
-    monkeypatch.setattr(cli_track, "_jitted_run", lambda: spy)
+    monkeypatch.setattr(base, "stream_filter", spy)
     out2 = tmp_path / "never.csv"
     with pytest.raises(Stop):
         cli.main(

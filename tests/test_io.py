@@ -150,7 +150,7 @@ def _bad_cases():
         ),
         "negative range": (
             [HEADER, rep(r[0], "range_m", "-3"), *r[1:]],
-            r"row 1 \(line 2\), column range_m: -3.0 is out of range: allowed \(0, inf\) m",
+            r"row 1 \(line 2\), column range_m: -3.0 is out of range: allowed \[1, 1e\+06\] m",
         ),
         "zero range": (
             [HEADER, r[0], rep(r[1], "range_m", "0"), *r[2:]],

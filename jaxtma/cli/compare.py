@@ -14,6 +14,7 @@ import json
 import sys
 
 from jaxtma.cli import options
+from jaxtma.params import _short
 
 FILTER_NAMES = ("ukf-full", "ukf-bearing", "ekf", "imm", "tuned")
 DEFAULT_FILTERS = ("ukf-full", "ukf-bearing", "ekf", "imm")
@@ -30,9 +31,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default="paper",
         help="scenario family of the third case (default paper)",
     )
-    parser.add_argument("--json", dest="json_path", default=None, help="write results as JSON")
-    parser.add_argument("--out", default=None, help="folder for figures (none if omitted)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument(
+        "--json",
+        dest="json_path",
+        default=None,
+        help="write results as JSON (an existing file is replaced atomically; its folder must "
+        "exist, or be --out)",
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        help="folder for figures (none if omitted; created if missing; figures replaced)",
+    )
+    options.add_seed_argument(parser)
     parser.add_argument(
         "--at",
         default=",".join(map(str, compare.DEFAULT_AT)),
@@ -60,7 +71,13 @@ def _validate(args):
     try:
         at = sorted({int(s) for s in args.at.split(",") if s.strip()})
     except ValueError:
-        raise ValueError(f"--at = {args.at!r}: allowed comma-separated sample numbers") from None
+        raise ValueError(
+            f"--at = {_short(args.at)}: allowed comma-separated sample numbers"
+        ) from None
+    if not at or at[0] < 1 or at[-1] > args.samples:
+        raise ValueError(
+            f"--at = {_short(args.at)}: allowed sample numbers in [1, --samples = {args.samples}]"
+        )
     tuned_given = args.params is not None or args.preset is not None
     if args.filters is None:
         filters = DEFAULT_FILTERS + (("tuned",) if tuned_given else ())
@@ -68,7 +85,9 @@ def _validate(args):
         filters = tuple(f.strip() for f in args.filters.split(",") if f.strip())
     for f in filters:
         if f not in FILTER_NAMES:
-            raise ValueError(f"--filters: unknown filter {f!r}; allowed {', '.join(FILTER_NAMES)}")
+            raise ValueError(
+                f"--filters: unknown filter {_short(f)}; allowed {', '.join(FILTER_NAMES)}"
+            )
     if "tuned" in filters and not tuned_given:
         raise ValueError("--filters tuned needs its settings: give --params FILE or --preset NAME")
     if not filters:
@@ -80,7 +99,9 @@ def _validate(args):
     )
     for c in cases:
         if c not in compare.CASES:
-            raise ValueError(f"--cases: unknown case {c!r}; allowed {', '.join(compare.CASES)}")
+            raise ValueError(
+                f"--cases: unknown case {_short(c)}; allowed {', '.join(compare.CASES)}"
+            )
     return at, filters, cases
 
 
@@ -107,7 +128,13 @@ def _rows(names, args, dtype):
 def main(args) -> int:
     try:
         at, filter_names, cases = _validate(args)
-    except ValueError as err:
+        if args.out is not None:
+            options.check_output_folder(args.out, "--out")
+        if args.json_path:
+            options.check_output_file(
+                args.json_path, "--json", inputs=[args.params], created_folder=args.out
+            )
+    except (ValueError, OSError) as err:
         print(f"jaxtma compare: {err}", file=sys.stderr)
         return 2
 
@@ -140,8 +167,15 @@ def main(args) -> int:
     print(text)
     print(f"total {report['seconds_total']:.1f} s", file=sys.stderr)
     if args.json_path:
-        io.atomic_write_text(
-            args.json_path, json.dumps(io.to_jsonable(report), indent=1, allow_nan=False) + "\n"
-        )
+        try:
+            io.atomic_write_text(
+                args.json_path,
+                json.dumps(io.to_jsonable(report), indent=1, allow_nan=False) + "\n",
+                inputs=[args.params],
+                flag="--json",
+            )
+        except (ValueError, OSError) as err:
+            print(f"jaxtma compare: cannot write {args.json_path}: {err}", file=sys.stderr)
+            return 2
         print(f"wrote {args.json_path}", file=sys.stderr)
     return 0

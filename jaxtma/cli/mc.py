@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from jaxtma.cli import options
+from jaxtma.params import _short
 
 FAMILY_NAMES = ("paper", "broad", "scenario1", "scenario2")
 
@@ -53,7 +54,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--bank-file", default=None, help="JSON list of filter settings (user units)"
     )
     options.add_filter_arguments(parser)
-    parser.add_argument("--seed", type=int, default=0, help="base PRNG seed (default 0)")
+    options.add_seed_argument(parser, "base PRNG seed")
     parser.add_argument(
         "--block-size",
         type=int,
@@ -66,7 +67,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="run the vmapped readable filter, not the UKF's batch-last kernel",
     )
     parser.add_argument("--dtype", default="float64", choices=("float64", "float32"))
-    parser.add_argument("--json", default=None, help="write the summary as JSON to this path")
+    parser.add_argument(
+        "--json",
+        default=None,
+        help="write the summary as JSON to this path (its folder must exist; an existing "
+        "file is replaced atomically)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -77,26 +83,33 @@ def _parse_grid(text: str) -> dict:
         if not part:
             continue
         if "=" not in part:
-            raise ValueError(f"--bank: {part!r} is not field=v1,v2,...")
+            raise ValueError(f"--bank: {_short(part)} is not field=v1,v2,...")
         name, values = (s.strip() for s in part.split("=", 1))
         if name in grid:
-            raise ValueError(f"--bank: field {name!r} given twice")
+            raise ValueError(f"--bank: field {_short(name)} given twice")
         try:
             grid[name] = [float(v) for v in values.split(",") if v.strip()]
         except ValueError:
-            raise ValueError(f"--bank: {name}: values must be numbers, got {values!r}") from None
+            raise ValueError(
+                f"--bank: {_short(name)}: values must be numbers, got {_short(values)}"
+            ) from None
         if not grid[name]:
-            raise ValueError(f"--bank: field {name!r} has no values")
+            raise ValueError(f"--bank: field {_short(name)} has no values")
     if not grid:
         raise ValueError("--bank is empty")
     return grid
 
 
 def _read_bank_file(path: str) -> list:
+    from jaxtma import io
+
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"--bank-file {path}: is a folder, not a JSON file")
     try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"--bank-file {path}: not valid JSON ({err})") from None
+        data = io._read_json(p, "cannot read the bank")
+    except ValueError as err:
+        raise ValueError(f"--bank-file {err}") from None
     if isinstance(data, dict) and "bank" in data:
         data = data["bank"]
     if not isinstance(data, list) or not data:
@@ -171,14 +184,14 @@ def _validate(args) -> None:
         raise ValueError(f"--maneuver-fraction = {args.maneuver_fraction}: allowed [0, 1]")
     if args.bank is not None and args.bank_file is not None:
         raise ValueError("--bank and --bank-file are exclusive: give one")
-    if args.seed < 0:
-        raise ValueError(f"--seed = {args.seed}: allowed integer >= 0")
 
 
 def main(args) -> int:
     try:
         _validate(args)
-    except ValueError as err:
+        if args.json is not None:
+            options.check_output_file(args.json, "--json", inputs=[args.params, args.bank_file])
+    except (ValueError, OSError) as err:
         print(f"jaxtma mc: error: {err}", file=sys.stderr)
         return 2
 
@@ -188,7 +201,7 @@ def main(args) -> int:
         jax.config.update("jax_enable_x64", True)  # the CLI chooses; the library never does
     import jax.numpy as jnp
 
-    from jaxtma import families, montecarlo
+    from jaxtma import families, io, montecarlo
     from jaxtma import params as params_lib
     from jaxtma.filters import Vmapped
 
@@ -258,10 +271,13 @@ def main(args) -> int:
             "results": stats,
         }
         try:
-            path = Path(args.json)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-        except OSError as err:
+            io.atomic_write_text(
+                args.json,
+                json.dumps(payload, indent=2, allow_nan=False) + "\n",
+                inputs=[args.params, args.bank_file],
+                flag="--json",
+            )
+        except (OSError, ValueError) as err:
             print(f"jaxtma mc: error: cannot write {args.json}: {err}", file=sys.stderr)
             return 2
         print(f"wrote {args.json}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 from jaxtma.filters import FILTER_CLASSES
@@ -21,6 +22,11 @@ __all__ = [
     "filter_from_args",
     "EXIT_BAD_INPUT",
     "ensure_output_folder",
+    "SEED_RANGE",
+    "seed_value",
+    "add_seed_argument",
+    "check_output_folder",
+    "check_output_file",
 ]
 
 EXIT_BAD_INPUT = 2
@@ -154,3 +160,73 @@ def ensure_output_folder(path: str, flag: str) -> None:
     folder = Path(path).expanduser().resolve().parent
     if not folder.is_dir():
         raise ValueError(f"{flag} {path}: folder {folder} does not exist")
+
+
+#: Seeds are integers in ``[0, 2**32 - 1]`` in every command (a ``jax.random.PRNGKey`` seed).
+SEED_RANGE = (0, 2**32 - 1)
+
+
+def seed_value(text: str) -> int:
+    """``argparse`` type of ``--seed``: an integer in :data:`SEED_RANGE`."""
+    from jaxtma.params import _short
+
+    low, high = SEED_RANGE
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{_short(text)} is not an integer: allowed [{low}, {high}]"
+        ) from None
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"{_short(text)} is out of range: allowed [{low}, {high}]")
+    return value
+
+
+def add_seed_argument(parser: argparse.ArgumentParser, help: str = "random seed") -> None:
+    """``--seed`` with the one rule of every command (:data:`SEED_RANGE`, default 0)."""
+    low, high = SEED_RANGE
+    parser.add_argument(
+        "--seed", type=seed_value, default=0, help=f"{help}, integer [{low}, {high}] (default 0)"
+    )
+
+
+def check_output_folder(path: str, flag: str) -> Path:
+    """Check a folder the command will create (if missing) and write figures into.
+
+    Raises:
+        ValueError: if ``path`` is empty or names an existing file (not a folder).
+        OSError: if the nearest existing folder above it is not writable.
+    """
+    if not str(path).strip():
+        raise ValueError(f"{flag}: empty path; give a folder")
+    folder = Path(os.path.realpath(path))
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{flag} {path}: is a file, not a folder")
+    existing = folder
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"{flag} {path}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise PermissionError(f"{flag} {path}: folder {existing} is not writable")
+    return folder
+
+
+def check_output_file(path: str, flag: str, *, inputs=(), created_folder=None) -> None:
+    """:func:`jaxtma.io.check_output_path` of a file the command will write.
+
+    ``created_folder``: a folder the command creates before writing (its ``--out``); a file
+    directly inside it may name a folder that does not exist yet.
+
+    Raises:
+        ValueError, OSError: naming the flag (see :func:`jaxtma.io.check_output_path`).
+    """
+    from jaxtma import io
+
+    if created_folder is not None:
+        parent = Path(os.path.realpath(path)).parent
+        if parent == Path(os.path.realpath(created_folder)) and not parent.exists():
+            if str(path).endswith(("/", os.sep)):
+                raise ValueError(f"{flag} {path}: ends with '/'; give a file name, not a folder")
+            return
+    io.check_output_path(path, inputs=[p for p in inputs if p is not None], flag=flag)

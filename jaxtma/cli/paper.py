@@ -24,13 +24,23 @@ FIGURES = {
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    options.add_seed_argument(parser)
     parser.add_argument(
         "--runs", type=int, default=1000, help="Monte Carlo runs per scenario (default 1000)"
     )
     parser.add_argument("--samples", type=int, default=600, help="run length (default 600)")
-    parser.add_argument("--out", default="paper_out", help="output folder for figures")
-    parser.add_argument("--json", dest="json_path", default=None, help="write results as JSON")
+    parser.add_argument(
+        "--out",
+        default="paper_out",
+        help="output folder for figures (created if missing; existing figures are replaced)",
+    )
+    parser.add_argument(
+        "--json",
+        dest="json_path",
+        default=None,
+        help="write results as JSON (an existing file is replaced atomically; its folder must "
+        "exist, or be --out)",
+    )
     parser.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     options.add_filter_arguments(parser)
@@ -152,11 +162,23 @@ def main(args) -> int:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from jaxtma import paper
+    from jaxtma import io, paper
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     try:
+        figures = not args.no_figures
+        if figures:
+            options.check_output_folder(args.out, "--out")
+        if args.json_path:
+            options.check_output_file(
+                args.json_path,
+                "--json",
+                inputs=[args.params],
+                created_folder=args.out if figures else None,
+            )
         filt, params = options.filter_from_args(args, dtype)
+        if figures:
+            os.makedirs(args.out, exist_ok=True)
     except (OSError, ValueError) as exc:
         print(f"jaxtma paper: {exc}", file=sys.stderr)
         return 2
@@ -181,7 +203,6 @@ def main(args) -> int:
         print(format_table(record))
     written = []
     if not args.no_figures:
-        os.makedirs(args.out, exist_ok=True)
         for r in results:
             written += _figures(r, args.out, args.runs)
         print(f"\nfigures: {len(written)} PNG files in {args.out}/")
@@ -200,8 +221,13 @@ def main(args) -> int:
             "wall_time_s": round(time.perf_counter() - start, 2),
         }
         payload = {"scenarios": records, "config": config_record}
-        with open(args.json_path, "w") as fh:
-            json.dump(payload, fh, indent=2)
+        try:
+            io.atomic_write_text(
+                args.json_path, json.dumps(payload, indent=2), inputs=[args.params], flag="--json"
+            )
+        except (OSError, ValueError) as exc:
+            print(f"jaxtma paper: cannot write {args.json_path}: {exc}", file=sys.stderr)
+            return 2
         print(f"results: {args.json_path}")
     print(f"done in {time.perf_counter() - start:.1f} s", file=sys.stderr)
     return 0

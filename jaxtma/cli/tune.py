@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from jaxtma.cli import options
@@ -83,10 +84,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-soft-grid", action="store_true", help="skip the soft-loss grid (rank correlation)"
     )
-    parser.add_argument("--seed", type=int, default=0)
+    options.add_seed_argument(parser)
     options.add_filter_arguments(parser, flags=False)
-    parser.add_argument("--params-out", default="tuned.json", help="tuned settings (JSON)")
-    parser.add_argument("--json", default=None, help="full study (JSON)")
+    parser.add_argument(
+        "--params-out",
+        default="tuned.json",
+        help="tuned settings (JSON; default tuned.json; an existing file is replaced atomically)",
+    )
+    parser.add_argument(
+        "--json", default=None, help="full study (JSON; an existing file is replaced atomically)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -108,6 +115,11 @@ def main(args) -> int:
             gate_temperature=args.gate_temperature,
             horizon=args.horizon or None,
         ).validate()
+        options.check_output_file(args.params_out, "--params-out", inputs=[args.params])
+        if args.json:
+            options.check_output_file(args.json, "--json", inputs=[args.params])
+            if os.path.realpath(args.json) == os.path.realpath(args.params_out):
+                raise ValueError(f"--json {args.json}: is also --params-out; give two files")
         filt, base = options.filter_from_args(args, jnp.float64)
         family = families.by_name(
             args.family, args.samples, maneuver_fraction=args.maneuver_fraction
@@ -139,25 +151,35 @@ def main(args) -> int:
             soft_grid=not args.no_soft_grid,
             progress=not args.quiet,
         )
-    except ValueError as err:
+    except (ValueError, OSError) as err:
         print(f"jaxtma tune: error: {err}", file=sys.stderr)
         return 2
     report = result.report
     report["family"] = {"name": args.family, "maneuver_fraction": args.maneuver_fraction}
-    io.save_params(
-        args.params_out,
-        filt,
-        result.tuned.params,
-        extra={
-            "evaluation": {
-                "table": report["evaluation"],
-                "comparisons": report["comparisons"],
-                "compute_trajectory_steps": report["compute_trajectory_steps"],
-            }
-        },
-    )
-    if args.json:
-        io.atomic_write_text(args.json, json.dumps(io.to_jsonable(report), indent=2) + "\n")
+    try:
+        io.save_params(
+            args.params_out,
+            filt,
+            result.tuned.params,
+            extra={
+                "evaluation": {
+                    "table": report["evaluation"],
+                    "comparisons": report["comparisons"],
+                    "compute_trajectory_steps": report["compute_trajectory_steps"],
+                }
+            },
+            inputs=[args.params],
+        )
+        if args.json:
+            io.atomic_write_text(
+                args.json,
+                json.dumps(io.to_jsonable(report), indent=2) + "\n",
+                inputs=[args.params],
+                flag="--json",
+            )
+    except (ValueError, OSError) as err:
+        print(f"jaxtma tune: error: cannot write the results: {err}", file=sys.stderr)
+        return 2
     print(tuning_study.format_table(result.evaluation, result.compute))
     for name, c in result.comparisons.items():
         se = c["mean_diff_se"]

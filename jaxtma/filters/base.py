@@ -32,7 +32,15 @@ Conventions (README, "Conventions"):
   estimate; the first update is at the third. Outputs before initialisation are zeros,
   flagged by ``StepInfo.initialised``.
 * The initial covariance is the measurement noise propagated exactly through the linearised
-  conversion: ``Pr_i = J_i R J_i^T``, ``P = [[(Pr1 + Pr2)/dt^2, Pr2/dt], [Pr2/dt, Pr2]]``.
+  conversion: ``Pr_i = J_i R J_i^T``, ``P = [[(Pr1 + Pr2)/dt^2, Pr2/dt], [Pr2/dt, Pr2]]``,
+  with one floor (:func:`vertical_floor`): directly below or above the observer the bearing is
+  undefined and the linearised variance across the bearing, ``(r sin E sigma_B)^2``, is zero,
+  so ``Pr`` (and ``P``) would be singular. Where the horizontal range ``rho = r |sin E|`` is
+  below ``r sigma_E``, the variance across the bearing is raised to ``(r sigma_E - rho)^2``
+  if it is smaller: ``(r sigma_E)^2`` (the elevation noise's horizontal scatter, in every
+  direction) exactly below or above, falling continuously to no change at ``rho = r sigma_E``.
+  Elsewhere (every geometry more than about ``sigma_E`` from the vertical, the paper's
+  scenarios included) ``Pr`` is exactly the propagated one, bit for bit.
 * A sample with any missing (NaN) component is predicted through, not fused
   (``StepInfo.fused`` False; innovation and NIS zero there, never NaN).
 * Uneven intervals: ``dt`` is taken from the measurement times at every step.
@@ -42,13 +50,16 @@ Conventions (README, "Conventions"):
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxtma import detect, geometry, models, summary
 from jaxtma import scenario as scenario_lib
+from jaxtma.params import check_int
 
 if TYPE_CHECKING:
     from jaxtma.params import FilterConfig, FilterParams, Schema
@@ -67,13 +78,16 @@ __all__ = [
     "symmetrise",
     "is_positive_definite",
     "polar_to_cartesian_with_cov",
+    "vertical_floor",
     "two_point",
     "initial_track",
     "begin_track",
     "advance_track",
     "covariance_update",
     "detector_filter_step",
+    "validate_measurements",
     "scan_filter",
+    "stream_filter",
     "simulate_and_summarise",
     "vmap_summaries",
     "vmap_histories",
@@ -221,10 +235,35 @@ def covariance_update(P, G, S, H, R):
 
 
 def polar_to_cartesian_with_cov(z, R):
-    """Relative position of a measurement ``z = [R, B, E]`` and ``J R J^T`` ``(3, 3)``."""
+    """Relative position of a measurement ``z = [R, B, E]`` and its covariance ``(3, 3)``:
+    ``J R J^T`` with the :func:`vertical_floor`."""
     r = geometry.polar_to_cartesian(z[0], z[1], z[2])
     J = geometry.polar_to_cartesian_jacobian(z[0], z[1], z[2])
-    return r, symmetrise(J @ R @ J.T)
+    return r, vertical_floor(symmetrise(J @ R @ J.T), z, R)
+
+
+def vertical_floor(P, z, R):
+    """Keep a converted measurement's covariance positive definite below and above the observer.
+
+    The linearised variance across the bearing (horizontal direction ``u = [cos B, -sin B]``)
+    is ``(rho sigma_B)^2`` with ``rho = r |sin E|`` the horizontal range: zero straight below
+    or above the observer, where the bearing is undefined. It is raised to
+    ``floor = max(r sigma_E - rho, 0)^2`` where it is smaller, by adding
+    ``(floor - (rho sigma_B)^2) u u^T`` to the horizontal block; elsewhere ``P`` is returned
+    unchanged (a select, so bit for bit).
+
+    Args:
+        P: ``(3, 3)`` ``J R J^T``.
+        z: ``(3,)`` the measurement ``[R, B, E]``.
+        R: ``(3, 3)`` diagonal measurement noise.
+    """
+    dtype = P.dtype
+    rng, b, e = z[0], z[1], z[2]
+    rho = jnp.abs(rng * jnp.sin(e))
+    floor = jnp.maximum(jnp.abs(rng) * jnp.sqrt(R[2, 2]) - rho, 0.0) ** 2
+    deficit = floor - rho * rho * R[1, 1]
+    u = jnp.stack([jnp.cos(b), -jnp.sin(b), jnp.zeros((), dtype)])
+    return jnp.where(deficit > 0, P + deficit * jnp.outer(u, u), P)
 
 
 def two_point(r1, P1, r2, P2, observer_displacement, dt):
@@ -465,6 +504,94 @@ def step_outputs(initialised, fused, x, P, nu, S, nis, statistic, gate, repaired
 # Drivers
 
 
+def _concrete(*arrays) -> bool:
+    return not any(isinstance(a, jax.core.Tracer) for a in arrays)
+
+
+def validate_measurements(measurements: Measurements, *, name: str = "measurements"):
+    """Check a measurement sequence before anything is traced; returns it unchanged.
+
+    Always (shapes and dtypes are known even under ``jit``): ``z`` is ``(..., T, 3)`` with
+    ``T >= 1`` and a floating dtype (float32 or float64: an integer ``z`` would be truncated),
+    ``time`` is ``(..., T)`` and ``observer_position`` ``(..., T, 3)``, both real (integer or
+    floating). Where the arrays are concrete (not traced), also their values: ``time`` and
+    ``observer_position`` finite (a NaN there is no "missing sample" but a broken log) and
+    ``time`` strictly increasing along ``T``. A NaN (or infinite) component of ``z`` means
+    "not measured" and is allowed. The run entry points (``UKF.run``, ``EKF.run``, ``IMM.run``,
+    ``histories``) call this; inside a traced function only the static checks run.
+
+    Raises:
+        ValueError: naming the field, the sample (1-based, and the batch index if any) and
+            what is allowed.
+    """
+    try:
+        time, z, observer = measurements
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{name} must be a Measurements(time, z, observer_position), got "
+            f"{type(measurements).__name__}"
+        ) from None
+    shapes = [jnp.shape(a) for a in (time, z, observer)]
+    if len(shapes[1]) < 2 or shapes[1][-1] != 3 or shapes[1][-2] < 1:
+        raise ValueError(f"{name}.z has shape {shapes[1]}: allowed (T, 3) with T >= 1")
+    lead = shapes[1][:-1]
+    if shapes[0] != lead:
+        raise ValueError(
+            f"{name}.time has shape {shapes[0]} but z has {shapes[1]}: allowed {lead} "
+            "(one time per measurement)"
+        )
+    if shapes[2] != shapes[1]:
+        raise ValueError(
+            f"{name}.observer_position has shape {shapes[2]} but z has {shapes[1]}: allowed "
+            f"{shapes[1]}"
+        )
+    z_dtype = jnp.result_type(z)
+    if z_dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+        raise ValueError(
+            f"{name}.z has dtype {z_dtype.name}: allowed float32, float64 (the filter runs in "
+            "the dtype of z; cast integer measurements first)"
+        )
+    for field, a in (("time", time), ("observer_position", observer)):
+        kind = jnp.result_type(a).kind
+        if kind not in "iuf":
+            raise ValueError(
+                f"{name}.{field} has dtype {jnp.result_type(a).name}: allowed a real "
+                "(integer or floating) dtype"
+            )
+    if not _concrete(time, observer):
+        return measurements
+    t = np.asarray(time, dtype=np.float64)
+    o = np.asarray(observer, dtype=np.float64)
+
+    def where(index) -> str:
+        *batch, k = (int(i) for i in index)
+        return f"sample {k + 1}" + (f" of trajectory {tuple(batch)}" if batch else "")
+
+    bad = ~np.isfinite(t)
+    if bad.any():
+        index = np.unravel_index(int(np.argmax(bad)), t.shape)
+        raise ValueError(
+            f"{name}.time at {where(index)} is {t[index]!r}: times must be finite "
+            "(a missing measurement is a NaN in z, not in time)"
+        )
+    bad = ~np.all(np.isfinite(o), axis=-1)
+    if bad.any():
+        index = np.unravel_index(int(np.argmax(bad)), bad.shape)
+        raise ValueError(
+            f"{name}.observer_position at {where(index)} is {o[index].tolist()!r}: observer "
+            "positions must be finite"
+        )
+    bad = ~(np.diff(t, axis=-1) > 0)
+    if bad.any():
+        index = np.unravel_index(int(np.argmax(bad)), bad.shape)
+        after = (*index[:-1], index[-1] + 1)
+        raise ValueError(
+            f"{name}.time at {where(after)} is {t[after]!r}, not after the previous "
+            f"{t[index]!r}: times must be strictly increasing"
+        )
+    return measurements
+
+
 def cast_params(params, dtype):
     """Every leaf of ``params`` as an array of ``dtype``."""
     return jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
@@ -489,6 +616,80 @@ def scan_filter(step, carry, measurements: Measurements):
         ),
     )
     return outputs
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _start_stream(filter, params, dtype):
+    params = cast_params(params, dtype)
+    return params, filter.init(params, dtype)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _scan_chunk(filter, params, carry, xs):
+    def step(state, inputs):
+        return filter.step(params, state, inputs)
+
+    return jax.lax.scan(step, carry, xs)
+
+
+def stream_filter(filter, params, chunks, *, chunk_length: int = 4096):
+    """Run ``filter`` over a long sequence given in chunks, the scan carry carried across.
+
+    One compiled function serves every chunk (a ``lax.scan`` of ``filter.step`` over
+    ``chunk_length`` samples, from ``filter.init``); a shorter chunk is padded to that length
+    by repeating its last sample and its padded outputs dropped, so only the *last* chunk may
+    be shorter. The outputs equal ``filter.run`` over the concatenated chunks bit for bit
+    (tested), and memory stays that of one chunk whatever the length.
+
+    Args:
+        filter: a filter value (``init``, ``step``).
+        params: its parameters (scalar leaves; cast to the dtype of the first chunk's ``z``).
+        chunks: iterable of :class:`Measurements`, each ``(n, ...)`` with
+            ``1 <= n <= chunk_length``, of one dtype.
+        chunk_length: the compiled length (static).
+
+    Yields:
+        ``(Estimates, StepInfo)`` of each chunk as numpy arrays, leading axis ``n``. Chunk
+        ``k`` is yielded once chunk ``k + 1`` has been dispatched (JAX runs it asynchronously),
+        so that the consumer's work on ``k`` (formatting, writing) overlaps the filter's.
+
+    Raises:
+        ValueError: for a chunk longer than ``chunk_length``, a short chunk that is not the
+            last, or bad measurements (:func:`validate_measurements`).
+    """
+    filter.validate()
+    chunk_length = check_int("chunk_length", chunk_length, 1)
+    carry, dtype, short, pending = None, None, None, None
+    for index, chunk in enumerate(chunks):
+        validate_measurements(chunk, name=f"chunk {index}")
+        n = int(np.shape(chunk.z)[0])
+        if n > chunk_length:
+            raise ValueError(f"chunk {index} has {n} samples: allowed at most {chunk_length}")
+        if short is not None:
+            raise ValueError(
+                f"chunk {short} had fewer than chunk_length = {chunk_length} samples but was "
+                "not the last: only the last chunk may be short"
+            )
+        if carry is None:
+            dtype = np.dtype(chunk.z.dtype)
+            params, carry = _start_stream(filter, params, dtype)
+        elif np.dtype(chunk.z.dtype) != dtype:
+            raise ValueError(f"chunk {index} has dtype {chunk.z.dtype}: allowed {dtype}")
+        # Host arrays, padded with numpy: no eager device op (each would compile) per chunk.
+        xs = tuple(np.asarray(a).astype(dtype, copy=False) for a in chunk)
+        if n < chunk_length:
+            short = index
+            xs = tuple(np.concatenate([a, np.repeat(a[-1:], chunk_length - n, axis=0)]) for a in xs)
+        carry, outputs = _scan_chunk(filter, params, carry, xs)  # dispatched, not awaited
+        if pending is not None:
+            yield _host(*pending)  # the previous chunk, while this one computes
+        pending = (outputs, n)
+    if pending is not None:
+        yield _host(*pending)
+
+
+def _host(outputs, n):
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], outputs)
 
 
 def simulate_and_summarise(
@@ -530,6 +731,7 @@ def vmap_summaries(filter, keys, scenarios, params, num_samples, temperatures=No
 
 def vmap_histories(filter, params, measurements: Measurements):
     """``(Estimates, StepInfo)`` with leading axes ``(B, T)`` from ``vmap(filter.run)``."""
+    validate_measurements(measurements)
     return jax.vmap(lambda m: filter.run(params, m))(measurements)
 
 

@@ -47,8 +47,8 @@ Choices:
 * ``atan2`` is a polynomial/rational approximation (:func:`atan2`): Cephes' ``atan`` rational
   in float64 (measured max relative error 2.3e-16 against ``numpy.arctan2``),
   Cephes' ``atanf`` polynomial in float32 (2.4e-7), after reducing ``min/max`` to
-  ``[0, 0.66]`` (float64) or ``[0, tan(pi/8)]`` (float32); quadrants as ``jnp.arctan2``,
-  ``atan2(0, 0) = 0``. Its derivative is the exact ``(x dy - y dx) / (x^2 + y^2)``
+  ``[0, 0.66]`` (float64) or ``[0, tan(pi/8)]`` (float32); quadrants and signed zeros as
+  ``jnp.arctan2``. Its derivative is the exact ``(x dy - y dx) / (x^2 + y^2)``
   (``custom_jvp``), safe at the origin. XLA:CPU's own ``atan2`` is scalar code, several times
   slower. Angle wrapping is ``round`` based (:func:`jaxtma.geometry.wrap_angle`).
 * Soft convergence online, without a reverse cumulative sum: with survival ``s_k = 1 - p_k``
@@ -72,6 +72,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxtma import detect, geometry, summary
+from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
 from jaxtma.filters import base
 from jaxtma.params import FilterConfig, FilterParams
@@ -119,8 +120,8 @@ def atan2(y, x):
         y, x: arrays of the same shape and floating dtype.
 
     Returns:
-        Angle in ``[-pi, pi]``; ``atan2(0, 0) = 0``. Relative error about 2e-16 (float64) or
-        1e-7 (float32).
+        Angle in ``[-pi, pi]``; signed zeros as ``jnp.arctan2``: ``atan2(+-0, +0) = +-0``,
+        ``atan2(+-0, -0) = +-pi``. Relative error about 2e-16 (float64) or 1e-7 (float32).
     """
     ax, ay = jnp.abs(x), jnp.abs(y)
     swap = ay > ax
@@ -147,7 +148,10 @@ def atan2(y, x):
         a = t + t * z * p
         a = a + jnp.where(big, _PIO4, 0.0)
     a = jnp.where(swap, (_PIO2 - a) + _MOREBITS, a)
-    a = jnp.where(x < 0, (_PI - a) + 2.0 * _MOREBITS, a)
+    # x = -0 counts as negative where y is zero too: atan2(+-0, -0) = +-pi, as jnp.arctan2
+    # (and C99) have it; atan2(y != 0, -0) stays the swapped branch's +-pi/2.
+    negative = (x < 0) | (jnp.signbit(x) & (y == 0))
+    a = jnp.where(negative, (_PI - a) + 2.0 * _MOREBITS, a)
     return jnp.where(jnp.signbit(y), -a, a)
 
 
@@ -294,7 +298,19 @@ def _polar_with_cov(z, sr2, sb2, se2):
             s = t if s is None else s + t
         return s
 
-    return r, tuple(jrj(i, j) for i in range(3) for j in range(i + 1))
+    P = [jrj(i, j) for i in range(3) for j in range(i + 1)]
+    # base.vertical_floor: the variance across the bearing raised to (r sE - rho)^2 near the
+    # vertical, where the bearing is undefined (a select elsewhere: bit for bit unchanged).
+    rho = jnp.abs(rng * se)
+    floor = jnp.maximum(jnp.abs(rng) * jnp.sqrt(se2) - rho, 0.0) ** 2
+    deficit = floor - rho * rho * sb2
+    low = deficit > 0
+    u = (cb, -sb)
+    for i in range(2):
+        for j in range(i + 1):
+            q = _k(i, j)
+            P[q] = jnp.where(low, P[q] + deficit * (u[i] * u[j]), P[q])
+    return r, tuple(P)
 
 
 def _two_point(r1, P1, r2, P2, disp, dt):
@@ -580,6 +596,7 @@ def filter_batch(
         ``jax.vmap(ukf.run_filter, (None, 0, None))(params, measurements, config)``.
     """
     config = FilterConfig(*config).validate()
+    base.validate_measurements(measurements)
     dtype = measurements.z.dtype
     params = _cast_params(params, dtype)
     B = measurements.z.shape[0]
@@ -675,7 +692,7 @@ def run_summaries(
     config = FilterConfig(*config).validate()
     if horizon is not None and (not isinstance(horizon, int) or horizon < 1):
         raise ValueError(f"horizon = {horizon!r} is out of range: allowed integer >= 1 or None")
-    T = int(num_samples)
+    T = params_lib.check_int("num_samples", num_samples, 1)
     truth, meas = jax.vmap(scenario_lib.simulate, in_axes=(0, 0, None))(keys, scenarios, T)
     dtype = meas.z.dtype
     params = _cast_params(params, dtype)
@@ -713,7 +730,7 @@ def run_summaries(
         )
         err = (course_err, speed_err, elev_err)
         counted = k >= k0
-        viol = [err[q] > bounds[q] for q in range(3)]
+        viol = [~(err[q] <= bounds[q]) for q in range(3)]  # a NaN error is a violation
         viol.append(viol[0] | viol[1] | viol[2])
         last_violation = tuple(
             jnp.where(viol[q] & counted, k, acc.last_violation[q]) for q in range(4)
@@ -777,7 +794,7 @@ def run_summaries(
     last = jnp.stack(acc.last_violation, axis=-1)
     k0c = k0[:, None]
     conv_sample = jnp.where(last > 0, last + 1, k0c).astype(jnp.int32)
-    converged = last != T
+    converged = (last != T) & (k0c <= T)  # no counted sample (onset after T): censored
     if horizon is None:
         hi = jnp.full_like(k0, T)
     else:

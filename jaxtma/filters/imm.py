@@ -249,6 +249,7 @@ def run_modes(params, modes: Modes, measurements: Measurements, config=None):
         probability of not being in the first model.
     """
     config = (IMM() if config is None else config).validate()
+    base.validate_measurements(measurements)
     dtype = measurements.z.dtype
     params = base.cast_params(params, dtype)
     modes = base.cast_params(modes, dtype)
@@ -295,7 +296,10 @@ class IMM(IMMConfig):
         return self
 
     def with_gate(self, gate: str):
-        del gate  # mode probabilities are smooth already
+        # Mode probabilities are smooth already: every gate form is this filter, but a name
+        # outside the gate forms is an error here as everywhere.
+        if gate not in params_lib.GATES:
+            raise ValueError(f"gate = {gate!r}: allowed {params_lib.GATES}")
         return self
 
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> IMMParams:

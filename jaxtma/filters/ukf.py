@@ -172,6 +172,7 @@ def run_filter(
 
 def _run(update_fn, params, measurements, config):
     config = FilterConfig(*config).validate()  # an unknown detector/gate must raise
+    base.validate_measurements(measurements)
     dtype = measurements.z.dtype
     params = base.cast_params(params, dtype)
 
