@@ -95,16 +95,29 @@ def measure(x):
 def measurement_jacobian(x):
     """Jacobian of :func:`measure` (paper eq. 7, in radians) -> ``(3, 6)``.
 
-    Singular where the horizontal range is zero (bearing undefined) and at zero range.
+    Singular at zero range, and where the horizontal range is zero (straight below or above
+    the observer), where the bearing is undefined: there its row is zero (the bearing says
+    nothing about the position to first order) instead of infinite.
     """
     range_, b, e = geometry.cartesian_to_polar(x[3:6])
     horizontal = jnp.hypot(x[3], x[4])
     sb, cb, se, ce = jnp.sin(b), jnp.cos(b), jnp.sin(e), jnp.cos(e)
     zero = jnp.zeros_like(range_)
+    over = horizontal > 0
+    safe = jnp.where(over, horizontal, 1.0)
     return jnp.stack(
         [
             jnp.stack([zero, zero, zero, se * sb, se * cb, ce]),
-            jnp.stack([zero, zero, zero, cb / horizontal, -sb / horizontal, zero]),
+            jnp.stack(
+                [
+                    zero,
+                    zero,
+                    zero,
+                    jnp.where(over, cb / safe, zero),
+                    jnp.where(over, -sb / safe, zero),
+                    zero,
+                ]
+            ),  # fmt: skip
             jnp.stack([zero, zero, zero, ce * sb / range_, ce * cb / range_, -se / range_]),
         ]
     )

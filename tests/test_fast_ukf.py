@@ -287,3 +287,49 @@ def test_straight_through_gate_and_filter_bank_vmap():
         b = _reference(keys, scen, make_params()._replace(fudge=bank.fudge[f]), config, T)
         member = jax.tree_util.tree_map(lambda v, f=f: v[f], a)
         _assert_summaries_equal(member, b, rtol=1e-9)
+
+
+def test_atan2_signed_zeros_as_arctan2():
+    z = np.array([0.0, -0.0, 0.0, -0.0, 1.0, -1.0, 0.0, -0.0])
+    x = np.array([0.0, 0.0, -0.0, -0.0, -0.0, -0.0, -2.0, 2.0])
+    for dtype in (np.float64, np.float32):
+        got = np.asarray(fast.atan2(jnp.asarray(z, dtype), jnp.asarray(x, dtype)))
+        want = np.arctan2(z.astype(dtype), x.astype(dtype))
+        np.testing.assert_array_equal(got, want)  # atan2(+-0, -0) = +-pi, not 0
+        np.testing.assert_array_equal(np.signbit(got), np.signbit(want))
+
+
+def test_nonfinite_estimates_are_censored_online():
+    # Estimates forced NaN (a NaN process noise, bypassing validation): every run must be
+    # censored, in the online kernel as in the reference (issue 10, item 1).
+    keys, scen = _batch(1)
+    params = make_params()._replace(sigma_w=jnp.asarray(jnp.nan))
+    for fn in (_fast, _reference):
+        s = fn(keys, scen, params, FilterConfig(), 60)
+        assert np.all(np.asarray(s.nonfinite) > 0)
+        assert not np.any(np.asarray(s.converged)), fn.__name__
+
+
+def test_onset_after_the_last_sample_is_censored_online():
+    keys, _ = _batch(1)
+    scen = _stack([scenario.scenario2()] * keys.shape[0])
+    for fn in (_fast, _reference):
+        s = fn(keys, scen, make_params(), FilterConfig(), 200)  # onset 300 > T = 200
+        assert not np.any(np.asarray(s.converged)), fn.__name__
+
+
+def test_start_directly_below_or_above_matches_reference_and_is_finite():
+    # The two-point P0 has an exact zero there; the floor (filters.base.vertical_floor) is in
+    # both kernels (issue 10, item 3).
+    geoms = [
+        scenario.make_scenario(
+            range_m=r, bearing_deg=0.0, elevation_deg=e, course_deg=90.0, speed_mps=s
+        )
+        for r, e, s in ((500.0, 0.0, 5.0), (800.0, 180.0, 5.0), (300.0, 0.0, 7.0))
+    ]
+    scen = _stack(geoms)
+    keys = montecarlo.trajectory_keys(jax.random.PRNGKey(2), 0, len(geoms))
+    a = _fast(keys, scen, make_params(), FilterConfig(), 120)
+    b = _reference(keys, scen, make_params(), FilterConfig(), 120)
+    assert int(np.sum(a.nonfinite)) == 0 and int(np.sum(b.nonfinite)) == 0
+    _assert_summaries_equal(a, b, rtol=1e-9)

@@ -309,3 +309,37 @@ def test_convergence_no_retrace():
             jnp.linspace(0.1, 0.0, 30), jnp.linspace(2.0, 0.0, 30), jnp.zeros(30) + 0.001 * k0
         )
         f(e, jnp.asarray(k0, jnp.int32))
+
+
+def test_nonfinite_error_is_a_violation_and_censors():
+    # NaN > bound is False: a NaN estimate must still count as violating (issue 10, item 1).
+    err = metrics.Errors(
+        jnp.array([0.0, jnp.nan, 0.0, jnp.inf]),
+        jnp.array([jnp.nan, 0.0, 0.0, 0.0]),
+        jnp.array([0.0, 0.0, jnp.inf, 0.0]),
+    )
+    np.testing.assert_array_equal(
+        np.asarray(metrics.violations(err)),
+        [[False, True, False], [True, False, False], [False, False, True], [True, False, False]],
+    )
+    # Estimates NaN from sample 100 on: censored, not "converged at 18".
+    T = 300
+    samples = np.arange(1, T + 1)
+    course = np.where(samples < 18, 5 * DEG, 0.0)
+    course = np.where(samples >= 100, np.nan, course)
+    e = metrics.Errors(jnp.asarray(course), jnp.zeros(T), jnp.zeros(T))
+    conv = metrics.convergence(e, 3)
+    np.testing.assert_array_equal(np.asarray(conv.converged), [False, True, True, False])
+
+
+def test_no_counted_sample_is_censored():
+    # A manoeuvre onset after the last sample: nothing is counted, so nothing converged
+    # (it used to report "converged at the onset", past the run, with delay 0).
+    K = 200
+    none = np.zeros(K, bool)
+    assert _conv(none, 300) == (300, False)
+    assert _conv(none, K + 1) == (K + 1, False)
+    assert _conv(none, K) == (K, True)  # one counted sample, in bounds
+    err = metrics.Errors(jnp.zeros(K), jnp.zeros(K), jnp.zeros(K))
+    conv = jax.jit(metrics.convergence)(err, jnp.int32(300))
+    assert not np.any(np.asarray(conv.converged))

@@ -91,6 +91,8 @@ def _read_settings_file(path: str) -> dict:
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"--params {path}: is a folder, not a JSON file")
+    if not p.exists():
+        raise ValueError(f"--params {path}: no such file")
     data = io._read_json(p, "cannot read the parameters")
     if not isinstance(data, dict):
         raise ValueError(f"--params {path}: top level must be a JSON object")

@@ -571,7 +571,7 @@ def validate_measurements(measurements: Measurements, *, name: str = "measuremen
     if bad.any():
         index = np.unravel_index(int(np.argmax(bad)), t.shape)
         raise ValueError(
-            f"{name}.time at {where(index)} is {t[index]!r}: times must be finite "
+            f"{name}.time at {where(index)} is {float(t[index])!r}: times must be finite "
             "(a missing measurement is a NaN in z, not in time)"
         )
     bad = ~np.all(np.isfinite(o), axis=-1)
@@ -586,8 +586,8 @@ def validate_measurements(measurements: Measurements, *, name: str = "measuremen
         index = np.unravel_index(int(np.argmax(bad)), bad.shape)
         after = (*index[:-1], index[-1] + 1)
         raise ValueError(
-            f"{name}.time at {where(after)} is {t[after]!r}, not after the previous "
-            f"{t[index]!r}: times must be strictly increasing"
+            f"{name}.time at {where(after)} is {float(t[after])!r}, not after the previous "
+            f"{float(t[index])!r}: times must be strictly increasing"
         )
     return measurements
 
