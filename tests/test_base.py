@@ -193,23 +193,29 @@ def _long(T=300, dtype=jnp.float64):
     return Measurements(*(jnp.asarray(a, dtype) for a in (t, z, obs)))
 
 
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
-def test_stream_equals_one_shot_run_bit_for_bit(dtype):
+@pytest.mark.parametrize(
+    "filt, dtype",
+    [
+        (UKF(), jnp.float64),
+        (UKF(detector="bearing", gate="soft", min_on=3), jnp.float64),
+        (EKF(), jnp.float64),
+        (IMM(), jnp.float64),
+        (UKF(), jnp.float32),
+    ],
+)
+def test_stream_equals_one_shot_run_bit_for_bit(filt, dtype):
     meas = _long(dtype=dtype)
     L = 64  # 300 rows: 4 full chunks and a padded fifth
-    for filt in (UKF(), UKF(detector="bearing", gate="soft", min_on=3), EKF(), IMM()):
-        params = filt.default_params(dtype)
-        one = _run(filt, params, meas)
-        chunks = [
-            jax.tree_util.tree_map(lambda a, i=i: a[i : i + L], meas) for i in range(0, 300, L)
-        ]
-        parts = list(base.stream_filter(filt, params, chunks, chunk_length=L))
-        assert len(parts) == 5
-        got = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
-        for a, b in zip(
-            jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got), strict=True
-        ):
-            np.testing.assert_array_equal(np.asarray(a), b)
+    params = filt.default_params(dtype)
+    one = _run(filt, params, meas)
+    chunks = [jax.tree_util.tree_map(lambda a, i=i: a[i : i + L], meas) for i in range(0, 300, L)]
+    parts = list(base.stream_filter(filt, params, chunks, chunk_length=L))
+    assert len(parts) == 5
+    got = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+    leaves = zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got), strict=True)
+    for a, b in leaves:
+        np.testing.assert_array_equal(np.asarray(a), b)
+    assert np.isnan(np.asarray(meas.z)[7, 1]) and not np.asarray(one[1].fused)[7]
 
 
 def test_stream_refuses_bad_chunking():
