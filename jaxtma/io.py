@@ -383,6 +383,13 @@ def _parse_cell(text: str, row: int, line: int, column: str, *, optional: bool) 
     return v
 
 
+def _number(v: float) -> str:
+    """``repr`` of a float, or ``%g`` for a long one that it gives exactly (1e+15, not
+    1000000000000000.0)."""
+    text = repr(v)
+    return f"{v:g}" if len(text) > 12 and float(f"{v:g}") == v else text
+
+
 def _check_range(v, low, high, row, line, column, unit, *, low_open=False):
     if math.isnan(v):
         return
@@ -391,7 +398,7 @@ def _check_range(v, low, high, row, line, column, unit, *, low_open=False):
         lb = "(" if low_open else "["
         hb = ")" if math.isinf(high) else "]"
         raise LogError(
-            f"{_where(row, line, column)}: {v!r} is out of range: "
+            f"{_where(row, line, column)}: {_number(v)} is out of range: "
             f"allowed {lb}{low:g}, {high:g}{hb} {unit}"
         )
 
@@ -539,30 +546,21 @@ def _iter_log(path: Path, elevation_from_horizontal: bool, dtype, chunk_rows: in
                 header_line = line
                 columns = _header_index(header_cells, header_line)
                 width = len(header_cells)
-                last_column = max(columns)
                 continue
             rows += 1
-            if len(cells) > width:
-                raise LogError(
-                    f"row {rows} (line {line}): {len(cells)} cells but the header has {width}"
-                )
-            if len(cells) <= last_column:
-                for column, k in zip(LOG_COLUMNS, columns, strict=True):
-                    if k >= len(cells):
-                        raise LogError(
-                            f"{_where(rows, line, column)}: the row has only {len(cells)} cells"
-                        )
             try:
-                values = [float(cells[k]) for k in columns]
+                values = [float(cells[k]) for k in columns] if len(cells) <= width else None
                 total = sum(values)
                 fast = total - total == 0.0  # all finite (NaN and inf take the slow path)
-            except ValueError:
+            except (ValueError, IndexError, TypeError):
                 fast = False
-            if not fast:  # empty, missing, non-numeric or non-finite cells: exact messages
-                values = [
-                    _parse_cell(cells[k], rows, line, c, optional=c in MEASUREMENT_COLUMNS)
-                    for c, k in zip(LOG_COLUMNS, columns, strict=True)
-                ]
+            if not fast:  # short or long rows, empty, non-numeric or non-finite cells
+                try:
+                    values = _parse_row(cells, columns, width, rows, line)
+                except LogError:
+                    if block_values:  # an earlier row of this block may be bad: it comes first
+                        checker.chunk(rows - len(block_values), block_lines, block_values)
+                    raise
             block_values.append(values)
             block_lines.append(line)
             if len(block_values) == chunk_rows:
@@ -586,6 +584,20 @@ def _iter_log(path: Path, elevation_from_horizontal: bool, dtype, chunk_rows: in
         )
     if final is not None:
         yield final
+
+
+def _parse_row(cells, columns, width, row, line) -> list[float]:
+    """One row's values, cell by cell, with the exact message of the first bad cell."""
+    if len(cells) > width:
+        raise LogError(f"row {row} (line {line}): {len(cells)} cells but the header has {width}")
+    values = []
+    for column, k in zip(LOG_COLUMNS, columns, strict=True):
+        if k >= len(cells):
+            raise LogError(f"{_where(row, line, column)}: the row has only {len(cells)} cells")
+        values.append(
+            _parse_cell(cells[k], row, line, column, optional=column in MEASUREMENT_COLUMNS)
+        )
+    return values
 
 
 class _RowChecker:

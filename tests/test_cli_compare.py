@@ -67,3 +67,21 @@ def test_tuned_row_needs_its_settings(capsys):
     assert "--params FILE or --preset NAME" in capsys.readouterr().err
     assert cli_compare.main(_args(filters="imm,tuned", preset="nope")) == 2
     assert "preset" in capsys.readouterr().err
+
+
+def test_seeds_and_output_paths_are_refused_before_running(tmp_path, capsys):
+    # One rule for seeds everywhere: integers in [0, 2**32 - 1] (issue 10, item 10b).
+    for seed in ("-1", str(2**32), "9" * 400, "1.5"):
+        try:
+            rc = cli.main(["compare", "--seed", seed])
+        except SystemExit as exc:  # argparse refuses it: exit 2, usage and message
+            rc = exc.code
+        assert rc == 2
+        assert "--seed" in capsys.readouterr().err
+    assert cli.main(["compare", "--json", str(tmp_path / "no_dir" / "c.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert cli.main(["compare", "--out", str(tmp_path / "file")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert cli.main(["compare", "--at", "0,10"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import re
 
 import chex
@@ -352,3 +353,176 @@ def test_help_lists_flags(capsys):
 def test_chex_shapes_of_read_log(tmp_path, sim):
     m = io.read_log(_good_log(tmp_path, sim))
     chex.assert_shape([m.time, m.z, m.observer_position], [(8,), (8, 3), (8, 3)])
+
+
+# --------------------------------------------------------------------------------------------
+# Streaming, exit 3, output paths, float32 epoch logs, the vertical (issue 10)
+
+
+def test_streamed_track_equals_one_shot_over_many_chunks(tmp_path, sim, monkeypatch):
+    log = tmp_path / "log.csv"
+    io.write_log(log, _head(sim[1], 300))
+    rc, whole = _track(tmp_path, log, out="whole.csv")  # one chunk (CHUNK_ROWS = 4096)
+    assert rc == 0
+    monkeypatch.setattr(cli_track, "CHUNK_ROWS", 64)  # 4 full chunks and a padded fifth
+    rc, parts = _track(tmp_path, log, out="parts.csv")
+    assert rc == 0
+    assert parts.read_bytes() == whole.read_bytes()
+    header, table = _read_csv(parts)
+    _check_against_reference(header, table, _head(sim[1], 300), params_lib.make_params())
+
+
+@pytest.mark.parametrize("where", ["bad cell", "too few complete rows"])
+def test_a_bad_row_in_the_last_chunk_leaves_no_output(tmp_path, sim, monkeypatch, capsys, where):
+    monkeypatch.setattr(cli_track, "CHUNK_ROWS", 16)
+    log = tmp_path / "log.csv"
+    io.write_log(log, _head(sim[1], 100))
+    if where == "bad cell":
+        _corrupt(log, 97, "bearing_deg", "999")
+        pattern = r"row 97 \(line 98\), column bearing_deg"
+    else:
+        lines = log.read_text().splitlines()
+        for i in range(2, len(lines)):  # one complete row left
+            cells = lines[i].split(",")
+            cells[1] = ""
+            lines[i] = ",".join(cells)
+        log.write_text("\n".join(lines) + "\n")
+        pattern = r"1 complete row\(s\)"
+    out = tmp_path / "out.csv"
+    out.write_text("keep me\n")
+    assert _track(tmp_path, log)[0] == 2
+    assert re.search(pattern, capsys.readouterr().err)
+    assert out.read_text() == "keep me\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv", "out.csv"]
+
+
+def test_a_nonfinite_track_exits_3_names_the_row_and_writes_nothing(
+    tmp_path, sim, monkeypatch, capsys
+):
+    # Whatever the cause (the log limits are there to prevent it), a NaN estimate is never
+    # written as blank cells that look like "not measured" rows.
+    monkeypatch.setattr(cli_track, "CHUNK_ROWS", 32)
+    real = base.stream_filter
+
+    def poisoned(*args, **kwargs):
+        for i, (est, info) in enumerate(real(*args, **kwargs)):
+            if i == 2:
+                x = np.array(est.x)
+                x[5, 4] = np.nan  # row 2 * 32 + 6 = 70 (line 71)
+                est = est._replace(x=x)
+            yield est, info
+
+    monkeypatch.setattr(base, "stream_filter", poisoned)
+    log = tmp_path / "log.csv"
+    io.write_log(log, _head(sim[1], 120))
+    out = tmp_path / "out.csv"
+    out.write_text("keep me\n")
+    assert _track(tmp_path, log)[0] == 3
+    err = capsys.readouterr().err
+    assert "row 70 (line 71): the filter's estimate is not finite" in err
+    assert out.read_text() == "keep me\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv", "out.csv"]
+    # A bad row later in the log is still bad input (exit 2), not 3.
+    _corrupt(log, 110, "range_m", "x")
+    assert _track(tmp_path, log)[0] == 2
+    assert "row 110 (line 111), column range_m" in capsys.readouterr().err
+
+
+def test_output_paths_symlinks_fifos_and_trailing_slash(tmp_path, sim, capsys):
+    log = _good_log(tmp_path, sim)
+    before = log.read_bytes()
+    to_input = tmp_path / "to_input.csv"
+    to_input.symlink_to(log)
+    fifo = tmp_path / "fifo.csv"
+    os.mkfifo(fifo)
+    for bad, why in (
+        (to_input, "is the input"),
+        (fifo, "not a regular file"),
+        (str(tmp_path / "track.csv") + "/", "ends with '/'"),
+        (tmp_path, "is a folder"),
+    ):
+        assert cli.main(["track", str(log), "-o", str(bad)]) == 2
+        assert why in capsys.readouterr().err
+    assert log.read_bytes() == before and to_input.is_symlink()
+    # A link to another regular file: its target is replaced (atomically), the link kept,
+    # the target's mode too.
+    target = tmp_path / "real.csv"
+    target.write_text("old\n")
+    os.chmod(target, 0o604)
+    link = tmp_path / "link.csv"
+    link.symlink_to(target)
+    assert cli.main(["track", str(log), "-o", str(link)]) == 0
+    assert link.is_symlink() and target.read_text().startswith("time_s,")
+    assert os.stat(target).st_mode & 0o777 == 0o604
+    capsys.readouterr()
+
+
+def test_help_says_an_existing_output_is_replaced(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["track", "--help"])
+    assert "existing file is replaced" in " ".join(capsys.readouterr().out.split())
+
+
+@pytest.mark.parametrize("convention", ["vertical", "horizontal"])
+def test_target_straight_below_at_the_start(tmp_path, convention):
+    # Elevation 0 (or 90 from the horizontal) in the first rows made every later row NaN.
+    T = 60
+    t = np.arange(T, dtype=float)
+    obs = np.column_stack([5.0 * t, np.zeros(T), np.zeros(T)])
+    rel = np.column_stack([np.zeros(T), 2.0 * np.maximum(t - 1, 0), np.full(T, 400.0)])
+    rng = np.random.default_rng(0)
+    R = np.linalg.norm(rel, axis=1) + 10 * rng.standard_normal(T)
+    B = np.where(t < 2, 0.0, 0.33 * rng.standard_normal(T)) % 360.0
+    E = np.degrees(np.arctan2(np.hypot(rel[:, 0], rel[:, 1]), rel[:, 2]))
+    E = np.where(t < 2, 0.0, np.clip(E + 0.33 * rng.standard_normal(T), 0, 180))
+    flag = []
+    if convention == "horizontal":
+        E, flag = 90.0 - E, ["--elevation-from-horizontal"]
+    lines = [",".join(io.LOG_COLUMNS)] + [
+        f"{t[i]},{R[i]},{B[i]},{E[i]},{obs[i, 0]},{obs[i, 1]},{obs[i, 2]}" for i in range(T)
+    ]
+    log = tmp_path / "below.csv"
+    log.write_text("\n".join(lines) + "\n")
+    rc, out = _track(tmp_path, log, *flag)
+    assert rc == 0
+    header, table = _read_csv(out)
+    assert np.all(np.isfinite(table[1:, 1:12])) and np.all(np.isfinite(table[1:, -6:]))
+
+
+_FLOAT32_SCRIPT = """
+import sys
+from jaxtma import cli
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def test_float32_epoch_log_matches_float64_in_a_fresh_process(tmp_path, sim):
+    # In a fresh process x64 is off: the log used to be cast to float32 before the origin
+    # shift, so every step became 0 and 298 of 300 rows NaN (issue 10, item 4).
+    import subprocess
+    import sys
+
+    truth, m_all = sim
+    m = _head(m_all, 300)
+    offset = np.array([1e7, -1e7, 0.0])
+    log = tmp_path / "epoch.csv"
+    io.write_log(log, Measurements(m.time + 1.7e9, m.z, m.observer_position + offset))
+    outs = {}
+    for dtype in ("float32", "float64"):
+        outs[dtype] = tmp_path / f"{dtype}.csv"
+        proc = subprocess.run(
+            [sys.executable, "-c", _FLOAT32_SCRIPT, "track", str(log), "-o",
+             str(outs[dtype]), "--dtype", dtype],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        assert "final (t = 1700000299.0 s)" in proc.stdout  # not 1.7e+09
+    h, t32 = _read_csv(outs["float32"])
+    _, t64 = _read_csv(outs["float64"])
+    np.testing.assert_array_equal(_col(h, t32, "time_s"), np.asarray(m.time) + 1.7e9)
+    assert np.all(np.isfinite(t32[1:, 1:12]))
+    pos = ["rx_m", "ry_m", "rz_m"]
+    vel = ["vx_mps", "vy_mps", "vz_mps"]
+    dpos = np.max(np.abs(np.column_stack([_col(h, t32, c) - _col(h, t64, c) for c in pos]))[1:])
+    dvel = np.max(np.abs(np.column_stack([_col(h, t32, c) - _col(h, t64, c) for c in vel]))[1:])
+    assert dpos < 0.01 and dvel < 1e-3, (dpos, dvel)

@@ -153,3 +153,9 @@ def test_monte_carlo_engine_runs_the_imm():
     )  # fmt: skip
     assert np.asarray(res.summary.converged)[..., 3].all()
     assert res.filter == IMM()
+
+
+def test_with_gate_refuses_a_bogus_gate():
+    assert IMM().with_gate("soft") == IMM()
+    with pytest.raises(ValueError, match="gate = 'bogus'"):
+        IMM().with_gate("bogus")

@@ -506,3 +506,147 @@ def test_to_jsonable():
     assert type(out["d"][0]) is int and type(out["a"]) is float
     with pytest.raises(TypeError):
         io.to_jsonable(object())
+
+
+# --------------------------------------------------------------------------------------------
+# Limits, streaming, messages (issue 10)
+
+
+def _rows(n, step=1.0, rng=3000.0, obs=(0.0, 0.0, 10.0), t0=0.0):
+    return [f"{t0 + i * step!r},{rng},45,45,{obs[0] + 5 * i},{obs[1]},{obs[2]}" for i in range(n)]
+
+
+@pytest.mark.parametrize(
+    "rows, pattern",
+    [
+        (_rows(5, rng=1e300), r"row 1 \(line 2\), column range_m: 1e\+300 is out of range: "),
+        (_rows(5, rng=2e6), r"column range_m: 2000000.0 .*allowed \[1, 1e\+06\] m"),
+        (_rows(5, rng=0.5), r"column range_m: 0.5 .*allowed \[1, 1e\+06\] m"),
+        (_rows(5, obs=(1e15, 0.0, 0.0)), r"column observer_x_m: 1e\+15 is .*\[-1e\+08, 1e\+08\] m"),
+        (_rows(5, obs=(0.0, -1e300, 0.0)), r"column observer_y_m"),
+        (_rows(5, step=1e9), r"row 2 \(line 3\), column time_s: time step 1e\+09 s .*3600\] s"),
+        (_rows(5, step=3e4), r"time step 30000 s from the previous row is out of range"),
+        (_rows(5, step=1e-4), r"time step 0.0001 s .*allowed \[0.01, 3600\] s"),
+    ],
+)
+def test_absurd_magnitudes_refused_with_the_allowed_range(tmp_path, rows, pattern):
+    with pytest.raises(io.LogError, match=pattern):
+        io.read_log(_write(tmp_path, [HEADER, *rows]), dtype=jnp.float64)
+
+
+def test_float32_limits_and_resolution(tmp_path):
+    assert io.log_limits(jnp.float32) == io.LIMITS_FLOAT32
+    assert io.log_limits(jnp.float64) == io.log_limits(None) == io.LIMITS_FLOAT64
+    ok = _write(tmp_path, [HEADER, *_rows(5, step=3e4 / 100)])
+    io.read_log(ok, dtype=jnp.float32)
+    with pytest.raises(io.LogError, match=r"time step 3600 s .*\[0.01, 300\] s in float32"):
+        io.read_log(_write(tmp_path, [HEADER, *_rows(5, step=3600.0)]), dtype=jnp.float32)
+    io.read_log(_write(tmp_path, [HEADER, *_rows(5, step=3600.0)]), dtype=jnp.float64)
+    with pytest.raises(io.LogError, match=r"range_m: 5.0 .*\[10, 1e\+06\] m in float32"):
+        io.read_log(_write(tmp_path, [HEADER, *_rows(5, rng=5.0)]), dtype=jnp.float32)
+    # Epoch times are fine in float32 (recentred in float64 first), but steps float32 cannot
+    # hold once far from the first row are refused, naming the row.
+    rows = _rows(700, step=300.0, t0=1.7e9)  # to 2.1e5 s from the first row: 1/64 s apart
+    rows.append(f"{1.7e9 + 699 * 300.0 + 0.02!r},3000,45,45,0,0,10")
+    path = _write(tmp_path, [HEADER, *rows])
+    io.read_log(path, dtype=jnp.float64)
+    with pytest.raises(io.LogError, match=r"row 701 .*time_s: .*float32 cannot hold the step"):
+        io.read_log(path, dtype=jnp.float32)
+
+
+def test_read_log_recentre_keeps_epoch_differences_in_float32(tmp_path):
+    rows = _rows(5, step=0.5, t0=1.7e9, obs=(4.5e7, -6.1e7, 3.0))
+    path = _write(tmp_path, [HEADER, *rows])
+    m = io.read_log(path, dtype=jnp.float32, recentre=True)
+    assert m.time.dtype == jnp.float32
+    np.testing.assert_array_equal(m.time, [0.0, 0.5, 1.0, 1.5, 2.0])
+    np.testing.assert_array_equal(m.observer_position[:, 0], [0.0, 5.0, 10.0, 15.0, 20.0])
+
+
+def test_unterminated_quote_names_its_line_and_the_message_is_short(tmp_path):
+    rows = [*GOOD_ROWS, *_rows(3000, t0=5.0)]
+    rows[4] = rows[4].replace(",", ',"', 1)  # row 5, line 6
+    with pytest.raises(io.LogError, match="unterminated quote from line 6") as err:
+        io.read_log(_write(tmp_path, [HEADER, *rows]))
+    assert len(str(err.value)) < 300
+    # A huge cell is quoted only in part.
+    rows = list(GOOD_ROWS)
+    rows[1] = _replace_cell(rows[1], "range_m", "x" * 100_000)
+    with pytest.raises(io.LogError, match=r"row 2 \(line 3\), column range_m: 'xxx") as err:
+        io.read_log(_write(tmp_path, [HEADER, *rows]))
+    assert len(str(err.value)) < 300
+
+
+@pytest.mark.parametrize("chunk_rows", [1, 2, 7, 4096])
+def test_iter_log_chunks_are_the_log_and_errors_do_not_depend_on_them(tmp_path, chunk_rows):
+    path = _write(tmp_path, [HEADER, *_rows(20)])
+    chunks = list(io.iter_log(path, chunk_rows=chunk_rows))
+    assert all(len(c.time) == chunk_rows for c in chunks[:-1])
+    assert [c.first_row for c in chunks] == list(range(1, 21, chunk_rows))
+    np.testing.assert_array_equal(np.concatenate([c.line for c in chunks]), np.arange(2, 22))
+    whole = io.read_log(path, dtype=jnp.float64)
+    np.testing.assert_array_equal(np.concatenate([c.time for c in chunks]), whole.time)
+    np.testing.assert_array_equal(np.concatenate([c.z for c in chunks]), whole.z)
+    rows = _rows(20)
+    rows[13] = _replace_cell(rows[13], "bearing_deg", "400")
+    rows[17] = _replace_cell(rows[17], "time_s", "abc")
+    with pytest.raises(io.LogError, match=r"row 14 \(line 15\), column bearing_deg: 400.0"):
+        list(io.iter_log(_write(tmp_path, [HEADER, *rows]), chunk_rows=chunk_rows))
+
+
+# --------------------------------------------------------------------------------------------
+# Output paths and the atomic writer (issue 10, items 6-7)
+
+
+def test_output_path_refusals(tmp_path):
+    log = _write(tmp_path, [HEADER, *GOOD_ROWS])
+    (tmp_path / "dir").mkdir()
+    link = tmp_path / "link.csv"
+    link.symlink_to(log)
+    hard = tmp_path / "hard.csv"
+    os.link(log, hard)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    cases = {
+        str(tmp_path / "out.csv") + "/": "ends with '/'",
+        str(tmp_path / "dir"): "is a folder",
+        str(link): "is the input",
+        str(hard): "is the input",
+        str(log): "is the input",
+        str(fifo): "not a regular file",
+        "/dev/null": "not a regular file",
+    }
+    for path, what in cases.items():
+        with pytest.raises(ValueError, match=what):
+            io.check_output_path(path, inputs=[log])
+        with pytest.raises(ValueError, match=what):
+            io.atomic_write_text(path, "x", inputs=[log])
+    assert log.read_text().startswith(HEADER)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        io.check_output_path(tmp_path / "nope" / "x.csv")
+    assert sorted(os.listdir(tmp_path)) == ["dir", "fifo", "hard.csv", "link.csv", "log.csv"]
+
+
+def test_atomic_writer_follows_symlinks_keeps_modes_and_respects_the_umask(tmp_path):
+    target = tmp_path / "real.json"
+    target.write_text("old\n")
+    os.chmod(target, 0o640)
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    io.atomic_write_text(link, "new\n")
+    assert link.is_symlink() and target.read_text() == "new\n"
+    assert stat_mode(target) == 0o640  # an existing file keeps its mode
+    old = os.umask(0o027)
+    try:
+        io.atomic_write_text(tmp_path / "fresh.json", "x")
+        os.umask(0o002)
+        io.atomic_write_text(tmp_path / "fresh2.json", "x")
+    finally:
+        os.umask(old)
+    assert stat_mode(tmp_path / "fresh.json") == 0o640  # 0666 less the umask, not 0600
+    assert stat_mode(tmp_path / "fresh2.json") == 0o664
+    assert sorted(os.listdir(tmp_path)) == ["fresh.json", "fresh2.json", "link.json", "real.json"]
+
+
+def stat_mode(path):
+    return os.stat(path).st_mode & 0o777

@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from typing import Any, NamedTuple
 
 import chex
 import jax
@@ -22,7 +23,7 @@ import pytest
 
 from jaxtma import cli, families, scenario, stats, summary
 from jaxtma import montecarlo as mc
-from jaxtma.filters import UKF, Vmapped
+from jaxtma.filters import EKF, IMM, UKF, Vmapped
 from jaxtma.params import make_bank
 
 T = 40
@@ -369,6 +370,7 @@ def test_broad_family_no_nonfinite(dtype, n):
     )
     s = r.summary
     assert int(np.sum(s.nonfinite)) == 0
+    assert not np.any(np.asarray(s.converged) & (np.asarray(s.nonfinite) > 0)[..., None])
     for name in ("position_rmse", "velocity_rmse", "mean_nis", "gate_fraction", "soft_convergence"):
         assert np.all(np.isfinite(getattr(s, name))), name
     print(
@@ -376,3 +378,92 @@ def test_broad_family_no_nonfinite(dtype, n):
         f"{r.wall_time_s:.1f} s (compile {r.compile_time_s:.1f} s), "
         f"repairs {int(np.sum(s.repairs))} in {int(np.sum(s.repairs > 0))} runs"
     )
+
+
+def test_cli_mc_refuses_bad_seeds_banks_and_json_paths(tmp_path, capsys):
+    for seed in ("-1", str(2**32)):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(["mc", "--seed", seed])
+        assert exc.value.code == 2
+        assert "--seed" in capsys.readouterr().err
+    assert cli.main(["mc", "--json", str(tmp_path / "no_dir" / "m.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err  # no longer created silently
+    big = tmp_path / "bank.json"
+    big.write_text('[{"fudge": ' + "9" * 401 + "}]")
+    assert cli.main(["mc", "--bank-file", str(big), "--runs", "2"]) == 2
+    assert "fudge = 999" in capsys.readouterr().err  # no OverflowError traceback
+    big.write_text('[{"fudge": ' + "9" * 5000 + "}]")
+    assert cli.main(["mc", "--bank-file", str(big), "--runs", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read the bank" in err and len(err) < 400
+    assert cli.main(["mc", "--bank", "fudge=1,2;" + "x" * 10_000, "--runs", "2"]) == 2
+    assert len(capsys.readouterr().err) < 300
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bank.json"]
+
+
+class _OverheadHold(NamedTuple):
+    """Targets held straight below or above the observer: depth U(50, 3000) m either way, the
+    observer's course and speed give or take 5 mm/s, starting within 0.5 m of the vertical, so
+    the horizontal range stays below 1 m for at least the first 100 samples (and starts at 0
+    for a quarter of them: the two-point start straight below or above)."""
+
+    dtype: Any = jnp.float64
+
+    @property
+    def max_samples(self):
+        return None
+
+    def __call__(self, key):
+        dt = jnp.dtype(self.dtype)
+        u = jax.random.uniform(key, (6,), dt)
+        depth = 50.0 + 2950.0 * u[0]
+        above = u[1] < 0.5
+        rho0 = jnp.where(u[2] < 0.25, 0.0, 0.5 * u[2])
+        course = 2.0 * jnp.pi * u[3]
+        elevation = jnp.arctan2(rho0, depth)
+        base = scenario.scenario1(dtype=dt)
+        return base._replace(
+            observer_course=course,
+            target_range=jnp.hypot(depth, rho0),
+            target_bearing=2.0 * jnp.pi * u[4],
+            target_elevation=jnp.where(above, jnp.pi - elevation, elevation),
+            target_course=course,
+            next_course=course,
+            target_speed=5.0 + 0.01 * (u[5] - 0.5),
+            next_speed=5.0 + 0.01 * (u[5] - 0.5),
+        )
+
+
+def _stress(filt, dtype, runs):
+    family = _OverheadHold(dtype)
+    keys = mc.trajectory_keys(jax.random.PRNGKey(10), 0, 8)
+    scens = jax.vmap(family)(keys)
+    truth, _ = jax.vmap(scenario.simulate, in_axes=(0, 0, None))(keys, scens, 300)
+    horizontal = np.hypot(*np.moveaxis(np.asarray(truth.state)[..., 3:5], -1, 0))
+    assert np.all(np.sum(horizontal < 1.0, axis=1) >= 100)
+    r = mc.run(
+        jax.random.PRNGKey(7), family, filt, None, num_samples=300,
+        num_runs=runs, block_size=runs, progress=False, dtype=dtype,
+    )  # fmt: skip
+    s = r.summary
+    assert int(np.sum(s.nonfinite)) == 0, filt
+    assert not np.any(np.asarray(s.converged)[..., 3] & (np.asarray(s.nonfinite) > 0))
+
+
+@pytest.mark.parametrize("filt, dtype", [(UKF(), jnp.float64), (UKF(), jnp.float32)])
+def test_geometry_stress_long_overhead_passes(filt, dtype):
+    # 0 non-finite estimates, and never a run reported converged while its estimates are not
+    # finite (issue 10): overhead passes with the horizontal range below 1 m for >= 100 samples
+    # (the broad family's passes are checked by test_broad_family_no_nonfinite).
+    _stress(filt, dtype, 64)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "filt, dtype",
+    [(UKF(), jnp.float64), (UKF(), jnp.float32), (Vmapped(UKF()), jnp.float64),
+     (Vmapped(UKF()), jnp.float32), (EKF(), jnp.float64), (EKF(), jnp.float32),
+     (IMM(), jnp.float64), (IMM(), jnp.float32)],
+)  # fmt: skip
+def test_geometry_stress_long_overhead_passes_all_filters(filt, dtype):
+    _stress(filt, dtype, 1024)

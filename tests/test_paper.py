@@ -109,3 +109,58 @@ def test_default_filter_converges_near_paper(sid):
     else:
         assert 300 < median <= 400
     assert result.mc_converged[:, 3].mean() >= 0.95
+
+
+def test_error_percentiles_and_single_errors_exclude_sample_1():
+    # No estimate exists at sample 1: it must not appear in the figures' median and band
+    # (issue 10, item 13); the convergence table does not change.
+    result = paper.reproduce_scenario(1, UKF(), make_params(), seed=0, runs=4, num_samples=330)
+    assert np.all(np.isnan(result.mc_error_percentiles[:, 0])) and np.all(
+        np.isnan(result.single_errors[0])
+    )
+    assert np.all(np.isfinite(result.mc_error_percentiles[:, 1:]))
+    assert np.all(np.isfinite(result.single_errors[1:]))
+
+
+def test_paper_refuses_bad_seeds_and_output_paths_before_running(tmp_path, capsys):
+    for seed in ("-1", str(2**32), "9" * 100):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(["paper", "--seed", seed])
+        assert exc.value.code == 2
+        assert "--seed" in capsys.readouterr().err
+    assert cli.main(["paper", "--no-figures", "--json", str(tmp_path / "nope" / "r.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert cli.main(["paper", "--out", str(tmp_path / "file")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert cli.main(["paper", "--json", str(tmp_path / "r.json") + "/"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_paper_json_into_the_new_out_folder_is_atomic_with_the_umask(tmp_path, capsys):
+    # The README's first command: --json inside --out, which does not exist yet.
+    out = tmp_path / "paper_out"
+    path = out / "results.json"
+    old = os.umask(0o027)
+    try:
+        rc = cli.main(
+            [
+                "paper",
+                "--runs",
+                "5",
+                "--samples",
+                "330",
+                "--seed",
+                "1",
+                "--out",
+                str(out),
+                "--json",
+                str(path),
+            ]
+        )  # fmt: skip (the same run as test_paper_command_writes_table_figures_and_json)
+    finally:
+        os.umask(old)
+    assert rc == 0
+    assert os.stat(path).st_mode & 0o777 == 0o640  # 0666 less the umask, as open() gives
+    assert not [p for p in os.listdir(out) if p.startswith(".")]  # no temporary left
+    capsys.readouterr()

@@ -196,3 +196,35 @@ def test_float_dtype_refuses_integers():
         params_lib.float_dtype(jnp.int32)
     with pytest.raises(ValueError, match="dtype"):
         UKF().make_params(dtype=jnp.int32)
+
+
+def test_make_params_threshold_follows_a_given_filter_or_refuses_a_mismatch():
+    # make_params() + FilterConfig(detector="bearing") silently applied the 15-dof threshold
+    # (30.578) to a 5-dof statistic (issue 10, item 12): with the filter given, it follows it.
+    bearing = UKF(detector="bearing")
+    assert float(make_params(filter=bearing).threshold) == pytest.approx(15.086, abs=1e-3)
+    assert float(make_params(filter=FilterConfig(detector="bearing", window=4)).threshold) == (
+        pytest.approx(detect.default_threshold("bearing", 0.99, 4))
+    )
+    assert float(make_params(filter=bearing, threshold=20.0).threshold) == 20.0
+    with pytest.raises(ValueError, match="detector = 'off' contradicts filter.detector"):
+        make_params(filter=bearing, detector="off")
+    with pytest.raises(ValueError, match="window = 7 contradicts filter.window"):
+        make_params(filter=bearing, window=7)
+    with pytest.raises(ValueError, match="filter = IMM"):
+        make_params(filter=IMM())
+    # Every other path derives the threshold from the filter value that runs it.
+    bank = params_lib.make_bank(bearing, {"fudge": [1.0, 10.0]})
+    np.testing.assert_allclose(np.asarray(bank.threshold), 15.086, atol=1e-3)
+
+
+def test_make_params_names_threshold_probability_and_refuses_non_numbers():
+    with pytest.raises(ValueError, match=r"^threshold_probability = 1.5 is out of range"):
+        make_params(threshold_probability=1.5)
+    for value in ("x", [1, 2], {"a": 1}):
+        with pytest.raises(ValueError, match=r"^fudge = .*must be a number, allowed \[1, 1e\+06\]"):
+            make_params(fudge=value)
+    with pytest.raises(ValueError, match="window = 2.5 is out of range"):
+        make_params(window=2.5)
+    with pytest.raises(ValueError, match="out of range"):
+        make_params(fudge=10**401)  # no OverflowError

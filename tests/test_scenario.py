@@ -409,3 +409,26 @@ def test_min_range():
         float(np.min(np.linalg.norm(np.asarray(truth.state[:, 3:]), axis=1)))
     )
     assert float(scenario.min_range(truth)) > scenario.MIN_RANGE_M
+
+
+@pytest.mark.parametrize("steps", [0, -3, 2.5, "10", None, True])
+def test_simulate_refuses_bad_step_counts_before_tracing(steps):
+    with pytest.raises(ValueError, match="num_samples = .* is out of range: allowed integer"):
+        scenario.simulate(jax.random.PRNGKey(0), scenario.scenario1(), steps)
+
+
+def test_maneuver_window_float32_exact_multiples():
+    # 1e-9 was below float32 resolution: a turn ending on an exact multiple of the rate ended
+    # one sample late in float32 (issue 10, item 14).
+    for dtype in (jnp.float32, jnp.float64):
+        for change, rate in ((30.0, 3.0), (35.0, 3.5), (45.0, 1.5), (90.0, 4.5), (12.0, 0.4)):
+            s = scenario.make_scenario(
+                maneuver_onset=50,
+                course_deg=100.0,
+                next_course_deg=100.0 + change,
+                turn_rate_deg_s=rate,
+                dtype=dtype,
+            )
+            assert int(scenario.maneuver_window(s)[1]) == 50 + round(change / rate), (dtype, rate)
+    s = scenario.make_scenario(maneuver_onset=300, next_course_deg=290.0, dtype=jnp.float32)
+    assert tuple(int(v) for v in scenario.maneuver_window(s)) == (300, 312)  # 35/3: not exact

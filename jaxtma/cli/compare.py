@@ -74,9 +74,10 @@ def _validate(args):
         raise ValueError(
             f"--at = {_short(args.at)}: allowed comma-separated sample numbers"
         ) from None
-    if not at or at[0] < 1 or at[-1] > args.samples:
+    if not at or at[0] < 1:
         raise ValueError(
-            f"--at = {_short(args.at)}: allowed sample numbers in [1, --samples = {args.samples}]"
+            f"--at = {_short(args.at)}: allowed sample numbers >= 1 (those beyond --samples "
+            "are dropped)"
         )
     tuned_given = args.params is not None or args.preset is not None
     if args.filters is None:
