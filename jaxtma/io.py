@@ -83,6 +83,7 @@ from jaxtma import geometry
 from jaxtma import params as params_lib
 from jaxtma.filters import FILTER_CLASSES
 from jaxtma.filters.base import Estimates, StepInfo
+from jaxtma.params import _short
 from jaxtma.scenario import Measurements
 
 __all__ = [
@@ -873,6 +874,15 @@ def _kinds() -> dict:
     return {cls.kind: cls for cls in FILTER_CLASSES}
 
 
+def _kind(data: dict, prefix: str) -> str:
+    """The ``"filter"`` of a parameter dict (default ``"ukf"``), one of the known kinds."""
+    kind = data.get("filter", "ukf")
+    kinds = _kinds()
+    if not isinstance(kind, str) or kind not in kinds:
+        raise ValueError(f"{prefix}filter = {_short(kind)}: allowed {', '.join(map(repr, kinds))}")
+    return kind
+
+
 def filter_to_dict(filter) -> dict:
     """``{"filter": kind, "config": {...static fields...}}`` of a filter value."""
     inner = getattr(filter, "filter", filter)  # a Vmapped wrapper is saved as its filter
@@ -886,10 +896,8 @@ def filter_from_dict(data: dict, source: str = ""):
         ValueError: naming the key, for an unknown kind or config field or a bad value.
     """
     prefix = f"{source}: " if source else ""
-    kind = data.get("filter", "ukf")
+    kind = _kind(data, prefix)
     kinds = _kinds()
-    if kind not in kinds:
-        raise ValueError(f"{prefix}filter = {kind!r}: allowed {', '.join(map(repr, kinds))}")
     cls = kinds[kind]
     config = _section(data, "config", cls._fields, prefix)
     for key, value in config.items():
@@ -898,9 +906,9 @@ def filter_from_dict(data: dict, source: str = ""):
             if isinstance(value, float) and value.is_integer():
                 value = int(value)
             if isinstance(value, bool) or not isinstance(value, int):
-                raise ValueError(f"{prefix}config.{key} = {value!r}: must be an integer")
+                raise ValueError(f"{prefix}config.{key} = {_short(value)}: must be an integer")
         elif isinstance(default, str) and not isinstance(value, str):
-            raise ValueError(f"{prefix}config.{key} = {value!r}: must be a string")
+            raise ValueError(f"{prefix}config.{key} = {_short(value)}: must be a string")
         config[key] = value
     filt = cls(**config)
     try:
@@ -929,7 +937,7 @@ def _section(data, name, allowed, source):
     unknown = sorted(set(section) - set(allowed))
     if unknown:
         raise ValueError(
-            f"{source}{name}.{unknown[0]}: unknown field; allowed: {', '.join(allowed)}"
+            f"{source}{name}: unknown field {_short(unknown[0])}; allowed: {', '.join(allowed)}"
         )
     return {k: v for k, v in section.items() if v is not None}
 
@@ -959,7 +967,7 @@ def params_from_dict(
     prefix = f"{source}: " if source else ""
     if not isinstance(data, dict):
         raise ValueError(f"{prefix}top level must be a JSON object")
-    kind = data.get("filter", "ukf")
+    kind = _kind(data, prefix)
     kinds = _kinds()
     cls = kinds.get(kind)
     flat = sorted(k for k in data if cls is not None and k in cls.schema.keys())

@@ -30,6 +30,10 @@ Defaults and why:
   default threshold always follows the filter's configuration; ``gate_temperature`` = 1.0
   (statistic units, used only by the soft and straight-through gates).
 * Measurement noise: the paper's 10 m, 0.33 deg, 0.33 deg, stored in radians.
+* Lower bounds that are physical rather than zero: assumed measurement noise at least 1 cm and
+  0.001 deg, ``alpha`` at least 0.01, IMM switching rates at least 1e-9 /s (a sojourn of 30
+  years). Below them the filters' covariances span too many decades for floating point and
+  the tracks went NaN (measured over pairs of extreme settings, issue 10).
 * IMM: the quiet model's ``sigma_w`` = 0.04 m/s^2 and the high-noise model's
   ``sigma_w_high`` = 0.04 sqrt(10) m/s^2 (the UKF's quiet and inflated Q); switching *rates*
   per second, ``rate_up`` (quiet to high) = 0.021305 /s and ``rate_down`` = 0.10653 /s, which
@@ -160,9 +164,9 @@ class FilterConfig(NamedTuple):
     def validate(self):
         """Check every field; returns ``self``. Raises ``ValueError`` naming the field."""
         if self.detector not in DETECTORS:
-            raise ValueError(f"detector = {self.detector!r}: allowed {DETECTORS}")
+            raise ValueError(f"detector = {_short(self.detector)}: allowed {DETECTORS}")
         if self.gate not in GATES:
-            raise ValueError(f"gate = {self.gate!r}: allowed {GATES}")
+            raise ValueError(f"gate = {_short(self.gate)}: allowed {GATES}")
         check_int("window", self.window, 1, 1000)
         check_int("min_on", self.min_on, 0, 10000)
         return self
@@ -173,7 +177,7 @@ def check_int(name: str, value, low: int, high: int | None = None) -> int:
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
     if not ok or value < low or (high is not None and value > high):
         allowed = f"integer >= {low}" if high is None else f"integer [{low}, {high}]"
-        raise ValueError(f"{name} = {value!r} is out of range: allowed {allowed}")
+        raise ValueError(f"{name} = {_short(value)} is out of range: allowed {allowed}")
     return int(value)
 
 
@@ -270,23 +274,23 @@ class Schema(NamedTuple):
         for f in self.fields:
             if key in (f.key, f.name):
                 return f
-        raise ValueError(f"unknown parameter {key!r}; allowed: {', '.join(self.keys())}")
+        raise ValueError(f"unknown parameter {_short(key)}; allowed: {', '.join(self.keys())}")
 
 
 def _measurement_fields() -> tuple[Field, ...]:
     return (
-        Field("sigma_range", "sigma_range_m", 10.0, 0.0, 1e4, "m", low_open=True, scale="log",
+        Field("sigma_range", "sigma_range_m", 10.0, 0.01, 1e4, "m", scale="log",
               search=(1.0, 100.0), help="assumed range noise std"),
-        Field("sigma_bearing", "sigma_bearing_deg", 0.33, 0.0, 30.0, "deg", low_open=True,
-              degrees=True, scale="log", search=(0.03, 3.0), help="assumed bearing noise std"),
-        Field("sigma_elevation", "sigma_elevation_deg", 0.33, 0.0, 30.0, "deg", low_open=True,
-              degrees=True, scale="log", search=(0.03, 3.0), help="assumed elevation noise std"),
+        Field("sigma_bearing", "sigma_bearing_deg", 0.33, 0.001, 30.0, "deg", degrees=True,
+              scale="log", search=(0.03, 3.0), help="assumed bearing noise std"),
+        Field("sigma_elevation", "sigma_elevation_deg", 0.33, 0.001, 30.0, "deg", degrees=True,
+              scale="log", search=(0.03, 3.0), help="assumed elevation noise std"),
     )  # fmt: skip
 
 
 def _unscented_fields() -> tuple[Field, ...]:
     return (
-        Field("alpha", "alpha", 0.5, 0.0, 10.0, low_open=True, scale="log",
+        Field("alpha", "alpha", 0.5, 0.01, 10.0, scale="log",
               search=(0.05, 1.0), help="unscented-transform spread"),
         Field("beta", "beta", 2.0, 0.0, 100.0, help="unscented-transform prior parameter"),
         Field("kappa", "kappa", 0.0, -5.0, 100.0, low_open=True,
@@ -339,9 +343,9 @@ IMM_SCHEMA = Schema(
         Field("sigma_w_high", "sigma_w_high", DEFAULT_SIGMA_W * math.sqrt(10.0), 0.0, 1e3,
               "m/s^2", low_open=True, scale="log", search=(0.05, 20.0),
               help="white-acceleration std, high-noise model"),
-        Field("rate_up", "rate_up", _DEFAULT_UP, 0.0, 100.0, "1/s", low_open=True,
+        Field("rate_up", "rate_up", _DEFAULT_UP, 1e-9, 100.0, "1/s",
               scale="log", search=(1e-7, 0.1), help="switching rate quiet -> high"),
-        Field("rate_down", "rate_down", _DEFAULT_DOWN, 0.0, 100.0, "1/s", low_open=True,
+        Field("rate_down", "rate_down", _DEFAULT_DOWN, 1e-9, 100.0, "1/s",
               scale="log", search=(1e-3, 1.0), help="switching rate high -> quiet"),
         Field("initial_high_probability", "initial_high_probability", 0.1, 0.0, 1.0,
               low_open=True, high_open=True, search=(1e-3, 0.999),
@@ -362,7 +366,10 @@ def float_dtype(dtype=None):
     Raises:
         ValueError: for a non-floating dtype (an integer dtype would truncate every value).
     """
-    dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
+    try:
+        dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
+    except TypeError:
+        raise ValueError(f"dtype = {_short(dtype)}: allowed float32, float64") from None
     if dt not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
         raise ValueError(f"dtype = {dt.name!r}: allowed float32, float64")
     return dt
@@ -394,7 +401,7 @@ def from_user(
     unknown = [k for k in values if k not in schema.keys()]
     if unknown:
         raise ValueError(
-            f"{prefix}unknown parameter {unknown[0]!r}; allowed: {', '.join(schema.keys())}"
+            f"{prefix}unknown parameter {_short(unknown[0])}; allowed: {', '.join(schema.keys())}"
         )
     defaults = dict(defaults or {})
     leaves = {}
@@ -525,7 +532,7 @@ def make_bank(filter: Filter, settings=None, *, base=None, dtype=None):
                 values = [values]
             grid[name] = list(values)
             if not grid[name]:
-                raise ValueError(f"bank field {name!r} has no values")
+                raise ValueError(f"bank field {_short(name)} has no values")
         names = list(grid)
         members = [
             dict(zip(names, combo, strict=True))
@@ -590,7 +597,8 @@ def make_params(
             own = getattr(filter, name)
             if given != default and given != own:
                 raise ValueError(
-                    f"{name} = {given!r} contradicts filter.{name} = {own!r}: give one of them"
+                    f"{name} = {_short(given)} contradicts filter.{name} = {own!r}: give one "
+                    "of them"
                 )
         detector, window = filter.detector, filter.window
     config = FilterConfig(detector=detector, window=window).validate()

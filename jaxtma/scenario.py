@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtma import geometry
-from jaxtma.params import check_int
+from jaxtma.params import _short, check_int, float_dtype
 
 __all__ = [
     "Scenario",
@@ -154,15 +154,21 @@ class Measurements(NamedTuple):
 
 
 def _check(name, value, low, high, unit, *, low_open=False, high_open=False):
-    v = float(value)
+    lb = "(" if low_open else "["
+    hb = ")" if high_open else "]"
+    allowed = f"allowed {lb}{low}, {high}{hb} {unit}"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+        value, (int, float, np.integer, np.floating)
+    ):
+        raise ValueError(f"{name} = {_short(value)}: must be a number, {allowed}")
+    try:
+        v = float(value)
+    except OverflowError:
+        v = math.inf
     bad_low = v <= low if low_open else v < low
     bad_high = v >= high if high_open else v > high
     if not math.isfinite(v) or bad_low or bad_high:
-        lb = "(" if low_open else "["
-        hb = ")" if high_open else "]"
-        raise ValueError(
-            f"{name} = {value!r} is out of range: allowed {lb}{low}, {high}{hb} {unit}"
-        )
+        raise ValueError(f"{name} = {_short(value)} is out of range: {allowed}")
     return v
 
 
@@ -218,22 +224,29 @@ def make_scenario(
     _check("sigma_elevation_deg", sigma_elevation_deg, 0.0, 30.0, "deg", low_open=True)
     _check("dt_s", dt_s, 0.0, 3600.0, "s", low_open=True)
     _check("sigma_accel_mps2", sigma_accel_mps2, 0.0, 100.0, "m/s^2")
-    if len(tuple(observer_position_m)) != 3:
-        raise ValueError("observer_position_m must have 3 components (x east, y north, z down)")
-    for i, c in enumerate(observer_position_m):
+    try:
+        position = tuple(np.asarray(observer_position_m, dtype=object).reshape(-1))
+    except (TypeError, ValueError):
+        position = ()
+    if np.ndim(np.asarray(observer_position_m, dtype=object)) != 1 or len(position) != 3:
+        raise ValueError(
+            f"observer_position_m = {_short(observer_position_m)}: must have 3 components "
+            "(x east, y north, z down)"
+        )
+    for i, c in enumerate(position):
         _check(f"observer_position_m[{i}]", c, -1e8, 1e8, "m")
-    if maneuver_onset is None:
-        maneuver_onset = NO_MANEUVER
-    elif int(maneuver_onset) < 1:
-        raise ValueError(
-            f"maneuver_onset = {maneuver_onset} is out of range: allowed >= 1 (sample)"
-        )
-    if observer_turn_onset is None:
-        observer_turn_onset = NO_MANEUVER
-    elif int(observer_turn_onset) < 1:
-        raise ValueError(
-            f"observer_turn_onset = {observer_turn_onset} is out of range: allowed >= 1 (sample)"
-        )
+    observer_position_m = [float(c) for c in position]
+    # Onsets are sample numbers: integers, or None for "never".
+    maneuver_onset = (
+        NO_MANEUVER
+        if maneuver_onset is None
+        else check_int("maneuver_onset", maneuver_onset, 1, NO_MANEUVER - 1)
+    )
+    observer_turn_onset = (
+        NO_MANEUVER
+        if observer_turn_onset is None
+        else check_int("observer_turn_onset", observer_turn_onset, 1, NO_MANEUVER - 1)
+    )
     for name, val in (
         ("next_course_deg", next_course_deg),
         ("observer_next_course_deg", observer_next_course_deg),
@@ -245,7 +258,7 @@ def make_scenario(
     if next_pitch_deg is not None:
         _check("next_pitch_deg", next_pitch_deg, 0.0, 180.0, "deg")
 
-    dtype = dtype or jnp.result_type(float)
+    dtype = float_dtype(dtype)
     rad = np.deg2rad
 
     def f(v):

@@ -2,6 +2,7 @@
 differences for the UKF, the EKF and the IMM, the optax loop (small sizes, reference kernel)."""
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -184,3 +185,20 @@ def test_loss_kinds_and_float32_smoke():
             theta, KEYS, tune.violation_temperatures(10.0, jnp.float32), jnp.float32(3.0)
         )
         assert v.dtype == jnp.float32 and np.isfinite(float(v))
+
+
+def test_cli_tune_refuses_missing_params_output_folders_and_seeds(tmp_path, capsys):
+    from jaxtma import cli
+
+    # These raised tracebacks (FileNotFoundError, OverflowError) before (issue 10, item 9).
+    assert cli.main(["tune", "--params", str(tmp_path / "none.json")]) == 2
+    assert "--params" in capsys.readouterr().err
+    out = tmp_path / "no_dir" / "t.json"
+    assert cli.main(["tune", "--params-out", str(out)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert cli.main(["tune", "--params-out", str(tmp_path / "t.json"), "--json", "x/"]) == 2
+    assert "ends with '/'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["tune", "--seed", str(2**64)])
+    assert exc.value.code == 2
+    assert os.listdir(tmp_path) == []

@@ -123,7 +123,7 @@ def filter_from_args(args, dtype):
         data, source = json.loads(ref.read_text(encoding="utf-8")), f"preset {args.preset}"
     else:
         data = {"filter": args.filter or "ukf"}
-    kind = data.get("filter", "ukf") if isinstance(data, dict) else "ukf"
+    kind = io._kind(data, f"{source}: " if source else "")
     if args.filter is not None and kind != args.filter:
         raise ValueError(
             f"--filter {args.filter} but {source} holds {kind!r} settings; drop --filter or "
