@@ -12,11 +12,19 @@ Recorded log (input of ``jaxtma track``), CSV with a header line:
   starts with ``#`` are comments, and blank lines are skipped (both still count as file lines).
 * Observer positions come from navigation, in the library's frame: x east, y north, **z down**
   (depth, m). Only differences of times and of observer positions enter the filter, so any
-  origin (epoch seconds, UTM-like coordinates) is fine; :func:`shift_origin` recentres a log so
-  that float32 keeps its precision.
+  origin (epoch seconds, UTM-like coordinates) is fine: the reader keeps the values in float64,
+  and ``read_log(recentre=True)`` (or ``jaxtma track``) shifts them to the first row's before
+  any cast to float32.
 * Time ``time_s`` strictly increasing (uneven steps allowed).
-* ``range_m`` > 0 (zero range is the filter's singular point; a sonar that writes 0 for "no
-  detection" should leave the cell empty instead).
+* Physical limits (:data:`LIMITS_FLOAT64`; :data:`LIMITS_FLOAT32` for a float32 ``dtype``),
+  refused with the allowed range named: ``range_m`` in [1 m, 1000 km] (float32: from 10 m);
+  the time step between consecutive rows in [0.01 s, 1 h] (float32: up to 300 s);
+  ``|observer_*_m|`` <= 1e8 m. Beyond them the filters' covariances span more decades than
+  floating point holds (measured, issue 10: tracks went NaN at 1e7 m in float32, at one-hour
+  gaps in float32 and 1e9 s gaps in float64, and observer coordinates of 1e15 m shift the
+  velocity by the observer's speed). A sonar that writes 0 for "no detection" should leave the
+  range cell empty instead. In float32 the recentred times must also keep every step to
+  0.1 % (a log that runs for days with sub-second steps needs float64).
 * ``bearing_deg`` clockwise from true north, accepted in [-180, 360] (so both the [0, 360) and
   the (-180, 180] conventions read unchanged; 360 is north), stored wrapped to (-pi, pi].
 * ``elevation_deg``: by default the paper's convention, **from the vertical (down) axis**, in
@@ -29,7 +37,12 @@ Recorded log (input of ``jaxtma track``), CSV with a header line:
   in ``z`` and the filter predicts through the row (it is not fused). Time and observer cells
   must always be present. ``inf`` is an error everywhere.
 * At least 3 data rows, and at least 2 complete rows (the filter initialises from the first two
-  complete rows).
+  complete rows). A target straight below or above the observer (elevation 0 or 180, or 90
+  from the horizontal) is fine, at the start too (:func:`jaxtma.filters.base.vertical_floor`).
+* Cells do not span lines: a quote left open is reported as "unterminated quote from line N";
+  a cell quoted in a message is cut to 40 characters.
+* The reader streams (:func:`iter_log`: validated chunks of rows, memory independent of the
+  length); :func:`read_log` concatenates them.
 
 Track output (:func:`write_track`), one row per log row, columns :data:`TRACK_COLUMNS`:
 time, estimated velocity and relative position (target minus observer), course [0, 360),
@@ -40,8 +53,13 @@ covariance diagonal. Rows before initialisation have empty estimate cells. Float
 with the shortest text that reads back to the same float64 (``repr``), or 9 significant digits
 for float32 results.
 
-Files are written atomically (a temporary file in the same folder, then ``os.replace``): a
-failure leaves the destination as it was.
+Output files (every file the command line writes goes through :func:`atomic_writer`): the text
+goes to a temporary file in the destination's folder and replaces the destination with
+``os.replace`` only once it is complete, so a failure (or a bad row late in a streamed log)
+leaves the destination as it was. A symbolic link is followed and its target replaced (the
+link stays); a path that is or resolves to an input, a folder, a FIFO, a device, a socket or a
+path ending in ``/`` is refused (:func:`check_output_path`). A replaced file keeps its mode; a
+new one gets ``0666`` less the umask, as ``open`` would give it.
 
 Parameter JSON (:func:`save_params`, :func:`load_params`; also the shipped presets in
 ``jaxtma/presets/``, :func:`load_preset`)::

@@ -164,7 +164,7 @@ def consistency_figure(result, title: str = "", path=None):
     if title:
         fig.suptitle(title)
     if path is not None:
-        fig.savefig(path, dpi=120)
+        _write(fig, path, 120)
     return fig
 
 
@@ -201,7 +201,7 @@ def rmse_bound_figure(rmse, bound, title: str = "", path=None):
     if title:
         fig.suptitle(title)
     if path is not None:
-        fig.savefig(path, dpi=120)
+        _write(fig, path, 120)
     return fig
 
 
@@ -222,18 +222,23 @@ def gate_figure(mean_gates, title: str = "", path=None):
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
     if path is not None:
-        fig.savefig(path, dpi=120)
+        _write(fig, path, 120)
     return fig
 
 
-def save(fig, path):
-    """Write ``fig`` to ``path`` as PNG (atomically, :func:`jaxtma.io.atomic_writer`) and
-    close it."""
+def _write(fig, path, dpi, fmt=None):
+    """``fig.savefig`` through :func:`jaxtma.io.atomic_writer` (format from the extension)."""
     from jaxtma import io
 
+    fmt = fmt or (os.path.splitext(os.fspath(path))[1][1:].lower() or "png")
+    with io.atomic_writer(path, binary=True) as fh:
+        fig.savefig(fh, format=fmt, dpi=dpi)
+
+
+def save(fig, path):
+    """Write ``fig`` to ``path`` as PNG (atomically) and close it."""
     try:
-        with io.atomic_writer(path, binary=True) as fh:
-            fig.savefig(fh, format="png", dpi=110)
+        _write(fig, path, 110, "png")
     finally:
         plt.close(fig)
     return path

@@ -526,3 +526,31 @@ def test_float32_epoch_log_matches_float64_in_a_fresh_process(tmp_path, sim):
     dpos = np.max(np.abs(np.column_stack([_col(h, t32, c) - _col(h, t64, c) for c in pos]))[1:])
     dvel = np.max(np.abs(np.column_stack([_col(h, t32, c) - _col(h, t64, c) for c in vel]))[1:])
     assert dpos < 0.01 and dvel < 1e-3, (dpos, dvel)
+
+
+def test_detector_flag_and_the_files_threshold(tmp_path, sim, monkeypatch, capsys):
+    # The threshold follows the detector that runs (issue 10, item 12): a file's explicit
+    # threshold set for another detector is refused, a derived one is re-derived.
+    log = _good_log(tmp_path, sim)
+    explicit = tmp_path / "explicit.json"
+    io.save_params(explicit, UKF(), UKF().default_params())  # threshold 30.578 written out
+    assert _track(tmp_path, log, "--params", str(explicit), "--detector", "bearing")[0] == 2
+    assert "give --threshold too" in capsys.readouterr().err
+    derived = tmp_path / "derived.json"
+    derived.write_text(json.dumps({"filter": "ukf", "params": {"fudge": 5.0}}))
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def spy(filt, params, chunks, chunk_length):
+        seen.update(filt=filt, threshold=float(params.threshold))
+        raise Stop
+        yield
+
+    monkeypatch.setattr(base, "stream_filter", spy)
+    with pytest.raises(Stop):
+        cli.main(["track", str(log), "-o", str(tmp_path / "o.csv"), "--params", str(derived),
+                  "--detector", "bearing"])  # fmt: skip
+    assert seen["filt"] == UKF(detector="bearing")
+    assert seen["threshold"] == pytest.approx(15.086, abs=1e-3)

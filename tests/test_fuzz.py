@@ -50,6 +50,13 @@ from jaxtma.cli import track as cli_track
 from jaxtma.filters import EKF, IMM, UKF
 
 FIGURES: collections.Counter = collections.Counter()
+ZERO_KEYS = (
+    "tracebacks",
+    "partial writes",
+    "silent NaNs",
+    "inputs overwritten",
+    "exit 3 (non-finite track caught, nothing written)",
+)
 MESSAGE_LIMIT = 600  # characters of the error line (paths of the temporary folder included)
 
 _BASE = dict(
@@ -75,6 +82,8 @@ N_LOGS, N_PARAMS, N_PARSE = 400, 250, 300
 @pytest.fixture(scope="module", autouse=True)
 def _report():
     yield
+    for key in ZERO_KEYS:  # printed even when zero: the closing note's figures
+        FIGURES.setdefault(key, 0)
     rows = [(k, FIGURES[k]) for k in sorted(FIGURES)]
     width = max((len(k) for k, _ in rows), default=10)
     print("\nfuzz figures (this run):")
