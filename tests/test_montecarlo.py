@@ -404,8 +404,9 @@ def test_cli_mc_refuses_bad_seeds_banks_and_json_paths(tmp_path, capsys):
 class _OverheadHold(NamedTuple):
     """Targets held straight below or above the observer: depth U(50, 3000) m either way, the
     observer's course and speed give or take 5 mm/s, starting within 0.5 m of the vertical, so
-    the horizontal range stays below 1 m for at least the first 100 samples (and starts at 0
-    for a quarter of them: the two-point start straight below or above)."""
+    the horizontal range stays below 1 m for at least the first 100 samples. A quarter start
+    exactly on the vertical with noise-free angles: every measured elevation is exactly 0 or
+    180 and every bearing atan2(0, 0) = 0 (the singular two-point start)."""
 
     dtype: Any = jnp.float64
 
@@ -429,8 +430,10 @@ class _OverheadHold(NamedTuple):
             target_elevation=jnp.where(above, jnp.pi - elevation, elevation),
             target_course=course,
             next_course=course,
-            target_speed=5.0 + 0.01 * (u[5] - 0.5),
-            next_speed=5.0 + 0.01 * (u[5] - 0.5),
+            target_speed=jnp.where(rho0 == 0, 5.0, 5.0 + 0.01 * (u[5] - 0.5)),
+            next_speed=jnp.where(rho0 == 0, 5.0, 5.0 + 0.01 * (u[5] - 0.5)),
+            sigma_elevation=jnp.where(rho0 == 0, 0.0, base.sigma_elevation),
+            sigma_bearing=jnp.where(rho0 == 0, 0.0, base.sigma_bearing),
         )
 
 
