@@ -300,23 +300,39 @@ def test_atan2_signed_zeros_as_arctan2():
         np.testing.assert_array_equal(np.signbit(got), np.signbit(want))
 
 
+_T_SHORT = 60
+_fast_short = jax.jit(lambda k, s, p: UKF().summaries(k, s, p, _T_SHORT))
+_ref_short = jax.jit(lambda k, s, p: Vmapped(UKF()).summaries(k, s, p, _T_SHORT))
+
+
 def test_nonfinite_estimates_are_censored_online():
     # Estimates forced NaN (a NaN process noise, bypassing validation): every run must be
     # censored, in the online kernel as in the reference (issue 10, item 1).
     keys, scen = _batch(1)
-    params = make_params()._replace(sigma_w=jnp.asarray(jnp.nan))
-    for fn in (_fast, _reference):
-        s = fn(keys, scen, params, FilterConfig(), 60)
+    params = make_params()
+    params = params._replace(sigma_w=jnp.full((), jnp.nan, params.sigma_w.dtype))  # no retrace
+    for fn in (_fast_short, _ref_short):
+        s = fn(keys, scen, params)
         assert np.all(np.asarray(s.nonfinite) > 0)
-        assert not np.any(np.asarray(s.converged)), fn.__name__
+        assert not np.any(np.asarray(s.converged))
 
 
 def test_onset_after_the_last_sample_is_censored_online():
-    keys, _ = _batch(1)
-    scen = _stack([scenario.scenario2()] * keys.shape[0])
-    for fn in (_fast, _reference):
-        s = fn(keys, scen, make_params(), FilterConfig(), 200)  # onset 300 > T = 200
-        assert not np.any(np.asarray(s.converged)), fn.__name__
+    keys, scen = _batch(1)
+    B = keys.shape[0]
+    dtype = scen.turn_rate.dtype
+    late = scen._replace(  # every run turns, from sample 100 > T = 60 (same avals: no retrace)
+        maneuver_onset=jnp.full((B,), 100, scen.maneuver_onset.dtype),
+        next_course=(scen.target_course + 0.5).astype(dtype),
+        turn_rate=jnp.full((B,), 0.05, dtype),
+    )
+    assert np.all(np.asarray(jax.vmap(scenario.has_maneuver)(late)))
+    for fn in (_fast_short, _ref_short):
+        s = fn(keys, late, make_params())
+        assert not np.any(np.asarray(s.converged))
+        np.testing.assert_array_equal(np.asarray(s.detected), False)
+    # The same runs without the late onset do converge: the check is not trivial.
+    assert np.asarray(_fast_short(keys, scen, make_params()).converged)[:, 3].any()
 
 
 def test_start_directly_below_or_above_matches_reference_and_is_finite():

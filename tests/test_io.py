@@ -458,7 +458,7 @@ def test_params_overrides_win_over_file(tmp_path):
         ({"params": {"fudge": 0.5}}, r"params\.fudge = 0.5 is out of range"),
         ({"params": {"sigma_bearing_deg": -1}}, r"params\.sigma_bearing_deg"),
         ({"params": {"sigma_w": "big"}}, r"params\.sigma_w = 'big': must be a number"),
-        ({"params": {"fudge_factor": 3}}, r"params\.fudge_factor: unknown field"),
+        ({"params": {"fudge_factor": 3}}, r"params: unknown field 'fudge_factor'"),
         ({"filter": "kf"}, r"filter = 'kf': allowed 'ukf', 'ekf', 'imm'"),
         ({"config": {"detector": "nis"}}, r"config\.detector = 'nis'"),
         ({"config": {"window": 2.5}}, r"config\.window = 2.5: must be an integer"),

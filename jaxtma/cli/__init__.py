@@ -3,7 +3,11 @@
 A thin layer: each sub-command lives in its own module of this package exposing
 ``configure(parser)`` and ``main(args) -> int``; they parse, call the library, print and write
 files. Names become filter values only here (:mod:`jaxtma.cli.options`). Modules are imported
-lazily so ``jaxtma --help`` stays fast. Exit codes: 0 success, 2 bad input (nothing written).
+lazily so ``jaxtma --help`` stays fast. Exit codes: 0 success, 2 bad input (nothing written),
+3 ``jaxtma track`` only: the filter's output went non-finite (nothing written either). Every
+file a command writes goes through ``jaxtma.io.atomic_writer`` (an existing file is replaced
+atomically; inputs, folders, FIFOs and devices are refused); seeds are integers in
+``[0, 2**32 - 1]`` in every command (``jaxtma.cli.options.SEED_RANGE``).
 """
 
 from __future__ import annotations
