@@ -31,9 +31,9 @@ Defaults and why:
   (statistic units, used only by the soft and straight-through gates).
 * Measurement noise: the paper's 10 m, 0.33 deg, 0.33 deg, stored in radians.
 * Lower bounds that are physical rather than zero: assumed measurement noise at least 1 cm and
-  0.001 deg, ``alpha`` at least 0.01, IMM switching rates at least 1e-9 /s (a sojourn of 30
-  years). Below them the filters' covariances span too many decades for floating point and
-  the tracks went NaN (measured over pairs of extreme settings, issue 10).
+  0.001 deg, ``alpha`` at least 0.01. Below them the filters' covariances span too many
+  decades for floating point and the tracks went NaN (measured over pairs of extreme
+  settings, issue 10).
 * IMM: the quiet model's ``sigma_w`` = 0.04 m/s^2 and the high-noise model's
   ``sigma_w_high`` = 0.04 sqrt(10) m/s^2 (the UKF's quiet and inflated Q); switching *rates*
   per second, ``rate_up`` (quiet to high) = 0.021305 /s and ``rate_down`` = 0.10653 /s, which
@@ -343,9 +343,9 @@ IMM_SCHEMA = Schema(
         Field("sigma_w_high", "sigma_w_high", DEFAULT_SIGMA_W * math.sqrt(10.0), 0.0, 1e3,
               "m/s^2", low_open=True, scale="log", search=(0.05, 20.0),
               help="white-acceleration std, high-noise model"),
-        Field("rate_up", "rate_up", _DEFAULT_UP, 1e-9, 100.0, "1/s",
+        Field("rate_up", "rate_up", _DEFAULT_UP, 0.0, 100.0, "1/s", low_open=True,
               scale="log", search=(1e-7, 0.1), help="switching rate quiet -> high"),
-        Field("rate_down", "rate_down", _DEFAULT_DOWN, 1e-9, 100.0, "1/s",
+        Field("rate_down", "rate_down", _DEFAULT_DOWN, 0.0, 100.0, "1/s", low_open=True,
               scale="log", search=(1e-3, 1.0), help="switching rate high -> quiet"),
         Field("initial_high_probability", "initial_high_probability", 0.1, 0.0, 1.0,
               low_open=True, high_open=True, search=(1e-3, 0.999),

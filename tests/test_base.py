@@ -15,6 +15,7 @@ from jaxtma.filters import EKF, IMM, UKF, base
 from jaxtma.scenario import Measurements
 
 DEG = math.pi / 180.0
+SLOW = pytest.mark.slow
 SR, SB, SE = 10.0, 0.33 * DEG, 0.33 * DEG
 R = jnp.diag(jnp.array([SR**2, SB**2, SE**2]))
 
@@ -109,8 +110,15 @@ def _run(filt, params, meas):
     return _runs[filt](params, meas)
 
 
-@pytest.mark.parametrize("kind", ["below", "above", "moving observer", "first two rows"])
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+_KINDS = ["below", "above", "moving observer", "first two rows"]
+
+
+@pytest.mark.parametrize(
+    "kind, dtype",
+    [(k, jnp.float32) for k in _KINDS]
+    + [("below", jnp.float64)]
+    + [pytest.param(k, jnp.float64, marks=pytest.mark.slow) for k in _KINDS[1:]],
+)
 def test_track_starting_straight_below_or_above_stays_finite(kind, dtype):
     meas, rel = _log(kind)
     meas = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), meas)
@@ -197,10 +205,10 @@ def _long(T=300, dtype=jnp.float64):
     "filt, dtype",
     [
         (UKF(), jnp.float64),
-        (UKF(detector="bearing", gate="soft", min_on=3), jnp.float64),
-        (EKF(), jnp.float64),
         (IMM(), jnp.float64),
-        (UKF(), jnp.float32),
+        pytest.param(UKF(detector="bearing", gate="soft", min_on=3), jnp.float64, marks=SLOW),
+        pytest.param(EKF(), jnp.float64, marks=SLOW),
+        pytest.param(UKF(), jnp.float32, marks=SLOW),
     ],
 )
 def test_stream_equals_one_shot_run_bit_for_bit(filt, dtype):

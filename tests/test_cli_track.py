@@ -507,16 +507,16 @@ def test_float32_epoch_log_matches_float64_in_a_fresh_process(tmp_path, sim):
     offset = np.array([1e7, -1e7, 0.0])
     log = tmp_path / "epoch.csv"
     io.write_log(log, Measurements(m.time + 1.7e9, m.z, m.observer_position + offset))
-    outs = {}
-    for dtype in ("float32", "float64"):
-        outs[dtype] = tmp_path / f"{dtype}.csv"
-        proc = subprocess.run(
-            [sys.executable, "-c", _FLOAT32_SCRIPT, "track", str(log), "-o",
-             str(outs[dtype]), "--dtype", dtype],
-            capture_output=True, text=True, timeout=300,
-        )  # fmt: skip
-        assert proc.returncode == 0, proc.stderr
-        assert "final (t = 1700000299.0 s)" in proc.stdout  # not 1.7e+09
+    outs = {"float32": tmp_path / "float32.csv"}
+    proc = subprocess.run(
+        [sys.executable, "-c", _FLOAT32_SCRIPT, "track", str(log), "-o", str(outs["float32"]),
+         "--dtype", "float32"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "final (t = 1700000299.0 s)" in proc.stdout  # not 1.7e+09
+    rc, outs["float64"] = _track(tmp_path, log, out="float64.csv")  # in process: x64 on
+    assert rc == 0
     h, t32 = _read_csv(outs["float32"])
     _, t64 = _read_csv(outs["float64"])
     np.testing.assert_array_equal(_col(h, t32, "time_s"), np.asarray(m.time) + 1.7e9)

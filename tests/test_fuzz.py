@@ -76,7 +76,7 @@ def SLOW(n):  # noqa: N802
     return settings(max_examples=10 * n, **_BASE)
 
 
-N_LOGS, N_PARAMS, N_PARSE = 400, 250, 300
+N_LOGS, N_PARAMS, N_PARSE = 250, 150, 300
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -453,12 +453,12 @@ def _stress(filt, dtype, runs):
     assert not np.any(np.asarray(s.converged)[..., 3] & (np.asarray(s.nonfinite) > 0))
 
 
-@pytest.mark.parametrize("filt, dtype", [(UKF(), jnp.float64), (UKF(), jnp.float32)])
-def test_geometry_stress_long_overhead_passes(filt, dtype):
+def test_geometry_stress_long_overhead_passes():
     # 0 non-finite estimates, and never a run reported converged while its estimates are not
     # finite (issue 10): overhead passes with the horizontal range below 1 m for >= 100 samples
-    # (the broad family's passes are checked by test_broad_family_no_nonfinite).
-    _stress(filt, dtype, 64)
+    # (the broad family's passes are checked by test_broad_family_no_nonfinite). The engine's
+    # kernel in float32 here (it went NaN before); every filter and dtype under -m slow.
+    _stress(UKF(), jnp.float32, 64)
 
 
 @pytest.mark.slow

@@ -28,8 +28,8 @@ def test_reproduce_scenario_shapes_and_single_run_consistency():
     chex.assert_shape(result.mc_error_percentiles, (3, 330, 3))
     chex.assert_shape(result.single_errors, (330, 3))
     assert result.maneuvering and result.onset == 300
-    # Percentile bands are ordered.
-    p5, p50, p95 = result.mc_error_percentiles
+    # Percentile bands are ordered (from sample 2: no estimate, no error at sample 1).
+    p5, p50, p95 = result.mc_error_percentiles[:, 1:]
     assert np.all(p5 <= p50 + 1e-12) and np.all(p50 <= p95 + 1e-12)
     # The total is the union: never earlier than any single quantity where all converged.
     conv = result.mc_converged.all(axis=1)

@@ -164,7 +164,7 @@ def test_schema_check_validates_banks_in_place():
     bank = params_lib.make_bank(UKF(), {"fudge": [1.0, 2.0, 3.0]})
     assert params_lib.check(params_lib.UKF_SCHEMA, bank) == 3
     bad = bank._replace(sigma_bearing=jnp.array([0.01, 0.6, 0.01]))  # 34 deg: out of range
-    with pytest.raises(ValueError, match=r"bank member 1: sigma_bearing_deg = .* \(0, 30\] deg"):
+    with pytest.raises(ValueError, match=r"bank member 1: sigma_bearing_deg = .* \[0.001, 30\]"):
         params_lib.check(params_lib.UKF_SCHEMA, bad)
     with pytest.raises(ValueError, match="IMMParams"):
         params_lib.check(params_lib.IMM_SCHEMA, bank)

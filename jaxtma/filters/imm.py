@@ -132,7 +132,9 @@ def transition_matrix(rates, dt):
         # (1 - exp(-s dt)) / s, continuous at s = 0 (value dt).
         safe = jnp.where(s > 0, s, 1.0)
         factor = jnp.where(s > 0, -jnp.expm1(-safe * dt) / safe, dt)
-        return jnp.eye(2, dtype=rates.dtype) + factor * generator
+        # Clipped to [0, 1]: with one rate far above the other (1e-300 against 100 /s) the
+        # diagonal 1 - factor * rate rounds below 0, and a negative "probability" made NaN.
+        return jnp.clip(jnp.eye(2, dtype=rates.dtype) + factor * generator, 0.0, 1.0)
     return jax.scipy.linalg.expm(generator * dt)
 
 
