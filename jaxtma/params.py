@@ -30,6 +30,10 @@ Defaults and why:
   default threshold always follows the filter's configuration; ``gate_temperature`` = 1.0
   (statistic units, used only by the soft and straight-through gates).
 * Measurement noise: the paper's 10 m, 0.33 deg, 0.33 deg, stored in radians.
+* Lower bounds that are physical rather than zero: assumed measurement noise at least 1 cm and
+  0.001 deg, ``alpha`` at least 0.01. Below them the filters' covariances span too many
+  decades for floating point and the tracks went NaN (measured over pairs of extreme
+  settings, issue 10).
 * IMM: the quiet model's ``sigma_w`` = 0.04 m/s^2 and the high-noise model's
   ``sigma_w_high`` = 0.04 sqrt(10) m/s^2 (the UKF's quiet and inflated Q); switching *rates*
   per second, ``rate_up`` (quiet to high) = 0.021305 /s and ``rate_down`` = 0.10653 /s, which
@@ -186,9 +190,9 @@ class FilterConfig(NamedTuple):
     def validate(self):
         """Check every field; returns ``self``. Raises ``ValueError`` naming the field."""
         if self.detector not in DETECTORS:
-            raise ValueError(f"detector = {self.detector!r}: allowed {DETECTORS}")
+            raise ValueError(f"detector = {_short(self.detector)}: allowed {DETECTORS}")
         if self.gate not in GATES:
-            raise ValueError(f"gate = {self.gate!r}: allowed {GATES}")
+            raise ValueError(f"gate = {_short(self.gate)}: allowed {GATES}")
         check_int("window", self.window, 1, 1000)
         check_int("min_on", self.min_on, 0, 10000)
         if self.statistic not in STATISTICS:
@@ -204,7 +208,7 @@ def check_int(name: str, value, low: int, high: int | None = None) -> int:
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
     if not ok or value < low or (high is not None and value > high):
         allowed = f"integer >= {low}" if high is None else f"integer [{low}, {high}]"
-        raise ValueError(f"{name} = {value!r} is out of range: allowed {allowed}")
+        raise ValueError(f"{name} = {_short(value)} is out of range: allowed {allowed}")
     return int(value)
 
 
@@ -301,23 +305,23 @@ class Schema(NamedTuple):
         for f in self.fields:
             if key in (f.key, f.name):
                 return f
-        raise ValueError(f"unknown parameter {key!r}; allowed: {', '.join(self.keys())}")
+        raise ValueError(f"unknown parameter {_short(key)}; allowed: {', '.join(self.keys())}")
 
 
 def _measurement_fields() -> tuple[Field, ...]:
     return (
-        Field("sigma_range", "sigma_range_m", 10.0, 0.0, 1e4, "m", low_open=True, scale="log",
+        Field("sigma_range", "sigma_range_m", 10.0, 0.01, 1e4, "m", scale="log",
               search=(1.0, 100.0), help="assumed range noise std"),
-        Field("sigma_bearing", "sigma_bearing_deg", 0.33, 0.0, 30.0, "deg", low_open=True,
-              degrees=True, scale="log", search=(0.03, 3.0), help="assumed bearing noise std"),
-        Field("sigma_elevation", "sigma_elevation_deg", 0.33, 0.0, 30.0, "deg", low_open=True,
-              degrees=True, scale="log", search=(0.03, 3.0), help="assumed elevation noise std"),
+        Field("sigma_bearing", "sigma_bearing_deg", 0.33, 0.001, 30.0, "deg", degrees=True,
+              scale="log", search=(0.03, 3.0), help="assumed bearing noise std"),
+        Field("sigma_elevation", "sigma_elevation_deg", 0.33, 0.001, 30.0, "deg", degrees=True,
+              scale="log", search=(0.03, 3.0), help="assumed elevation noise std"),
     )  # fmt: skip
 
 
 def _unscented_fields() -> tuple[Field, ...]:
     return (
-        Field("alpha", "alpha", 0.5, 0.0, 10.0, low_open=True, scale="log",
+        Field("alpha", "alpha", 0.5, 0.01, 10.0, scale="log",
               search=(0.05, 1.0), help="unscented-transform spread"),
         Field("beta", "beta", 2.0, 0.0, 100.0, help="unscented-transform prior parameter"),
         Field("kappa", "kappa", 0.0, -5.0, 100.0, low_open=True,
@@ -402,7 +406,10 @@ def float_dtype(dtype=None):
     Raises:
         ValueError: for a non-floating dtype (an integer dtype would truncate every value).
     """
-    dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
+    try:
+        dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
+    except TypeError:
+        raise ValueError(f"dtype = {_short(dtype)}: allowed float32, float64") from None
     if dt not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
         raise ValueError(f"dtype = {dt.name!r}: allowed float32, float64")
     return dt
@@ -434,7 +441,7 @@ def from_user(
     unknown = [k for k in values if k not in schema.keys()]
     if unknown:
         raise ValueError(
-            f"{prefix}unknown parameter {unknown[0]!r}; allowed: {', '.join(schema.keys())}"
+            f"{prefix}unknown parameter {_short(unknown[0])}; allowed: {', '.join(schema.keys())}"
         )
     defaults = dict(defaults or {})
     leaves = {}
@@ -565,7 +572,7 @@ def make_bank(filter: Filter, settings=None, *, base=None, dtype=None):
                 values = [values]
             grid[name] = list(values)
             if not grid[name]:
-                raise ValueError(f"bank field {name!r} has no values")
+                raise ValueError(f"bank field {_short(name)} has no values")
         names = list(grid)
         members = [
             dict(zip(names, combo, strict=True))
@@ -607,21 +614,45 @@ def make_params(
     weight_bearing: float | None = 1.0,
     weight_elevation: float | None = 1.0,
     dtype=None,
+    filter=None,
 ) -> FilterParams:
     """Validated :class:`FilterParams` from user units (degrees for angle noise).
 
     ``threshold`` defaults to the ``threshold_probability`` chi-square quantile of
-    ``window * m`` dof for ``detector`` (m = 3 full, 1 bearing-only). Prefer
-    ``UKF(detector=...).make_params(...)``, whose threshold follows the filter itself.
+    ``window * m`` dof for the detector (m = 3 full, 1 bearing-only): that of ``filter`` (a
+    UKF or EKF value, or a :class:`FilterConfig`) if given, else of ``detector`` and
+    ``window``. The threshold is a number in the result: params built for one detector and run
+    with another keep it, so build them for the filter that runs them
+    (``make_params(filter=f)``, or ``f.make_params(...)``, whose threshold follows ``f``).
 
     Raises:
-        ValueError: naming the field and its allowed range.
+        ValueError: naming the field and its allowed range; or if ``detector`` or ``window``
+            is given with a ``filter`` whose own differs.
     """
     from jaxtma import detect
 
+    if filter is not None:
+        if not isinstance(filter, FilterConfig):
+            raise ValueError(
+                f"filter = {type(filter).__name__}: allowed a UKF or EKF value or a FilterConfig "
+                "(the IMM has no threshold: IMM().make_params)"
+            )
+        for name, given, default in (("detector", detector, "full"), ("window", window, 5)):
+            own = getattr(filter, name)
+            if given != default and given != own:
+                raise ValueError(
+                    f"{name} = {_short(given)} contradicts filter.{name} = {own!r}: give one "
+                    "of them"
+                )
+        detector, window = filter.detector, filter.window
     config = FilterConfig(detector=detector, window=window).validate()
     if threshold is None:
-        threshold = detect.default_threshold(config.detector, threshold_probability, config.window)
+        try:
+            threshold = detect.default_threshold(
+                config.detector, threshold_probability, config.window
+            )
+        except ValueError as err:
+            raise ValueError(f"threshold_{err}") from None
     values = dict(
         fudge=fudge,
         threshold=threshold,

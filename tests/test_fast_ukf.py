@@ -10,6 +10,7 @@ from jaxtma import montecarlo, scenario, summary
 from jaxtma.filters import UKF, Vmapped, ukf
 from jaxtma.filters import fast_ukf as fast
 from jaxtma.params import FilterConfig, FilterParams, make_params
+from jaxtma.scenario import Measurements
 
 T = 320  # covers scenario 2's turn (onset 300, end 312)
 
@@ -299,3 +300,75 @@ def test_ewma_and_clairvoyant_match_reference():
         a = _fast(keys, scen, params, config, T)
         b = _reference(keys, scen, params, config, T)
         _assert_summaries_equal(a, b, rtol=1e-9)
+
+
+def test_atan2_signed_zeros_as_arctan2():
+    z = np.array([0.0, -0.0, 0.0, -0.0, 1.0, -1.0, 0.0, -0.0])
+    x = np.array([0.0, 0.0, -0.0, -0.0, -0.0, -0.0, -2.0, 2.0])
+    for dtype in (np.float64, np.float32):
+        got = np.asarray(fast.atan2(jnp.asarray(z, dtype), jnp.asarray(x, dtype)))
+        want = np.arctan2(z.astype(dtype), x.astype(dtype))
+        np.testing.assert_array_equal(got, want)  # atan2(+-0, -0) = +-pi, not 0
+        np.testing.assert_array_equal(np.signbit(got), np.signbit(want))
+
+
+_T_SHORT = 60
+_fast_short = jax.jit(lambda k, s, p: UKF().summaries(k, s, p, _T_SHORT))
+_ref_short = jax.jit(lambda k, s, p: Vmapped(UKF()).summaries(k, s, p, _T_SHORT))
+
+
+def test_nonfinite_estimates_are_censored_online():
+    # Estimates forced NaN (a NaN process noise, bypassing validation): every run must be
+    # censored, in the online kernel as in the reference (issue 10, item 1).
+    keys, scen = _batch(1)
+    params = make_params()
+    params = params._replace(sigma_w=jnp.full((), jnp.nan, params.sigma_w.dtype))  # no retrace
+    for fn in (_fast_short, _ref_short):
+        s = fn(keys, scen, params)
+        assert np.all(np.asarray(s.nonfinite) > 0)
+        assert not np.any(np.asarray(s.converged))
+
+
+def test_onset_after_the_last_sample_is_censored_online():
+    keys, scen = _batch(1)
+    B = keys.shape[0]
+    dtype = scen.turn_rate.dtype
+    late = scen._replace(  # every run turns, from sample 100 > T = 60 (same avals: no retrace)
+        maneuver_onset=jnp.full((B,), 100, scen.maneuver_onset.dtype),
+        next_course=(scen.target_course + 0.5).astype(dtype),
+        turn_rate=jnp.full((B,), 0.05, dtype),
+    )
+    assert np.all(np.asarray(jax.vmap(scenario.has_maneuver)(late)))
+    for fn in (_fast_short, _ref_short):
+        s = fn(keys, late, make_params())
+        assert not np.any(np.asarray(s.converged))
+        np.testing.assert_array_equal(np.asarray(s.detected), False)
+    # The same runs without the late onset do converge: the check is not trivial.
+    assert np.asarray(_fast_short(keys, scen, make_params()).converged)[:, 3].any()
+
+
+def test_start_directly_below_or_above_matches_reference_and_is_finite():
+    # The two-point P0 has an exact zero there (elevations exactly 0 or 180 in the log, one
+    # bearing reported throughout); the floor (filters.base.vertical_floor) is in both kernels
+    # (issue 10, item 3).
+    T = 80
+    t = np.arange(T, dtype=np.float64)
+    rng = np.random.default_rng(4)
+    obs = t[:, None] * np.array([5.0, 0.0, 0.0])
+    metas = []
+    for depth, elevation in ((500.0, 0.0), (300.0, np.pi), (800.0, 0.0)):
+        z = np.column_stack(
+            [abs(depth) + 10 * rng.standard_normal(T), np.full(T, 0.3), np.full(T, elevation)]
+        )  # fmt: skip
+        metas.append(Measurements(jnp.asarray(t), jnp.asarray(z), jnp.asarray(obs)))
+    batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *metas)
+    params = make_params()
+    est_f, info_f = jax.jit(fast.filter_batch)(params, batch)
+    est_r, info_r = jax.jit(Vmapped(UKF()).histories)(params, batch)
+    assert np.all(np.isfinite(np.asarray(est_f.x))) and np.all(np.isfinite(np.asarray(est_f.P)))
+    # The initial state and covariance (the floor) agree to rounding; later, this geometry's
+    # conditioning amplifies the kernels' different rounding orders (4e-6 m after 80 samples).
+    for a, b in ((est_f.x, est_r.x), (est_f.P, est_r.P)):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(a[:, :4], b[:, :4], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)

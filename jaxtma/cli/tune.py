@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from jaxtma.cli import options
@@ -33,7 +34,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--study", default="quick", choices=("quick", "full", "test"), help="size (quick)"
     )
     parser.add_argument("--samples", type=int, default=600, help="run length T (600)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the study (0)")
+    options.add_seed_argument(parser, help="seed of the study")
     parser.add_argument("--eval-runs", type=int, default=None, help="held-out trajectories")
     parser.add_argument("--params-out", default="tuned.json", help="the winner (params JSON)")
     parser.add_argument(
@@ -48,7 +49,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="also evaluate the winners on other families (paper, broad, scenarios 1 and 2, "
         "a mixed variant with other onsets and observer course)",
     )
-    parser.add_argument("--json", default=None, help="the full study (JSON)")
+    parser.add_argument(
+        "--json",
+        default=None,
+        help="the full study (JSON; replaced atomically)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -57,14 +62,21 @@ def main(args) -> int:
 
     try:
         check_int("--samples", args.samples, 320, 100_000)
-        check_int("--seed", args.seed, 0, 2**32 - 1)
         if args.eval_runs is not None:
             check_int("--eval-runs", args.eval_runs, 2, 10**7)
+        # Every output is checked before the (long) study runs, and no two may be one file.
+        seen: dict[str, str] = {}
         for flag in ("params_out", "preset_out", "ukf_preset_out", "json"):
             path = getattr(args, flag)
-            if path is not None:
-                options.ensure_output_folder(path, "--" + flag.replace("_", "-"))
-    except ValueError as err:
+            if path is None:
+                continue
+            name = "--" + flag.replace("_", "-")
+            options.check_output_file(path, name)
+            real = os.path.realpath(path)
+            if real in seen:
+                raise ValueError(f"{name} {path}: is also {seen[real]}; give separate files")
+            seen[real] = name
+    except (ValueError, OSError) as err:
         print(f"jaxtma tune: error: {err}", file=sys.stderr)
         return 2
 

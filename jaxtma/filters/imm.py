@@ -132,7 +132,9 @@ def transition_matrix(rates, dt):
         # (1 - exp(-s dt)) / s, continuous at s = 0 (value dt).
         safe = jnp.where(s > 0, s, 1.0)
         factor = jnp.where(s > 0, -jnp.expm1(-safe * dt) / safe, dt)
-        return jnp.eye(2, dtype=rates.dtype) + factor * generator
+        # Clipped to [0, 1]: with one rate far above the other (1e-300 against 100 /s) the
+        # diagonal 1 - factor * rate rounds below 0, and a negative "probability" made NaN.
+        return jnp.clip(jnp.eye(2, dtype=rates.dtype) + factor * generator, 0.0, 1.0)
     return jax.scipy.linalg.expm(generator * dt)
 
 
@@ -249,6 +251,7 @@ def run_modes(params, modes: Modes, measurements: Measurements, config=None):
         probability of not being in the first model.
     """
     config = (IMM() if config is None else config).validate()
+    base.validate_measurements(measurements)
     dtype = measurements.z.dtype
     params = base.cast_params(params, dtype)
     modes = base.cast_params(modes, dtype)
@@ -295,7 +298,10 @@ class IMM(base.ReferenceBatch, IMMConfig):
         return self
 
     def with_gate(self, gate: str):
-        del gate  # mode probabilities are smooth already
+        # Mode probabilities are smooth already: every gate form is this filter, but a name
+        # outside the gate forms is an error here as everywhere.
+        if gate not in params_lib.GATES:
+            raise ValueError(f"gate = {gate!r}: allowed {params_lib.GATES}")
         return self
 
     @property

@@ -183,6 +183,7 @@ def _run(update_fn, params, measurements, config, gates=None):
             "gate_source = 'truth' needs the gate sequence: pass gates= (see "
             "jaxtma.detect.clairvoyant_gates); summaries() builds it from the scenario"
         )
+    base.validate_measurements(measurements)
     dtype = measurements.z.dtype
     params = base.cast_params(params, dtype)
 
