@@ -64,6 +64,12 @@ degrees here, radians in the Scenario):
   sigma_range logU(3, 30) m, sigma_bearing and sigma_elevation logU(0.1, 1) deg each.
   The filter bank's assumed noise is not matched to these: ``broad`` is a stress test.
 
+Random acceleration: a family states ``random_acceleration`` (a class attribute): ``False``
+means every scenario it draws has ``sigma_accel == 0``, so the simulator may skip the
+acceleration draw (:func:`random_acceleration`; the results are the same, and the engine checks
+the promise). All families here are deterministic-motion families and state ``False``; a
+family without the attribute is taken to draw random acceleration.
+
 Keys: every draw of a family comes from its ``key`` (a few ``jax.random.split`` and one
 ``jax.random.uniform`` vector per sampler, which keeps compilation fast); a family never draws
 measurement noise (the engine passes a separate key to the simulator).
@@ -93,6 +99,7 @@ __all__ = [
     "FAMILIES",
     "get_family",
     "by_name",
+    "random_acceleration",
     "true_min_range",
     "closest_ranges",
     "MAX_RELATIVE_SPEED",
@@ -111,6 +118,15 @@ def _dtype(dtype):
     return jnp.dtype(dtype) if dtype is not None else jnp.dtype(jnp.result_type(float))
 
 
+def random_acceleration(family) -> bool:
+    """Whether ``family`` may draw scenarios with ``sigma_accel != 0`` (static).
+
+    ``False`` only where the family states ``random_acceleration = False``: the simulator then
+    skips the acceleration draw (:func:`jaxtma.batch_sim.simulate_batch`).
+    """
+    return bool(getattr(family, "random_acceleration", True))
+
+
 def _check_samples(num_samples):
     if not (isinstance(num_samples, int) and 3 <= num_samples <= 10_000_000):
         raise ValueError(f"num_samples = {num_samples!r} is out of range: allowed integer >= 3")
@@ -121,6 +137,9 @@ class Preset(NamedTuple):
 
     name: str = "scenario1"
     dtype: Any = None
+
+    #: Every scenario has ``sigma_accel == 0`` (:func:`random_acceleration`).
+    random_acceleration = False
 
     @property
     def max_samples(self):
@@ -217,6 +236,9 @@ class Paper(NamedTuple):
     maneuver_fraction: float = 0.5
     num_samples: int = 600
     dtype: Any = None
+
+    #: Every scenario has ``sigma_accel == 0`` (:func:`random_acceleration`).
+    random_acceleration = False
 
     @property
     def max_samples(self):
@@ -464,6 +486,9 @@ class Broad(NamedTuple):
     candidates: int = 4
     overhead_fraction: float = 0.1
     dtype: Any = None
+
+    #: Every scenario has ``sigma_accel == 0`` (:func:`random_acceleration`).
+    random_acceleration = False
 
     @property
     def max_samples(self):

@@ -15,21 +15,34 @@ Keys and reproducibility:
 * ``block_size`` is the number of trajectories **per device** in one compiled call (the
   compiled shape); a step covers ``block_size * num_devices`` consecutive indices, device
   ``d`` taking the ``d``-th slice. Every trajectory therefore runs a program of the same
-  per-device shape whatever the device count and whichever slot it lands in: results are
-  bitwise identical for any number of blocks at a fixed block size, for any ``first_index``
-  offset, and (the UKF's fast kernel, measured) for 1 and 2 devices. The vmapped reference
-  path reduces over time with ``jnp.sum``/``cumsum``, which XLA compiles differently in the
-  multi-device program: it agrees across device counts to about 1e-13 relative, not bitwise.
-  When ``num_runs < block_size`` the block shrinks to ``num_runs`` (independently of the
-  device count). Different block sizes compile different programs: results agree to rounding
-  (see :func:`jaxtma.stats.compare_summaries`).
+  per-device shape whatever the device count and whichever slot it lands in: with an explicit
+  ``block_size`` results are bitwise identical for any number of blocks, for any
+  ``first_index`` offset, and (the UKF's fast kernel, tested) for 1 and 2 devices and for 1
+  and 2 processes. When ``num_runs < block_size`` the block shrinks to ``num_runs``
+  (independently of the device count).
+* **Automatic block** (``block_size=None``, the default): the per-device block is chosen from
+  ``num_runs`` and the device count so that at most 5 % of the computed trajectories are
+  padding (:func:`auto_block`; capped by :data:`MAX_AUTO_BLOCK` per backend, for memory).
+  The UKF's batch-last kernel computes every trajectory elementwise across the block, so its
+  results do not depend on the block shape at all (tested bitwise for 3 shapes): the automatic
+  block gives exactly what any explicit block gives. The vmapped filters (``Vmapped``,
+  ``EKF``, ``IMM``) reduce over time with ``jnp.sum``/``cumsum``, which XLA compiles
+  differently for another block shape or device count: there results agree to about 1e-13
+  relative (see :func:`jaxtma.stats.compare_summaries`), and an explicit ``block_size`` is
+  what makes runs bitwise reproducible across ``num_runs``.
 * Several hosts: ``devices=jax.devices()`` after ``jax.distributed.initialize()`` builds one
   global mesh (every process calls :func:`run` with the same arguments; results are
   all-gathered to every process), or each process runs its own share with
   ``devices=jax.local_devices()`` and ``first_index`` (README, "Running on several hosts").
 * The last step is padded with the next indices (real keys, valid computations) and the
-  padded rows are dropped; at most two steps are in flight, so memory is flat in ``num_runs``
-  (apart from the ``(F, N)`` summaries themselves, about 110 bytes per trajectory and member).
+  padded rows are dropped (``BankResult.padding_fraction``); at most two steps are in
+  flight, so memory is flat in ``num_runs`` (apart from the ``(F, N)`` summaries themselves,
+  about 110 bytes per trajectory and member).
+* Simulation: a family that states ``random_acceleration = False``
+  (:func:`jaxtma.families.random_acceleration`; every shipped family does) lets the filters
+  skip the acceleration draw, which changes nothing in the results (its key is separate from
+  the measurement noise's and ``sigma_accel = 0`` only adds zeros); the engine checks the
+  promise on every block and raises if a scenario has ``sigma_accel != 0``.
 
 The bank is looped over with ``lax.map`` (one member's kernel is compiled once). Histories
 requested with ``history_indices`` come from the filter's batched ``histories``.
@@ -46,6 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxtma import families as families_lib
 from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
 from jaxtma import summary
@@ -53,6 +67,9 @@ from jaxtma.params import check_int
 
 __all__ = [
     "SCENARIO_SALT",
+    "MAX_AUTO_BLOCK",
+    "MAX_PADDING",
+    "auto_block",
     "BankResult",
     "Histories",
     "trajectory_keys",
@@ -65,6 +82,38 @@ __all__ = [
 
 #: ``fold_in`` constant that derives a trajectory's scenario key from its key.
 SCENARIO_SALT = 0x5CE7A
+#: Largest automatic per-device block, by platform (memory: the fast kernel holds about
+#: ``T * 16`` floats of simulated inputs per trajectory; 4096 x 600 in float64 is 315 MB).
+#: On the CPU, larger blocks gain nothing (the step is bound by per-kernel dispatch, which a
+#: block of a few thousand already amortises) and leave the caches.
+MAX_AUTO_BLOCK = {"cpu": 4096, "gpu": 32768, "cuda": 32768, "rocm": 32768, "tpu": 32768}
+#: Largest share of padding the automatic block allows.
+MAX_PADDING = 0.05
+
+
+def auto_block(num_runs: int, num_devices: int, max_block: int = 4096) -> tuple[int, int]:
+    """Per-device block and device count for ``num_runs`` trajectories with little padding.
+
+    The fewest steps of at most ``max_block`` trajectories per device, then the smallest
+    block that covers ``num_runs`` in that many steps: the padding is less than one
+    trajectory per device and step. If that is still more than :data:`MAX_PADDING` of the
+    computed trajectories (``num_runs`` below about 20 per device), fewer devices are used.
+
+    Returns:
+        ``(block, devices_used)``.
+    """
+    num_runs = check_int("num_runs", num_runs, 1)
+    best = None
+    for d in range(num_devices, 0, -1):
+        steps = -(-num_runs // (max_block * d))
+        block = -(-num_runs // (steps * d))
+        computed = steps * d * block
+        padding = (computed - num_runs) / computed
+        if best is None or padding < best[2]:
+            best = (block, d, padding)
+        if padding <= MAX_PADDING:
+            return block, d
+    return best[0], best[1]
 
 
 def trajectory_keys(base_key, start: int, count: int):
@@ -147,6 +196,7 @@ class BankResult(NamedTuple):
         block_size: trajectories per device per compiled call (after shrinking).
         num_blocks: compiled calls made.
         num_devices: devices the blocks were sharded over.
+        padding_fraction: share of the computed trajectories that were padding (dropped).
         dtype: the dtype's name.
         wall_time_s: total time of :func:`run`. compile_time_s: lowering and compilation
             (0 when the compiled function was cached from an earlier call).
@@ -163,6 +213,7 @@ class BankResult(NamedTuple):
     block_size: int
     num_blocks: int
     num_devices: int
+    padding_fraction: float
     dtype: str
     wall_time_s: float
     compile_time_s: float
@@ -186,6 +237,8 @@ def trace_count() -> int:
 
 
 def _block_function(family, filt, num_samples, block, temperatures, horizon, dtype):
+    random_acceleration = families_lib.random_acceleration(family)
+
     def fn(base_key, start, bank):
         _TRACES["block"] += 1
         offset = start + jax.lax.axis_index("batch").astype(jnp.uint32) * jnp.uint32(block)
@@ -196,9 +249,14 @@ def _block_function(family, filt, num_samples, block, temperatures, horizon, dty
         maneuvering = jax.vmap(scenario_lib.has_maneuver)(scen)
 
         def member(params):
-            return filt.summaries(keys, scen, params, num_samples, temperatures, horizon)
+            return filt.summaries(
+                keys, scen, params, num_samples, temperatures, horizon,
+                random_acceleration=random_acceleration,
+            )  # fmt: skip
 
-        return jax.lax.map(member, bank), maneuvering
+        # The family's promise behind random_acceleration=False, checked on every trajectory.
+        broken = jnp.zeros_like(maneuvering) if random_acceleration else scen.sigma_accel != 0
+        return jax.lax.map(member, bank), maneuvering, broken
 
     return fn
 
@@ -234,7 +292,7 @@ def _compiled_block(base_key, family, filt, bank, num_samples, block, temperatur
         mesh=mesh,
         check_vma=False,
         in_specs=(PartitionSpec(), PartitionSpec(), PartitionSpec()),
-        out_specs=(PartitionSpec(None, "batch"), PartitionSpec("batch")),
+        out_specs=(PartitionSpec(None, "batch"), PartitionSpec("batch"), PartitionSpec("batch")),
     )
     replicated = NamedSharding(mesh, PartitionSpec())
     t0 = time.perf_counter()
@@ -293,7 +351,7 @@ def run(
     num_samples: int = 600,
     num_runs: int = 1000,
     *,
-    block_size: int = 4096,
+    block_size: int | None = None,
     temperatures=summary.DEFAULT_TEMPERATURES,
     horizon: int | None = None,
     history_indices=(),
@@ -314,7 +372,9 @@ def run(
             (:func:`jaxtma.params.make_bank`); ``None`` = the filter's defaults.
         num_samples: run length ``T``.
         num_runs: ``N``.
-        block_size: trajectories per device per compiled call (memory and compiled shape).
+        block_size: trajectories per device per compiled call (memory and compiled shape);
+            ``None``: chosen from ``num_runs`` and the devices for at most 5 % padding
+            (:func:`auto_block`, module docstring).
         temperatures: 3 soft-violation temperatures (course rad, speed m/s, elevation rad).
         horizon: optional bound on the samples the soft convergence counts.
         history_indices: global indices whose full histories to return.
@@ -336,7 +396,8 @@ def run(
     num_runs = check_int("num_runs", num_runs, 1, 2**32 - 1)
     first_index = check_int("first_index", first_index, 0, 2**32 - 1 - num_runs)
     num_samples = check_int("num_samples", num_samples, 3)
-    block_size = check_int("block_size", block_size, 1)
+    if block_size is not None:
+        block_size = check_int("block_size", block_size, 1)
     if not callable(family):
         raise ValueError("family must be a callable key -> Scenario (see jaxtma.families)")
     try:
@@ -378,10 +439,17 @@ def run(
     F = params_lib.check(filter.schema, bank)
     bank = params_lib.stack_broadcast(bank, F, dtype)
 
+    if block_size is None:
+        platform = devices[0].platform
+        block, used = auto_block(num_runs, len(devices), MAX_AUTO_BLOCK.get(platform, 4096))
+        if all(getattr(d, "process_index", 0) == jax.process_index() for d in devices):
+            devices = devices[:used]  # fewer local devices for a very small run
+    else:
+        block = min(block_size, num_runs)
     n_dev = len(devices)
-    block = min(block_size, num_runs)
     step = block * n_dev
     num_blocks = -(-num_runs // step)
+    padding = (num_blocks * step - num_runs) / (num_blocks * step)
     compiled, replicated, compile_s = _compiled_block(
         base_key, family, filter, bank, num_samples, block, temperatures, horizon, dtype, devices
     )
@@ -397,8 +465,14 @@ def run(
     parts, man_parts = [], []
 
     def collect(out, start):
-        summ, man = jax.tree_util.tree_map(_fetch, out)
+        summ, man, broken = jax.tree_util.tree_map(_fetch, out)
         count = min(step, num_runs - start)
+        if np.any(broken[:count]):
+            i = first_index + start + int(np.argmax(broken[:count]))
+            raise ValueError(
+                f"family {family!r} states random_acceleration = False but trajectory {i} "
+                "has sigma_accel != 0: set random_acceleration = True on the family"
+            )
         parts.append(jax.tree_util.tree_map(lambda a: a[:, :count], summ))
         man_parts.append(man[:count])
         bar.update(count)
@@ -437,6 +511,7 @@ def run(
         block_size=block,
         num_blocks=num_blocks,
         num_devices=n_dev,
+        padding_fraction=padding,
         dtype=jnp.dtype(dtype).name,
         wall_time_s=time.perf_counter() - t_start,
         compile_time_s=compile_s,

@@ -369,16 +369,25 @@ def maneuver_window(scenario: Scenario):
     return onset, end
 
 
-def simulate(key: jax.Array, scenario: Scenario, num_samples: int) -> tuple[Truth, Measurements]:
+def simulate(
+    key: jax.Array, scenario: Scenario, num_samples: int, *, random_acceleration: bool = True
+) -> tuple[Truth, Measurements]:
     """Simulate one engagement of ``num_samples`` samples.
 
     Pure and jit/vmap friendly: ``num_samples`` is static (it fixes shapes), everything else
-    is traced. The dtype follows ``scenario.dt``.
+    is traced. The dtype follows ``scenario.dt``. The key is split into an acceleration key
+    and a measurement-noise key, so skipping the acceleration draw leaves the noise as it is.
 
     Args:
         key: PRNG key.
         scenario: the engagement parameters.
         num_samples: run length ``T`` (static).
+        random_acceleration: static. ``False`` promises ``scenario.sigma_accel == 0`` (every
+            scenario family states it, :func:`jaxtma.families.random_acceleration`) and skips
+            the acceleration draw; the results are then bitwise those of ``True`` (the draw
+            only added signed zeros: ``v + 0`` maps ``-0`` to ``+0``, kept here, and the
+            positions' cumulative sums start from ``+0``, so the sign of a zero step never
+            shows). With ``True`` the draw is made whatever ``sigma_accel`` is.
 
     Returns:
         ``(Truth, Measurements)`` with leading axis ``T``.
@@ -422,10 +431,16 @@ def simulate(key: jax.Array, scenario: Scenario, num_samples: int) -> tuple[Trut
         dt,
     )
     key_accel, key_noise = jax.random.split(key)
-    accel = scenario.sigma_accel * jax.random.normal(key_accel, (num_samples - 1, 3), dtype)
     zero = jnp.zeros((1, 3), dtype)
-    velocity = velocity + jnp.concatenate([zero, jnp.cumsum(accel * dt, axis=0)], axis=0)
-    target_steps = jnp.cumsum(velocity[:-1] * dt + 0.5 * dt**2 * accel, axis=0)
+    if random_acceleration:
+        accel = scenario.sigma_accel * jax.random.normal(key_accel, (num_samples - 1, 3), dtype)
+        velocity = velocity + jnp.concatenate([zero, jnp.cumsum(accel * dt, axis=0)], axis=0)
+        target_steps = jnp.cumsum(velocity[:-1] * dt + 0.5 * dt**2 * accel, axis=0)
+    else:
+        velocity = jnp.where(velocity == 0, jnp.zeros((), dtype), velocity)  # = velocity + 0
+        # Rounded before the sum, as v dt + 0 is (a select is not fused into an FMA).
+        steps = jnp.where(jnp.isnan(velocity[:-1]), velocity[:-1], velocity[:-1] * dt)
+        target_steps = jnp.cumsum(steps, axis=0)
     initial = scenario.observer_position + geometry.polar_to_cartesian(
         scenario.target_range, scenario.target_bearing, scenario.target_elevation
     )

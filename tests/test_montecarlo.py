@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from typing import NamedTuple
 
 import chex
 import jax
@@ -217,9 +218,9 @@ def test_fixed_block_shape_any_number_of_blocks_bitwise_and_no_retrace(base):
     assert mc.trace_count() == traces  # one compiled function served every block
 
 
-@pytest.mark.slow
-def test_other_block_shape_equal_within_rounding(base):
-    # Unchunked: one block of all N trajectories (another compiled shape).
+def test_automatic_block_is_another_shape_with_the_same_bits(base):
+    # block_size=None: one block of all N = 10 (another compiled shape, no padding). The
+    # batch-last kernel is elementwise across the block, so every bit is the same.
     r = mc.run(
         jax.random.PRNGKey(SEED),
         FAMILY,
@@ -227,16 +228,68 @@ def test_other_block_shape_equal_within_rounding(base):
         make_bank(FILTER, GRID),
         num_samples=T,
         num_runs=N,
-        block_size=64,
         progress=False,
         devices=jax.local_devices()[:1],
     )
-    assert r.num_blocks == 1 and r.block_size == N
-    cmp = stats.compare_summaries(r.summary, base.summary)
-    assert cmp["pairs"] == 2 * N
-    assert cmp["gate_differences"] == 0, cmp
-    assert cmp["discrete_differences"] == 0, cmp
-    assert cmp["max_rel_diff"] <= 1e-12, cmp
+    assert r.num_blocks == 1 and r.block_size == N and r.padding_fraction == 0.0
+    assert base.padding_fraction == pytest.approx(2 / 12)
+    for name in summary.TrajectorySummary._fields:
+        np.testing.assert_array_equal(
+            getattr(r.summary, name), getattr(base.summary, name), err_msg=name
+        )
+
+
+@pytest.mark.slow
+def test_third_block_shape_bitwise(base):
+    r = mc.run(
+        jax.random.PRNGKey(SEED),
+        FAMILY,
+        FILTER,
+        make_bank(FILTER, GRID),
+        num_samples=T,
+        num_runs=N,
+        block_size=3,
+        progress=False,
+        devices=jax.local_devices()[:1],
+    )
+    assert r.num_blocks == 4 and r.block_size == 3
+    for name in summary.TrajectorySummary._fields:
+        np.testing.assert_array_equal(
+            getattr(r.summary, name), getattr(base.summary, name), err_msg=name
+        )
+
+
+def test_auto_block_padding_at_most_five_percent():
+    for devices in (1, 2, 3, 8):
+        for n in (1, 2, 3, 7, 39, 40, 41, 1000, 4097, 8193, 10_000, 12_345, 10**6, 10**6 + 1):
+            block, used = mc.auto_block(n, devices, 4096)
+            assert 1 <= used <= devices and 1 <= block <= 4096
+            steps = -(-n // (block * used))
+            computed = steps * block * used
+            assert computed >= n
+            assert (computed - n) / computed <= mc.MAX_PADDING, (n, devices, block, used)
+            if n >= 20 * devices:
+                assert used == devices, (n, devices)
+    # The issue's case: 10 000 runs on 2 devices take 2 x 2500 per step, not 2 x 4096.
+    assert mc.auto_block(10_000, 2, 4096) == (2500, 2)
+    assert mc.auto_block(10**6, 2, 4096) == (4066, 2)
+
+
+class _Lying(NamedTuple):
+    """A family that states random_acceleration = False but draws sigma_accel > 0."""
+
+    random_acceleration = False
+
+    def __call__(self, key):
+        return FAMILY(key)._replace(sigma_accel=jnp.asarray(0.1, jnp.float64))
+
+
+def test_random_acceleration_promise_is_checked():
+    assert not families.random_acceleration(FAMILY)
+    assert families.random_acceleration(_Lying()) is False
+    with pytest.raises(ValueError, match="random_acceleration"):
+        mc.run(jax.random.PRNGKey(0), _Lying(), FILTER, None, num_samples=T, num_runs=3,
+               block_size=BLOCK, progress=False, devices=jax.local_devices()[:1])  # fmt: skip
 
 
 def test_sharded_equals_unsharded_bitwise(base, sharded):
@@ -273,8 +326,10 @@ def test_cli_mc_tiny_run_writes_json(base, tmp_path, capsys):
     assert rc == 0
     out = capsys.readouterr().out
     assert "fudge=1" in out and "fudge=10" in out
+    assert "padding 37.5 %" in out  # 5 runs in 2 blocks of 4
     data = json.loads(path.read_text())
     assert data["runs"] == 5 and len(data["results"]) == 2
+    assert data["padding_fraction"] == pytest.approx(3 / 8)
     assert data["results"][1]["params"]["fudge"] == 10.0
     expected = stats.summarise_bank(
         base._replace(

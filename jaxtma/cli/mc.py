@@ -57,8 +57,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--block-size",
         type=int,
-        default=4096,
-        help="trajectories per device per compiled block (default 4096)",
+        default=None,
+        help="trajectories per device per compiled block (default: chosen from --runs and "
+        "the devices for at most 5%% padding, up to 4096 on the CPU)",
     )
     parser.add_argument(
         "--reference",
@@ -165,7 +166,7 @@ def _validate(args) -> None:
         raise ValueError(f"--runs = {args.runs}: allowed integer >= 1")
     if args.samples < 3:
         raise ValueError(f"--samples = {args.samples}: allowed integer >= 3")
-    if args.block_size < 1:
+    if args.block_size is not None and args.block_size < 1:
         raise ValueError(f"--block-size = {args.block_size}: allowed integer >= 1")
     if not 0.0 <= args.maneuver_fraction <= 1.0:
         raise ValueError(f"--maneuver-fraction = {args.maneuver_fraction}: allowed [0, 1]")
@@ -237,7 +238,9 @@ def main(args) -> int:
     print(format_table(stats, varied))
     print(
         f"wall {result.wall_time_s:.1f} s (compile {result.compile_time_s:.1f} s), "
-        f"{steps / run_s:,.0f} trajectory-steps/s over {result.num_devices} device(s); "
+        f"{steps / run_s:,.0f} trajectory-steps/s over {result.num_devices} device(s), "
+        f"{result.num_blocks} block(s) of {result.block_size} per device, padding "
+        f"{100 * result.padding_fraction:.1f} %; "
         f"sample numbers and delays in samples, conv = fraction converged (total)"
     )
     if args.json is not None:
@@ -252,6 +255,8 @@ def main(args) -> int:
             "dtype": result.dtype,
             "config": dict(getattr(filt, "filter", filt)._asdict()),
             "block_size": result.block_size,
+            "num_blocks": result.num_blocks,
+            "padding_fraction": result.padding_fraction,
             "num_devices": result.num_devices,
             "wall_time_s": result.wall_time_s,
             "compile_time_s": result.compile_time_s,

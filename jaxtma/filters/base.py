@@ -7,8 +7,11 @@ separate params container of array leaves (:mod:`jaxtma.params`). Every filter o
 * per trajectory: ``init(params, dtype) -> state``, ``step(params, state, inputs) -> (state,
   (Estimates, StepInfo))`` for one sample, and ``run(params, measurements) -> (Estimates,
   StepInfo)``, a ``lax.scan`` of ``step`` over time (:func:`scan_filter`);
-* per batch: ``summaries(keys, scenarios, params, num_samples, temperatures, horizon)`` (simulate
-  and filter a batch, one :class:`jaxtma.summary.TrajectorySummary` per trajectory) and
+* per batch: ``summaries(keys, scenarios, params, num_samples, temperatures, horizon, *,
+  random_acceleration=True)`` (simulate and filter a batch, one
+  :class:`jaxtma.summary.TrajectorySummary` per trajectory; ``random_acceleration=False`` is
+  the caller's static promise that ``sigma_accel == 0``, which lets the simulator skip that
+  draw without changing any result) and
   ``histories(params, measurements)`` (full per-sample outputs of a batch). The UKF implements
   them with its batch-last kernel; the others, and :class:`Vmapped`, ``vmap`` their ``run``
   (:func:`vmap_summaries`, :func:`vmap_histories`): batching happens in these two functions and
@@ -150,8 +153,9 @@ class Filter(Protocol):
     def run(self, params, measurements: Measurements) -> tuple[Estimates, StepInfo]: ...
 
     def summaries(
-        self, keys, scenarios, params, num_samples: int, temperatures=..., horizon=None
-    ) -> summary.TrajectorySummary: ...
+        self, keys, scenarios, params, num_samples: int, temperatures=..., horizon=None, *,
+        random_acceleration: bool = True,
+    ) -> summary.TrajectorySummary: ...  # fmt: skip
 
     def histories(self, params, measurements: Measurements) -> tuple[Estimates, StepInfo]: ...
 
@@ -493,16 +497,20 @@ def scan_filter(step, carry, measurements: Measurements):
 
 def simulate_and_summarise(
     filter, key, scen, params, num_samples: int, temperatures=None, horizon=None,
-    return_history: bool = False,
+    return_history: bool = False, *, random_acceleration: bool = True,
 ):  # fmt: skip
     """Simulate one trajectory, run ``filter`` over it and summarise it (reference path).
+
+    ``random_acceleration`` is passed to :func:`jaxtma.scenario.simulate` (static).
 
     Returns:
         :class:`jaxtma.summary.TrajectorySummary`, and with ``return_history`` also
         ``(truth, measurements, estimates, info)``.
     """
     temperatures = summary.DEFAULT_TEMPERATURES if temperatures is None else temperatures
-    truth, meas = scenario_lib.simulate(key, scen, num_samples)
+    truth, meas = scenario_lib.simulate(
+        key, scen, num_samples, random_acceleration=random_acceleration
+    )
     est, info = filter.run(params, meas)
     result = summary.summarise(truth, est, info, scen, temperatures, horizon)
     if return_history:
@@ -510,7 +518,10 @@ def simulate_and_summarise(
     return result
 
 
-def vmap_summaries(filter, keys, scenarios, params, num_samples, temperatures=None, horizon=None):
+def vmap_summaries(
+    filter, keys, scenarios, params, num_samples, temperatures=None, horizon=None, *,
+    random_acceleration: bool = True,
+):  # fmt: skip
     """Summaries of a batch through ``filter.run`` under ``vmap``, in sub-batches of at most
     :data:`REFERENCE_SUB_BATCH` trajectories (``lax.map``) to bound the histories' memory.
 
@@ -518,11 +529,15 @@ def vmap_summaries(filter, keys, scenarios, params, num_samples, temperatures=No
         filter: any filter value (its ``run`` is the per-trajectory function).
         keys: ``(B,)`` trajectory keys; scenarios: leaves ``(B, ...)``.
         params: scalar leaves (one setting for the whole batch).
+        random_acceleration: static (:func:`simulate_and_summarise`).
     """
 
     def one(args):
         key, scen = args
-        return simulate_and_summarise(filter, key, scen, params, num_samples, temperatures, horizon)
+        return simulate_and_summarise(
+            filter, key, scen, params, num_samples, temperatures, horizon,
+            random_acceleration=random_acceleration,
+        )  # fmt: skip
 
     B = keys.shape[0]
     return jax.lax.map(one, (keys, scenarios), batch_size=min(B, REFERENCE_SUB_BATCH))
@@ -576,10 +591,14 @@ class Vmapped(_VmappedFields):
     def run(self, params, measurements):
         return self.filter.run(params, measurements)
 
-    def summaries(self, keys, scenarios, params, num_samples, temperatures=None, horizon=None):
+    def summaries(
+        self, keys, scenarios, params, num_samples, temperatures=None, horizon=None, *,
+        random_acceleration: bool = True,
+    ):  # fmt: skip
         return vmap_summaries(
-            self.filter, keys, scenarios, params, num_samples, temperatures, horizon
-        )
+            self.filter, keys, scenarios, params, num_samples, temperatures, horizon,
+            random_acceleration=random_acceleration,
+        )  # fmt: skip
 
     def histories(self, params, measurements):
         return vmap_histories(self.filter, params, measurements)

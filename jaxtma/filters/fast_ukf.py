@@ -71,7 +71,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxtma import detect, geometry, summary
+from jaxtma import batch_sim, detect, geometry, summary
 from jaxtma import scenario as scenario_lib
 from jaxtma.filters import base
 from jaxtma.params import FilterConfig, FilterParams
@@ -653,6 +653,8 @@ def run_summaries(
     num_samples: int,
     temperatures=summary.DEFAULT_TEMPERATURES,
     horizon=None,
+    *,
+    random_acceleration: bool = True,
 ):
     """Simulate and filter a batch of trajectories; return their summaries.
 
@@ -668,6 +670,8 @@ def run_summaries(
         temperatures: 3 soft-violation temperatures (course rad, speed m/s, elevation rad);
             a traced array is fine.
         horizon: optional static bound on the samples counted by the soft convergence.
+        random_acceleration: static; ``False`` promises ``sigma_accel == 0`` and skips the
+            acceleration draw (:func:`jaxtma.batch_sim.simulate_batch`; same results).
 
     Returns:
         :class:`jaxtma.summary.TrajectorySummary` with leading axis ``B`` on every leaf.
@@ -676,11 +680,14 @@ def run_summaries(
     if horizon is not None and (not isinstance(horizon, int) or horizon < 1):
         raise ValueError(f"horizon = {horizon!r} is out of range: allowed integer >= 1 or None")
     T = int(num_samples)
-    truth, meas = jax.vmap(scenario_lib.simulate, in_axes=(0, 0, None))(keys, scenarios, T)
+    # Batch-last truth and measurements, bit for bit those of vmap(scenario.simulate).
+    truth, meas = batch_sim.simulate_batch(
+        keys, scenarios, T, random_acceleration=random_acceleration
+    )
     dtype = meas.z.dtype
     params = _cast_params(params, dtype)
     temps = jnp.asarray(temperatures, dtype)
-    B = meas.z.shape[0]
+    B = meas.z.shape[-1]
 
     k0 = jax.vmap(summary.first_counted_sample)(scenarios)
     onset, end = jax.vmap(scenario_lib.maneuver_window)(scenarios)
@@ -689,10 +696,10 @@ def run_summaries(
 
     xs = (
         jnp.arange(1, T + 1, dtype=jnp.int32),
-        jnp.swapaxes(meas.time, 0, 1),
-        jnp.transpose(meas.z, (1, 2, 0)),
-        jnp.transpose(meas.observer_position, (1, 2, 0)),
-        jnp.transpose(truth.state, (1, 2, 0)),
+        meas.time,
+        meas.z,
+        meas.observer_position,
+        truth.state,
     )
 
     def body(carry, inputs):

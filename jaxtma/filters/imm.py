@@ -331,11 +331,13 @@ class IMM(IMMConfig):
 
     def summaries(
         self, keys, scenarios, params, num_samples: int,
-        temperatures=summary.DEFAULT_TEMPERATURES, horizon=None,
+        temperatures=summary.DEFAULT_TEMPERATURES, horizon=None, *,
+        random_acceleration: bool = True,
     ) -> summary.TrajectorySummary:  # fmt: skip
         return base.vmap_summaries(
-            self, keys, scenarios, params, num_samples, temperatures, horizon
-        )
+            self, keys, scenarios, params, num_samples, temperatures, horizon,
+            random_acceleration=random_acceleration,
+        )  # fmt: skip
 
     def histories(self, params, measurements):
         return base.vmap_histories(self, params, measurements)

@@ -242,13 +242,15 @@ class UKF(_DetectorFilter):
 
     def summaries(
         self, keys, scenarios, params, num_samples: int,
-        temperatures=summary.DEFAULT_TEMPERATURES, horizon=None,
+        temperatures=summary.DEFAULT_TEMPERATURES, horizon=None, *,
+        random_acceleration: bool = True,
     ) -> summary.TrajectorySummary:  # fmt: skip
         from jaxtma.filters import fast_ukf
 
         return fast_ukf.run_summaries(
-            keys, scenarios, params, self, num_samples, temperatures, horizon
-        )
+            keys, scenarios, params, self, num_samples, temperatures, horizon,
+            random_acceleration=random_acceleration,
+        )  # fmt: skip
 
     def histories(self, params, measurements):
         from jaxtma.filters import fast_ukf
