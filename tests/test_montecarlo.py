@@ -57,6 +57,44 @@ _SHARDED_SCRIPT = textwrap.dedent(
 )
 
 
+# Two processes on this machine, one CPU device each, joined by jax.distributed (CPU
+# collectives: gloo over TCP, jax's default): montecarlo.run's global-mesh path.
+_MULTIPROCESS_SCRIPT = textwrap.dedent(
+    f"""
+    import sys
+    from jaxtma.runtime import avoid_cpu_scheduler_deadlock
+    avoid_cpu_scheduler_deadlock()
+    import jax
+    port, pid, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    jax.distributed.initialize(coordinator_address=f"localhost:{{port}}", num_processes=2,
+                               process_id=pid, initialization_timeout=300)
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    from jaxtma import families, montecarlo as mc
+    from jaxtma.filters import UKF
+    from jaxtma.params import make_bank
+    assert jax.process_count() == 2 and jax.device_count() == 2, jax.devices()
+    assert jax.local_device_count() == 1
+    res = mc.run(jax.random.PRNGKey({SEED}), families.Paper(0.5, {T}, jnp.float64), UKF(),
+                 make_bank(UKF(), {GRID!r}), num_samples={T}, num_runs={N}, block_size={BLOCK},
+                 progress=False, devices=jax.devices())
+    assert res.num_devices == 2 and res.num_blocks == 2
+    np.savez(out, maneuvering=res.maneuvering,
+             **{{f: np.asarray(getattr(res.summary, f)) for f in res.summary._fields}})
+    jax.distributed.shutdown()
+    """
+)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        return sock.getsockname()[1]
+
+
 @pytest.fixture(scope="module")
 def sharded(tmp_path_factory):
     """Start the 2-host-device run in a subprocess; yields a function that waits for it."""
@@ -299,6 +337,45 @@ def test_sharded_equals_unsharded_bitwise(base, sharded):
             two[name], np.asarray(getattr(base.summary, name)), err_msg=name
         )
     np.testing.assert_array_equal(two["maneuvering"], base.maneuvering)
+
+
+@pytest.mark.slow
+def test_two_processes_global_mesh_bitwise(base, tmp_path):
+    """2 processes x 1 device (jax.distributed, gloo) equal 1 process x 1 device, bit for bit."""
+    env = dict(os.environ)
+    env["JAX_PLATFORMS"] = "cpu"
+    env["XLA_FLAGS"] = " ".join(
+        f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    port = str(_free_port())
+    outs = [tmp_path / f"process{p}.npz" for p in (0, 1)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _MULTIPROCESS_SCRIPT, port, str(p), str(outs[p])],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for p in (0, 1)
+    ]
+    try:
+        logs = [proc.communicate(timeout=900)[0] for proc in procs]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+    for proc, log in zip(procs, logs, strict=True):
+        assert proc.returncode == 0, log[-3000:]
+    for out in outs:  # every process ends with the full, all-gathered result
+        got = np.load(out)
+        for name in summary.TrajectorySummary._fields:
+            np.testing.assert_array_equal(
+                got[name], np.asarray(getattr(base.summary, name)), err_msg=name
+            )
+        np.testing.assert_array_equal(got["maneuvering"], base.maneuvering)
 
 
 def test_cli_mc_tiny_run_writes_json(base, tmp_path, capsys):
