@@ -14,10 +14,20 @@ Measures, in one run on this machine:
   filterpy has no manoeuvre detector, so it runs the UKF alone);
 * the cost of one gradient step of a mean soft-convergence loss (forward-mode over 2 and 4
   parameters, reverse mode) against the forward pass alone;
-* sharding over 2 host devices with ``montecarlo.run`` in a subprocess
-  (``XLA_FLAGS=--xla_force_host_platform_device_count=2``), against 1 device;
+* the simulation alone (``jit(vmap(scenario.simulate))`` and the engine's batch-last
+  ``batch_sim.simulate_batch``), blocking on every output;
+* the per-step kernel count: fusion and custom-call instructions in the optimised HLO of the
+  fast kernel's scan body (divided by the scan's unroll factor), steady state and in the
+  rarely taken branches;
+* ``montecarlo.run`` end to end on 1 and 2 host devices (a subprocess with
+  ``XLA_FLAGS=--xla_force_host_platform_device_count=2``), float64 and float32, with the
+  automatic block (its padding fraction printed), against the baseline above;
 * ``--million``: 1,000,000 x 600 in float64 through ``montecarlo.run``, wall time, peak memory,
   non-finite count.
+
+``--device gpu`` runs the same rows on the first GPU (the engine over all local GPUs, in this
+process); CPU-only settings (the XLA:CPU scheduler flag, host devices, block sizes) are then
+not used.
 
 Peak memory is the process's peak resident set size, ``VmHWM`` from ``/proc/self/status``
 (equal to ``ru_maxrss``): XLA's buffers are not visible to ``tracemalloc``.
@@ -35,7 +45,8 @@ import time
 
 from jaxtma.runtime import avoid_cpu_scheduler_deadlock
 
-# Before jax starts its CPU backend: large batched programs hung here without it.
+# Before jax starts its CPU backend: large batched programs hung here without it (a CPU-only
+# flag; it changes nothing on an accelerator).
 avoid_cpu_scheduler_deadlock()
 
 import jax  # noqa: E402
@@ -44,11 +55,13 @@ import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxtma import montecarlo, scenario  # noqa: E402
-from jaxtma.filters import UKF, base, ukf  # noqa: E402
+from jaxtma import batch_sim, families, montecarlo, scenario  # noqa: E402
+from jaxtma.filters import UKF, Vmapped, base, ukf  # noqa: E402
 from jaxtma.params import FilterConfig, make_params  # noqa: E402
 
 T = 600
+#: Where the single-device rows run (set by --device).
+DEVICE = None
 
 
 def peak_rss_mib() -> float:
@@ -78,15 +91,20 @@ def _batch_scenarios(sc, n):
     return jax.tree_util.tree_map(lambda leaf: jnp.broadcast_to(leaf, (n,) + leaf.shape), sc)
 
 
+def _auto_block(n, devices=1):
+    cap = montecarlo.MAX_AUTO_BLOCK.get(DEVICE.platform, 4096)
+    return montecarlo.auto_block(n, devices, cap)[0]
+
+
 def bench_fast(n, dtype, block, repeats, config):
     """Fast kernel over n trajectories of scenario 2 in blocks; returns a result row."""
-    block = min(block, n)
+    block = min(block or _auto_block(n), n)
     nblocks = -(-n // block)
     sc = _batch_scenarios(scenario.scenario2(dtype=dtype), block)
     params = make_params(dtype=dtype)
     base = jax.random.PRNGKey(0)
     filt = UKF(*config)
-    fn = jax.jit(lambda k, s, p: filt.summaries(k, s, p, T))
+    fn = jax.jit(lambda k, s, p: filt.summaries(k, s, p, T, random_acceleration=False))
     t0 = time.perf_counter()
     c0 = time.process_time()
     compiled = fn.lower(montecarlo.trajectory_keys(base, 0, block), sc, params).compile()
@@ -118,6 +136,7 @@ def bench_fast(n, dtype, block, repeats, config):
         dtype=np.dtype(dtype).name,
         n=nblocks * block,
         block=block,
+        padding_fraction=(nblocks * block - n) / (nblocks * block),
         compile_s=compile_s,
         compile_cpu_s=compile_cpu,
         run_s=best,
@@ -130,7 +149,8 @@ def bench_fast(n, dtype, block, repeats, config):
 
 
 def bench_reference(n, dtype, repeats, config):
-    """The straightforward formulation: jit(vmap(run_one)) over n trajectories."""
+    """The straightforward formulation: jit(vmap(run_one)) over n trajectories (unchanged:
+    the simulator draws the acceleration, as it did before the engine's fast paths)."""
     sc = _batch_scenarios(scenario.scenario2(dtype=dtype), n)
     params = make_params(dtype=dtype)
     keys = montecarlo.trajectory_keys(jax.random.PRNGKey(0), 0, n)
@@ -229,129 +249,291 @@ def bench_filterpy(n):
     )
 
 
-def bench_gradient(n, repeats):
-    """Forward pass vs jvp (2, 4 params) vs grad of a mean soft-convergence delay loss."""
-    config = FilterConfig(gate="soft")
-    sc = _batch_scenarios(scenario.scenario2(), n)
-    keys = montecarlo.trajectory_keys(jax.random.PRNGKey(0), 0, n)
-    base = make_params()
-    names = ("fudge", "threshold", "sigma_w", "gate_temperature")
-
-    def loss(theta):
-        params = base._replace(**{k: theta[i] for i, k in enumerate(names)})
-        s = UKF(*config).summaries(keys, sc, params, T)
-        return jnp.mean(s.soft_convergence[:, 3] - s.k0)
-
-    theta = jnp.array([10.0, 30.578, 0.04, 1.0])
-
-    def jvp_k(k):
-        def f(th):
-            basis = jnp.eye(4)[:k]
-            return jax.vmap(lambda v: jax.jvp(loss, (th,), (v,))[1])(basis)
-
-        return f
-
-    fns = {
-        "forward": loss,
-        "jvp 2 params": jvp_k(2),
-        "jvp 4 params": jvp_k(4),
-        "grad (reverse)": jax.grad(loss),
+def bench_simulation(n, dtype, repeats):
+    """Simulation alone over n trajectories of scenario 2 (1 device), blocking on every output."""
+    block = min(_auto_block(n), n)
+    nblocks = -(-n // block)
+    sc = _batch_scenarios(scenario.scenario2(dtype=dtype), block)
+    key = jax.random.PRNGKey(0)
+    variants = {
+        "simulation: jit(vmap(scenario.simulate))": lambda k, s: jax.vmap(
+            scenario.simulate, in_axes=(0, 0, None)
+        )(k, s, T),
+        "simulation: batch_sim, engine's outputs": lambda k, s: (
+            lambda truth, meas: (truth.state, meas)
+        )(*batch_sim.simulate_batch(k, s, T, random_acceleration=False)),
+        "simulation: batch_sim, every output": lambda k, s: batch_sim.simulate_batch(
+            k, s, T, random_acceleration=False
+        ),
     }
-    rows = []
-    for name, f in fns.items():
-        jf = jax.jit(f)
+    compiled = {}
+    for name, f in variants.items():
         t0 = time.perf_counter()
-        c = jf.lower(theta).compile()
-        comp = time.perf_counter() - t0
-        jax.block_until_ready(c(theta))
-        times = []
-        for _ in range(repeats):
+        compiled[name] = jax.jit(f).lower(montecarlo.trajectory_keys(key, 0, block), sc).compile()
+        compiled[name] = (compiled[name], time.perf_counter() - t0)
+
+    def one_pass(c):
+        outs = [c(montecarlo.trajectory_keys(key, b * block, block), sc) for b in range(nblocks)]
+        jax.block_until_ready(outs)  # every leaf of every block: nothing is left unused
+
+    times = {name: [] for name in variants}
+    for c, _ in compiled.values():
+        one_pass(c)  # warm-up
+    for _ in range(repeats):  # interleaved, so that load changes hit every variant alike
+        for name, (c, _) in compiled.items():
             t = time.perf_counter()
-            out = jax.block_until_ready(c(theta))
-            times.append(time.perf_counter() - t)
+            one_pass(c)
+            times[name].append(time.perf_counter() - t)
+    rows = []
+    for name, (_, comp) in compiled.items():
+        best = min(times[name])
         rows.append(
-            dict(
-                kind=f"gradient: {name}",
-                dtype="float64",
-                n=n,
-                compile_s=comp,
-                run_s=min(times),
-                finite=bool(np.all(np.isfinite(np.asarray(out)))),
-                peak_rss_mib=peak_rss_mib(),
-                load=load(),
-            )
-        )
-    fwd = rows[0]["run_s"]
-    for r in rows:
-        r["cost_in_forward_passes"] = r["run_s"] / fwd
+            dict(kind=name, dtype=np.dtype(dtype).name, n=nblocks * block, block=block,
+                 compile_s=comp, run_s=best, tsteps_per_s=nblocks * block * T / best,
+                 peak_rss_mib=peak_rss_mib(), load=load())
+        )  # fmt: skip
     return rows
 
 
-def shard_child(n, devices, block):
-    """Runs in a subprocess: montecarlo.run over `devices` host devices (fast backend)."""
-    from jaxtma import families
+def count_step_kernels(dtype=jnp.float64, n=256, gate="hard"):
+    """Fusion + custom-call instructions of the fast kernel's scan body (per time step).
 
+    Returns:
+        ``dict(steady=..., branches=..., unroll=...)``: the instructions executed at every
+        step (the scan body, and loops or calls inside it) and those in conditional branches
+        (the Joseph repair and the initialisation, taken only when a trajectory needs them),
+        both divided by the unroll factor (the body's steps per iteration).
+    """
+    import re
+
+    sc = _batch_scenarios(scenario.scenario2(dtype=dtype), n)
+    keys = montecarlo.trajectory_keys(jax.random.PRNGKey(0), 0, n)
+    filt = UKF(gate=gate)
+    fn = jax.jit(lambda k, s: filt.summaries(k, s, make_params(dtype=dtype), T,
+                                            random_acceleration=False))  # fmt: skip
+    text = fn.lower(keys, sc).compile().as_text()
+    comps, current = {}, None
+    for line in text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%([\w.\-]+) .*\{$", line)
+        if head:
+            current = head.group(1)
+            comps[current] = []
+        elif line.startswith("}"):
+            current = None
+        elif current is not None:
+            comps[current].append(line)
+
+    def opcode(line):
+        m = re.match(r"\s*(?:ROOT )?%[\w.\-]+ = ", line)
+        if not m:
+            return None
+        rest = line[m.end() :]
+        if rest.startswith("("):  # a tuple shape: skip to its closing parenthesis
+            depth, end = 0, 0
+            while True:
+                depth += (rest[end] == "(") - (rest[end] == ")")
+                end += 1
+                if depth == 0:
+                    break
+            rest = rest[end:]
+        else:
+            rest = rest.split(" ", 1)[1] if " " in rest else ""
+        m = re.match(r"\s*([\w\-]+)\(", rest)
+        return m.group(1) if m else None
+
+    def count(name, in_branch):
+        steady = branches = 0
+        for line in comps.get(name, []):
+            op = opcode(line)
+            if op in ("fusion", "custom-call"):
+                branches += in_branch
+                steady += not in_branch
+            called = []
+            if op == "conditional":
+                called = [
+                    (c, True)
+                    for c in re.findall(
+                        r"%([\w.\-]+)", line.split("branch_computations=")[-1].split("}")[0]
+                    )
+                ]  # noqa: E501
+            elif op in ("while", "call"):
+                called = [
+                    (c, in_branch) for c in re.findall(r"(?:body|to_apply)=%([\w.\-]+)", line)
+                ]  # noqa: E501
+            for c, b in called:
+                s_, b_ = count(c, b)
+                steady += s_
+                branches += b_
+        return steady, branches
+
+    # The time scan: the while loop whose trip count is T (or T / unroll).
+    best = None
+    for lines in comps.values():
+        for line in lines:
+            if opcode(line) != "while":
+                continue
+            trip = re.search(r'"known_trip_count":\{"n":"(\d+)"\}', line)
+            if trip is None or T % int(trip.group(1)) or int(trip.group(1)) < T // 8:
+                continue
+            body = re.search(r"body=%([\w.\-]+)", line).group(1)
+            steady, branches = count(body, False)
+            unroll = T // int(trip.group(1))
+            if best is None or steady > best["steady"] * best["unroll"]:
+                best = dict(steady=steady / unroll, branches=branches / unroll, unroll=unroll)
+    return best
+
+
+def bench_gradient(n, repeats, with_reverse=False, with_reference=True):
+    """Forward pass vs jvp (2, 4 params) [vs grad] of a mean soft-convergence delay loss.
+
+    The loss is the tuning study's (``jaxtma.tune``): mean soft convergence delay of the mixed
+    family (half manoeuvring), soft gate, over ``n`` trajectories; parameters fudge,
+    threshold, sigma_w, alpha. Through the fast kernel (``UKF``) and, for comparison, the
+    vmapped reference (``Vmapped(UKF())``, what ``jaxtma tune`` differentiates).
+    """
+    family = families.mixed(0.5, T)
+    keys = montecarlo.trajectory_keys(jax.random.PRNGKey(0), 0, n)
+    sc = jax.jit(jax.vmap(family))(montecarlo.scenario_keys(keys))
+    base_params = make_params()
+    names = ("fudge", "threshold", "sigma_w", "alpha")
+    theta = jnp.array([10.0, 30.578, 0.04, 0.5])
+    filters = {"fast": UKF(gate="soft")}
+    if with_reference:
+        filters["reference"] = Vmapped(UKF(gate="soft"))
+    fns = {}
+    for fname, filt in filters.items():
+
+        def loss(th, filt=filt):
+            params = base_params._replace(**{k: th[i] for i, k in enumerate(names)})
+            s = filt.summaries(keys, sc, params, T, random_acceleration=False)
+            return jnp.mean(s.soft_convergence[:, 3] - s.k0)
+
+        def jvp_k(k, loss=loss):
+            basis = jnp.eye(4)[:k]
+            return lambda th: jax.vmap(lambda v: jax.jvp(loss, (th,), (v,))[1])(basis)
+
+        fns[(fname, "forward")] = loss
+        fns[(fname, "jvp 2 params")] = jvp_k(2)
+        fns[(fname, "jvp 4 params")] = jvp_k(4)
+        if with_reverse:
+            fns[(fname, "grad (reverse)")] = jax.grad(loss)
+    compiled = {}
+    for key, f in fns.items():
+        t0 = time.perf_counter()
+        c = jax.jit(f).lower(theta).compile()
+        comp = time.perf_counter() - t0
+        out = jax.block_until_ready(c(theta))
+        compiled[key] = (c, comp, out)
+        log(f"  gradient {key}: compiled in {comp:.1f} s")
+    times = {key: [] for key in compiled}
+    for _ in range(repeats):  # interleaved
+        for key, (c, _, _) in compiled.items():
+            t = time.perf_counter()
+            jax.block_until_ready(c(theta))
+            times[key].append(time.perf_counter() - t)
+    rows = []
+    for (fname, what), (_, comp, out) in compiled.items():
+        best = min(times[(fname, what)])
+        fwd = min(times[(fname, "forward")])
+        rows.append(
+            dict(kind=f"gradient ({fname}): {what}", dtype="float64", n=n, compile_s=comp,
+                 run_s=best, tsteps_per_s=n * T / best, cost_in_forward_passes=best / fwd,
+                 finite=bool(np.all(np.isfinite(np.asarray(out)))),
+                 value=np.asarray(out).tolist(), peak_rss_mib=peak_rss_mib(), load=load())
+        )  # fmt: skip
+    if with_reference:
+        g_fast = np.asarray(compiled[("fast", "jvp 4 params")][2])
+        g_ref = np.asarray(compiled[("reference", "jvp 4 params")][2])
+        rel = float(np.max(np.abs(g_fast - g_ref) / np.maximum(np.abs(g_ref), 1e-300)))
+        for r in rows:
+            r["fast_vs_reference_gradient_rel"] = rel
+    return rows
+
+
+def shard_child(n, devices, block, dtype_name):
+    """Runs in a subprocess: montecarlo.run over `devices` host devices (fast kernel)."""
     devs = jax.devices()[:devices]
-    bank = make_params()
-    kw = dict(block_size=block, progress=False, devices=devs, dtype="float64")
+    kw = dict(block_size=block or None, progress=False, devices=devs, dtype=dtype_name)
+    print(json.dumps(_engine_row(n, devs, kw, dtype_name)))
+
+
+def _engine_row(n, devs, kw, dtype_name):
+    family = families.get_family("scenario2", T, jnp.dtype(dtype_name))
+    bank = UKF().default_params(jnp.dtype(dtype_name))
     key = jax.random.PRNGKey(0)
     t = time.perf_counter()
-    montecarlo.run(key, families.scenario2, UKF(), bank, T, n, **kw)
+    montecarlo.run(key, family, UKF(), bank, T, n, **kw)
     first = time.perf_counter() - t
     t = time.perf_counter()
-    res = montecarlo.run(key, families.scenario2, UKF(), bank, T, n, **kw)
+    res = montecarlo.run(key, family, UKF(), bank, T, n, **kw)
     wall = time.perf_counter() - t
-    print(
-        json.dumps(
-            dict(
-                kind=f"montecarlo.run, {devices} device(s)",
-                dtype="float64",
-                n=n,
-                block=block,
-                compile_s=first - wall,
-                run_s=wall,
-                tsteps_per_s=n * T / wall,
-                devices=len(devs),
-                nonfinite=int(np.sum(res.summary.nonfinite)),
-                peak_rss_mib=peak_rss_mib(),
-                load=load(),
-            )
-        )
+    what = "host device(s)" if devs[0].platform == "cpu" else f"{devs[0].platform} device(s)"
+    return dict(
+        kind=f"montecarlo.run, {res.num_devices} {what}",
+        dtype=dtype_name,
+        n=n,
+        block=res.block_size,
+        num_blocks=res.num_blocks,
+        padding_fraction=res.padding_fraction,
+        compile_s=first - wall,
+        run_s=wall,
+        tsteps_per_s=n * T / wall,
+        devices=res.num_devices,
+        nonfinite=int(np.sum(res.summary.nonfinite)),
+        peak_rss_mib=peak_rss_mib(),
+        load=load(),
     )
 
 
-def bench_shard(n, block):
+def bench_shard(n, block, dtypes):
+    """montecarlo.run on 1 and 2 devices: host devices in a subprocess, or the local GPUs."""
     rows = []
-    for d in (1, 2):
-        env = dict(os.environ)
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-        ).strip()
-        env["PYTHONPATH"] = os.pathsep.join(
-            [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
-            + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])
-        )
-        cmd = [
-            sys.executable,
-            os.path.abspath(__file__),
-            "--_shard-child",
-            str(n),
-            str(d),
-            str(block if d == 1 else block // 2),
-        ]
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True)
-        if out.returncode != 0:
-            log(out.stderr[-2000:])
-            rows.append(dict(kind=f"montecarlo.run, {d} device(s)", error=out.stderr[-300:]))
-            continue
-        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    if DEVICE.platform != "cpu":
+        devs = [d for d in jax.local_devices() if d.platform == DEVICE.platform]
+        for dtype_name in dtypes:
+            for d in sorted({1, len(devs)}):
+                kw = dict(block_size=block or None, progress=False, devices=devs[:d])
+                rows.append(_engine_row(n, devs[:d], kw | {"dtype": dtype_name}, dtype_name))
+        return rows
+    for dtype_name in dtypes:
+        for d in (1, 2):
+            env = dict(os.environ)
+            env["XLA_FLAGS"] = (
+                env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+            ).strip()
+            env["PYTHONPATH"] = os.pathsep.join(
+                [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
+                + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])
+            )
+            cmd = [sys.executable, os.path.abspath(__file__), "--_shard-child", str(n), str(d),
+                   str(block or 0), dtype_name]  # fmt: skip
+            out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            if out.returncode != 0:
+                log(out.stderr[-2000:])
+                rows.append(dict(kind=f"montecarlo.run, {d} host device(s)", dtype=dtype_name,
+                                 error=out.stderr[-300:]))  # fmt: skip
+                continue
+            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     return rows
 
 
 def bench_million(block):
-    from jaxtma import families
-
+    """10^6 x 600 of the paper family, float64, on the CPU's 2 host devices (subprocess)."""
+    if DEVICE.platform == "cpu" and len(jax.devices()) < 2:
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = (
+            env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+        ).strip()
+        cmd = [sys.executable, os.path.abspath(__file__), "--million", "--_million-child"]
+        if block:
+            cmd += ["--block", str(block)]
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if out.returncode != 0:
+            log(out.stderr[-2000:])
+            return dict(kind="million (montecarlo.run, paper family)", error=out.stderr[-300:])
+        return json.loads(out.stdout.strip().splitlines()[-1])
     n = 1_000_000
+    devs = [d for d in jax.local_devices() if d.platform == DEVICE.platform]
     t = time.perf_counter()
     res = montecarlo.run(
         jax.random.PRNGKey(0),
@@ -360,9 +542,10 @@ def bench_million(block):
         make_params(),
         T,
         n,
-        block_size=block,
+        block_size=block or None,
         progress=True,
         dtype="float64",
+        devices=devs,
     )
     wall = time.perf_counter() - t
     s = res.summary
@@ -373,6 +556,7 @@ def bench_million(block):
         dtype="float64",
         n=n,
         block=res.block_size,
+        padding_fraction=res.padding_fraction,
         devices=res.num_devices,
         run_s=wall,
         compile_s=res.compile_time_s,
@@ -390,20 +574,21 @@ def fmt_row(r):
         return "" if v is None else f.format(v)
 
     return (
-        f"{r['kind'][:44]:44s} {r.get('dtype', ''):8s} {r.get('n', ''):>8} "
+        f"{r['kind'][:46]:46s} {r.get('dtype', ''):8s} {r.get('n', ''):>8} "
         f"{g('compile_s'):>8} {g('run_s', '{:.3f}'):>9} "
-        f"{g('tsteps_per_s', '{:,.0f}'):>12} {g('peak_rss_mib', '{:.0f}'):>8}"
+        f"{g('tsteps_per_s', '{:,.0f}'):>12} {g('padding_fraction', '{:.1%}'):>7} "
+        f"{g('peak_rss_mib', '{:.0f}'):>8}"
     )
 
 
 def print_table(rows):
     print(
-        f"{'what':44s} {'dtype':8s} {'N':>8} {'compile':>8} {'run s':>9} "
-        f"{'tsteps/s':>12} {'peakMiB':>8}"
+        f"{'what':46s} {'dtype':8s} {'N':>8} {'compile':>8} {'run s':>9} "
+        f"{'tsteps/s':>12} {'padding':>7} {'peakMiB':>8}"
     )
     for r in rows:
         if "error" in r:
-            print(f"{r['kind']:44s} ERROR {r['error'][:60]}")
+            print(f"{r['kind']:46s} ERROR {r['error'][:60]}")
         else:
             print(fmt_row(r))
 
@@ -439,23 +624,41 @@ def plot(rows, path):
 
 
 def main(argv=None):
+    global DEVICE
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="small sizes, under 2 minutes")
+    ap.add_argument("--quick", action="store_true", help="small sizes, a few minutes")
     ap.add_argument("--million", action="store_true", help="1e6 x 600 float64 via montecarlo.run")
     ap.add_argument("--json", help="write the results as JSON")
     ap.add_argument("--png", help="write throughput against N as a PNG")
-    ap.add_argument("--block", type=int, default=2000, help="trajectories per compiled block")
+    ap.add_argument("--device", default="cpu", choices=("cpu", "gpu"), help="where to run")
+    ap.add_argument(
+        "--block", type=int, default=None,
+        help="trajectories per device per compiled block (default: montecarlo.auto_block)",
+    )  # fmt: skip
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument(
-        "--skip", default="", help="comma list of: fast,reference,filterpy,gradient,shard"
+        "--skip",
+        default="",
+        help="comma list of: fast,simulation,kernels,reference,filterpy,gradient,shard",
     )
-    ap.add_argument("--sizes", default=None, help="comma list of N for the fast kernel")
+    ap.add_argument("--sizes", default=None, help="comma list of N for the fast-kernel rows")
     ap.add_argument("--baseline-n", type=int, default=None, help="N of the reference baseline")
-    ap.add_argument("--gradient-n", type=int, default=None, help="N of the gradient step")
-    ap.add_argument("--_shard-child", nargs=3, type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--gradient-n", type=int, default=None, help="N of the gradient rows")
+    ap.add_argument("--reverse", action="store_true", help="also time reverse mode (grad)")
+    ap.add_argument("--_shard-child", nargs=4, help=argparse.SUPPRESS)
+    ap.add_argument("--_million-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    try:
+        DEVICE = jax.devices(args.device)[0]
+    except RuntimeError as err:
+        print(f"bench_mc: no {args.device} device: {err}", file=sys.stderr)
+        return 2
     if args._shard_child:
-        shard_child(*args._shard_child)
+        n, d, block, dtype_name = args._shard_child
+        shard_child(int(n), int(d), int(block), dtype_name)
+        return 0
+    if args._million_child:
+        print(json.dumps(bench_million(args.block)))
         return 0
 
     skip = set(filter(None, args.skip.split(",")))
@@ -463,63 +666,117 @@ def main(argv=None):
     repeats = args.repeats or (1 if quick else 3)
     config = FilterConfig()
     rows = []
-    log(f"jax {jax.__version__}, {jax.devices()[0].platform}, load {load()}")
-    if args.million:
-        log("million: 1,000,000 x 600, float64, montecarlo.run (fast backend)")
-        rows.append(bench_million(args.block))
-    else:
-        sizes = (1000,) if quick else (1000, 10_000, 100_000)
-        if args.sizes:
-            sizes = tuple(int(v) for v in args.sizes.split(","))
-        if "fast" not in skip:
-            for dtype in (jnp.float64, jnp.float32):
-                for n in sizes:
-                    log(f"fast {np.dtype(dtype).name} N={n}")
-                    rows.append(bench_fast(n, dtype, args.block, repeats, config))
-        if "reference" not in skip:
-            n = args.baseline_n or (500 if quick else 10_000)
-            log(f"reference N={n}")
-            rows.append(bench_reference(n, jnp.float64, repeats, config))
-        if "filterpy" not in skip:
-            log("filterpy")
-            r = bench_filterpy(3 if quick else 10)
-            if r is not None:
-                rows.append(r)
-        if "gradient" not in skip and not quick:
-            log("gradient")
-            rows.extend(bench_gradient(args.gradient_n or 500, repeats))
-        if "shard" not in skip and not quick:
-            log("sharding (subprocess)")
-            rows.extend(bench_shard(2000 if quick else 10_000, args.block))
+    kernels = None
+    log(f"jax {jax.__version__}, {DEVICE.platform} ({DEVICE.device_kind}), load {load()}")
+    with jax.default_device(DEVICE):
+        if args.million:
+            log("million: 1,000,000 x 600, float64, montecarlo.run (fast kernel)")
+            rows.append(bench_million(args.block))
+        else:
+            sizes = (1000,) if quick else (10_000,)
+            if args.sizes:
+                sizes = tuple(int(v) for v in args.sizes.split(","))
+            n_main = max(sizes)
+            dtypes = ("float64", "float32")
+            if "kernels" not in skip:
+                log("per-step kernel count")
+                kernels = {g: count_step_kernels(gate=g) for g in ("hard", "soft")}
+            if "fast" not in skip:
+                for dtype in (jnp.float64, jnp.float32):
+                    for n in sizes:
+                        log(f"fast {np.dtype(dtype).name} N={n}")
+                        rows.append(bench_fast(n, dtype, args.block, repeats, config))
+            if "simulation" not in skip:
+                log(f"simulation alone N={n_main}")
+                rows.extend(bench_simulation(n_main, jnp.float64, repeats))
+            if "shard" not in skip:
+                log("montecarlo.run, 1 and 2 devices")
+                rows.extend(bench_shard(n_main, args.block, dtypes))
+            if "reference" not in skip:
+                n = args.baseline_n or n_main
+                for dtype in (jnp.float64, jnp.float32):
+                    log(f"reference {np.dtype(dtype).name} N={n}")
+                    rows.append(bench_reference(n, dtype, max(1, repeats - 1), config))
+            if "filterpy" not in skip:
+                log("filterpy")
+                r = bench_filterpy(3 if quick else 10)
+                if r is not None:
+                    rows.append(r)
+            if "gradient" not in skip:
+                n = args.gradient_n or (200 if quick else 1000)
+                log(f"gradient N={n}")
+                rows.extend(bench_gradient(n, max(1, repeats - 1), args.reverse, not quick))
 
-    print(f"\njaxtma fast-kernel benchmark, T = {T}, load average {load()}, {os.cpu_count()} CPUs")
+    print(
+        f"\njaxtma benchmark, T = {T}, {DEVICE.platform} ({DEVICE.device_kind}), "
+        f"load average {load()}, {os.cpu_count()} CPUs, jax {jax.__version__}"
+    )
     print_table(rows)
-    ref = next((r for r in rows if r.get("kind", "").startswith("reference")), None)
-    fpy = next((r for r in rows if r.get("kind", "").startswith("filterpy")), None)
     ratios = {}
-    for r in rows:
-        if r.get("kind") == "fast" and r["dtype"] == "float64":
-            if ref:
-                ratios[f"fast f64 N={r['n']} / reference"] = r["tsteps_per_s"] / ref["tsteps_per_s"]
-            if fpy:
-                ratios[f"fast f64 N={r['n']} / filterpy"] = r["tsteps_per_s"] / fpy["tsteps_per_s"]
-    grads = [r for r in rows if r.get("kind", "").startswith("gradient")]
-    if ratios or grads:
-        print()
+
+    def find(prefix, dtype, n=None):
+        for r in rows:
+            ok = r.get("kind", "").startswith(prefix) and r.get("dtype") == dtype
+            if ok and "error" not in r and (n is None or r.get("n") == n):
+                return r
+        return None
+
+    for dtype in ("float64", "float32"):
+        ref = find("reference", dtype)
+        one = find("montecarlo.run, 1 ", dtype)
+        two = find("montecarlo.run, 2 ", dtype)
+        for label, r in (("montecarlo.run 1 device", one), ("montecarlo.run 2 devices", two)):
+            if r and ref:
+                ratios[f"{label} / jit(vmap(run_one)), {dtype}"] = (
+                    r["tsteps_per_s"] / ref["tsteps_per_s"]
+                )
+        fast = find("fast", dtype, max(r["n"] for r in rows if r.get("kind") == "fast") if any(
+            r.get("kind") == "fast" for r in rows) else None)  # fmt: skip
+        if fast and ref:
+            ratios[f"fast kernel (1 device) / jit(vmap(run_one)), {dtype}"] = (
+                fast["tsteps_per_s"] / ref["tsteps_per_s"]
+            )
+    fpy = find("filterpy", "float64")
+    fast64 = find("fast", "float64")
+    if fpy and fast64:
+        ratios["fast kernel float64 / filterpy"] = fast64["tsteps_per_s"] / fpy["tsteps_per_s"]
+    sims = [r for r in rows if r.get("kind", "").startswith("simulation")]
+    if len(sims) >= 2:
+        ratios["simulation: batch_sim (engine) / vmap(simulate)"] = (
+            sims[1]["tsteps_per_s"] / sims[0]["tsteps_per_s"]
+        )
+    print()
+    if kernels:
+        for gate, k in kernels.items():
+            print(
+                f"per-step kernels (fusion + custom-call in the scan body), {gate} gate: "
+                f"{k['steady']:g} every step + {k['branches']:g} in the repair/initialisation "
+                f"branches (unroll {k['unroll']})"
+            )
     for k, v in ratios.items():
-        print(f"{k:40s} {v:10.1f}x")
-    for r in grads:
+        print(f"{k:60s} {v:8.2f}x")
+    for r in rows:
+        if r.get("kind", "").startswith("gradient"):
+            print(
+                f"{r['kind']:44s} {r['cost_in_forward_passes']:6.2f} forward passes, "
+                f"{r['tsteps_per_s']:>10,.0f} trajectory-steps/s, compile {r['compile_s']:.1f} s "
+                f"(finite: {r['finite']})"
+            )
+    grads = [r for r in rows if "fast_vs_reference_gradient_rel" in r]
+    if grads:
         print(
-            f"{r['kind']:40s} {r['cost_in_forward_passes']:10.2f} forward passes "
-            f"(finite: {r['finite']})"
+            "fast-kernel gradient vs reference gradient (jvp, 4 params): max relative "
+            f"difference {grads[0]['fast_vs_reference_gradient_rel']:.2e}"
         )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(
-                dict(rows=rows, ratios=ratios, T=T, jax=jax.__version__, cpus=os.cpu_count()),
+                dict(rows=rows, ratios=ratios, kernels=kernels, T=T, jax=jax.__version__,
+                     cpus=os.cpu_count(), device=f"{DEVICE.platform} {DEVICE.device_kind}",
+                     load=load()),
                 f,
                 indent=1,
-            )
+            )  # fmt: skip
     if args.png:
         plot(rows, args.png)
     return 0

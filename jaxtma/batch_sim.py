@@ -25,7 +25,9 @@ computes the same floating-point operations on the same operands, so the bits ag
 * **Cumulative sums.** XLA:CPU rewrites ``jnp.cumsum`` over ``n > 16`` samples into a
   two-level scan (within blocks of 16, then the block totals, recursively; :func:`prefix_sum`
   spells it out) executed as reduce-windows over a transposed copy. This module runs the same
-  additions in the same order as one ``lax.scan`` over time on ``(3, B)`` vectors.
+  additions in the same order as one ``lax.scan`` over time on ``(3, B)`` vectors (on the CPU;
+  other platforms keep ``jnp.cumsum``, so there the simulator agrees with the reference to
+  rounding).
 * **Velocity profiles.** The velocity at sample ``k`` is a function of the elapsed samples
   since the onset, ``m = max(k - onset, 0)``, which is constant (``m = 0``) before the onset
   and constant again once every ramp has reached its final value. When every trajectory of the
@@ -200,10 +202,19 @@ def prefix_sum(x):
     ``lax.scan`` over the elements that carries the running sums of every level, on vectors
     of the trailing shape: no transposed copies.
 
+    On other platforms (whose ``cumsum`` is another algorithm) it is ``jnp.cumsum`` itself.
+
     Args:
         x: ``(n, ...)`` array, or a tuple of such arrays with the same ``n`` (one scan).
     """
     xs = x if isinstance(x, tuple) else (x,)
+    out = lax.platform_dependent(
+        xs, cpu=_prefix_sum_cpu, default=lambda v: tuple(jnp.cumsum(a, axis=0) for a in v)
+    )
+    return out if isinstance(x, tuple) else out[0]
+
+
+def _prefix_sum_cpu(xs):
     n = xs[0].shape[0]
     depth = len(_levels(n))
 
@@ -215,7 +226,7 @@ def prefix_sum(x):
     states0 = tuple(((jnp.zeros_like(v[0]),) * depth,) * 2 for v in xs)
     idx = jnp.arange(n, dtype=jnp.int32)
     _, out = lax.scan(body, states0, (idx, xs))
-    return out if isinstance(x, tuple) else out[0]
+    return tuple(out)
 
 
 def _rounded_product(a, b):

@@ -17,8 +17,12 @@ def avoid_cpu_scheduler_deadlock() -> None:
     more rarely the UKF at 200 runs) hung for good inside ``block_until_ready``, every thread
     idle on a futex; with this flag off the same programs run. The flag only orders the thunks
     (results are unchanged) and only concerns the CPU backend. It is read when the CPU backend
-    starts, so it must be set before the first computation.
+    starts, so it must be set before the first computation. When ``JAX_PLATFORMS`` names only
+    other platforms (an accelerator run), nothing is set.
     """
+    platforms = [p.strip() for p in os.environ.get("JAX_PLATFORMS", "").split(",") if p.strip()]
+    if platforms and "cpu" not in platforms:
+        return
     flag = "--xla_cpu_enable_concurrency_optimized_scheduler"
     flags = os.environ.get("XLA_FLAGS", "")
     if flag not in flags:
