@@ -43,8 +43,20 @@ def _mismatches(ref, new):
     return bad
 
 
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
-@pytest.mark.parametrize("name", ["paper", "broad", "scenario2"])
+_SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize(
+    "name, dtype",
+    [
+        ("paper", jnp.float64),
+        ("broad", jnp.float32),
+        pytest.param("paper", jnp.float32, marks=_SLOW),
+        pytest.param("broad", jnp.float64, marks=_SLOW),
+        pytest.param("scenario2", jnp.float64, marks=_SLOW),
+        pytest.param("scenario2", jnp.float32, marks=_SLOW),
+    ],
+)
 def test_families_bitwise_equal_to_vmapped_simulate(name, dtype):
     family = families.get_family(name, T, dtype)
     assert not families.random_acceleration(family)
@@ -70,6 +82,7 @@ def test_random_acceleration_bitwise_at_unit_interval():
     assert not np.array_equal(np.asarray(ref[0].state[0]), np.asarray(ref[0].state[1]))
 
 
+@pytest.mark.slow
 def test_other_intervals_and_lengths_equal_to_rounding():
     # XLA fuses (and so contracts into multiply-adds) differently for other shapes, in the
     # reference too: here the contract is agreement to rounding.
