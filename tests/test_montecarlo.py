@@ -57,6 +57,44 @@ _SHARDED_SCRIPT = textwrap.dedent(
 )
 
 
+# Two processes on this machine, one CPU device each, joined by jax.distributed (CPU
+# collectives: gloo over TCP, jax's default): montecarlo.run's global-mesh path.
+_MULTIPROCESS_SCRIPT = textwrap.dedent(
+    f"""
+    import sys
+    from jaxtma.runtime import avoid_cpu_scheduler_deadlock
+    avoid_cpu_scheduler_deadlock()
+    import jax
+    port, pid, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    jax.distributed.initialize(coordinator_address=f"localhost:{{port}}", num_processes=2,
+                               process_id=pid, initialization_timeout=300)
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    from jaxtma import families, montecarlo as mc
+    from jaxtma.filters import UKF
+    from jaxtma.params import make_bank
+    assert jax.process_count() == 2 and jax.device_count() == 2, jax.devices()
+    assert jax.local_device_count() == 1
+    res = mc.run(jax.random.PRNGKey({SEED}), families.Paper(0.5, {T}, jnp.float64), UKF(),
+                 make_bank(UKF(), {GRID!r}), num_samples={T}, num_runs={N}, block_size={BLOCK},
+                 progress=False, devices=jax.devices())
+    assert res.num_devices == 2 and res.num_blocks == 2
+    np.savez(out, maneuvering=res.maneuvering,
+             **{{f: np.asarray(getattr(res.summary, f)) for f in res.summary._fields}})
+    jax.distributed.shutdown()
+    """
+)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        return sock.getsockname()[1]
+
+
 @pytest.fixture(scope="module")
 def sharded(tmp_path_factory):
     """Start the 2-host-device run in a subprocess; yields a function that waits for it."""
@@ -218,9 +256,9 @@ def test_fixed_block_shape_any_number_of_blocks_bitwise_and_no_retrace(base):
     assert mc.trace_count() == traces  # one compiled function served every block
 
 
-@pytest.mark.slow
-def test_other_block_shape_equal_within_rounding(base):
-    # Unchunked: one block of all N trajectories (another compiled shape).
+def test_automatic_block_is_another_shape_with_the_same_bits(base):
+    # block_size=None: one block of all N = 10 (another compiled shape, no padding). The
+    # batch-last kernel is elementwise across the block, so every bit is the same.
     r = mc.run(
         jax.random.PRNGKey(SEED),
         FAMILY,
@@ -228,16 +266,68 @@ def test_other_block_shape_equal_within_rounding(base):
         make_bank(FILTER, GRID),
         num_samples=T,
         num_runs=N,
-        block_size=64,
         progress=False,
         devices=jax.local_devices()[:1],
     )
-    assert r.num_blocks == 1 and r.block_size == N
-    cmp = stats.compare_summaries(r.summary, base.summary)
-    assert cmp["pairs"] == 2 * N
-    assert cmp["gate_differences"] == 0, cmp
-    assert cmp["discrete_differences"] == 0, cmp
-    assert cmp["max_rel_diff"] <= 1e-12, cmp
+    assert r.num_blocks == 1 and r.block_size == N and r.padding_fraction == 0.0
+    assert base.padding_fraction == pytest.approx(2 / 12)
+    for name in summary.TrajectorySummary._fields:
+        np.testing.assert_array_equal(
+            getattr(r.summary, name), getattr(base.summary, name), err_msg=name
+        )
+
+
+@pytest.mark.slow
+def test_third_block_shape_bitwise(base):
+    r = mc.run(
+        jax.random.PRNGKey(SEED),
+        FAMILY,
+        FILTER,
+        make_bank(FILTER, GRID),
+        num_samples=T,
+        num_runs=N,
+        block_size=3,
+        progress=False,
+        devices=jax.local_devices()[:1],
+    )
+    assert r.num_blocks == 4 and r.block_size == 3
+    for name in summary.TrajectorySummary._fields:
+        np.testing.assert_array_equal(
+            getattr(r.summary, name), getattr(base.summary, name), err_msg=name
+        )
+
+
+def test_auto_block_padding_at_most_five_percent():
+    for devices in (1, 2, 3, 8):
+        for n in (1, 2, 3, 7, 39, 40, 41, 1000, 4097, 8193, 10_000, 12_345, 10**6, 10**6 + 1):
+            block, used = mc.auto_block(n, devices, 4096)
+            assert 1 <= used <= devices and 1 <= block <= 4096
+            steps = -(-n // (block * used))
+            computed = steps * block * used
+            assert computed >= n
+            assert (computed - n) / computed <= mc.MAX_PADDING, (n, devices, block, used)
+            if n >= 20 * devices:
+                assert used == devices, (n, devices)
+    # The issue's case: 10 000 runs on 2 devices take 2 x 2500 per step, not 2 x 4096.
+    assert mc.auto_block(10_000, 2, 4096) == (2500, 2)
+    assert mc.auto_block(10**6, 2, 4096) == (4066, 2)
+
+
+class _Lying(NamedTuple):
+    """A family that states random_acceleration = False but draws sigma_accel > 0."""
+
+    random_acceleration = False
+
+    def __call__(self, key):
+        return FAMILY(key)._replace(sigma_accel=jnp.asarray(0.1, jnp.float64))
+
+
+def test_random_acceleration_promise_is_checked():
+    assert not families.random_acceleration(FAMILY)
+    assert families.random_acceleration(_Lying()) is False
+    with pytest.raises(ValueError, match="random_acceleration"):
+        mc.run(jax.random.PRNGKey(0), _Lying(), FILTER, None, num_samples=T, num_runs=3,
+               block_size=BLOCK, progress=False, devices=jax.local_devices()[:1])  # fmt: skip
 
 
 def test_sharded_equals_unsharded_bitwise(base, sharded):
@@ -247,6 +337,45 @@ def test_sharded_equals_unsharded_bitwise(base, sharded):
             two[name], np.asarray(getattr(base.summary, name)), err_msg=name
         )
     np.testing.assert_array_equal(two["maneuvering"], base.maneuvering)
+
+
+@pytest.mark.slow
+def test_two_processes_global_mesh_bitwise(base, tmp_path):
+    """2 processes x 1 device (jax.distributed, gloo) equal 1 process x 1 device, bit for bit."""
+    env = dict(os.environ)
+    env["JAX_PLATFORMS"] = "cpu"
+    env["XLA_FLAGS"] = " ".join(
+        f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    port = str(_free_port())
+    outs = [tmp_path / f"process{p}.npz" for p in (0, 1)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _MULTIPROCESS_SCRIPT, port, str(p), str(outs[p])],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for p in (0, 1)
+    ]
+    try:
+        logs = [proc.communicate(timeout=900)[0] for proc in procs]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+    for proc, log in zip(procs, logs, strict=True):
+        assert proc.returncode == 0, log[-3000:]
+    for out in outs:  # every process ends with the full, all-gathered result
+        got = np.load(out)
+        for name in summary.TrajectorySummary._fields:
+            np.testing.assert_array_equal(
+                got[name], np.asarray(getattr(base.summary, name)), err_msg=name
+            )
+        np.testing.assert_array_equal(got["maneuvering"], base.maneuvering)
 
 
 def test_cli_mc_tiny_run_writes_json(base, tmp_path, capsys):
@@ -274,8 +403,10 @@ def test_cli_mc_tiny_run_writes_json(base, tmp_path, capsys):
     assert rc == 0
     out = capsys.readouterr().out
     assert "fudge=1" in out and "fudge=10" in out
+    assert "padding 37.5 %" in out  # 5 runs in 2 blocks of 4
     data = json.loads(path.read_text())
     assert data["runs"] == 5 and len(data["results"]) == 2
+    assert data["padding_fraction"] == pytest.approx(3 / 8)
     assert data["results"][1]["params"]["fudge"] == 10.0
     expected = stats.summarise_bank(
         base._replace(
