@@ -116,8 +116,9 @@ def normal_batch_last(keys, shape: tuple, dtype):
     if (
         keys.dtype != jnp.uint32
         or keys.shape[-1:] != (2,)
-        or not jax.config.jax_threefry_partitionable
-        or jax.config.jax_default_prng_impl != "threefry2x32"
+        # (the ignores: jax's Config stub declares neither option)
+        or not jax.config.jax_threefry_partitionable  # type: ignore[attr-defined]
+        or jax.config.jax_default_prng_impl != "threefry2x32"  # type: ignore[attr-defined]
         or dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64))
     ):
         draws = jax.vmap(lambda k: jax.random.normal(k, shape, dtype))(keys)
@@ -127,6 +128,7 @@ def normal_batch_last(keys, shape: tuple, dtype):
     lo = jnp.asarray(count.astype(np.uint32))[..., None]
     b1, b2 = threefry2x32(keys[:, 0], keys[:, 1], hi, lo)
     finfo = jnp.finfo(dtype)
+    udtype: type[np.unsignedinteger]
     if finfo.bits == 64:
         bits = lax.shift_left(b1.astype(jnp.uint64), np.uint64(32)) | b2.astype(jnp.uint64)
         udtype = np.uint64
@@ -265,7 +267,16 @@ def _constant(start, end, rate, onset, num_samples, angular):
     return (rate == 0) | (delta == 0) | (onset >= num_samples)
 
 
-def _velocity(args, ramps, dt, num_samples: int):
+#: The ten leading arguments of :func:`_profile` (``(B,)`` arrays; ``onset`` the fourth).
+_ProfileArgs = tuple[
+    jax.Array, jax.Array, jax.Array, jax.Array, jax.Array,
+    jax.Array, jax.Array, jax.Array, jax.Array, jax.Array,
+]  # fmt: skip
+#: ``((start, end, rate), angular)`` of each ramp of a profile.
+_Ramps = tuple[tuple[tuple[jax.Array, jax.Array, jax.Array], bool], ...]
+
+
+def _velocity(args: _ProfileArgs, ramps: _Ramps, dt, num_samples: int):
     """Velocity ``(T, 3, B)`` of a profile: constant, tabulated when every ramp settles within
     ``RAMP_TABLE`` samples, else evaluated at every sample (the same values in every case)."""
     onset = args[3]

@@ -78,7 +78,7 @@ measurement noise (the engine passes a separate key to the simulator).
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar, cast
 
 import jax
 import jax.numpy as jnp
@@ -127,19 +127,32 @@ def random_acceleration(family) -> bool:
     return bool(getattr(family, "random_acceleration", True))
 
 
+_Family = TypeVar("_Family", bound=type)
+
+
+def _no_random_acceleration(cls: _Family) -> _Family:
+    """Class decorator: the family states ``random_acceleration = False`` (a class attribute).
+
+    Every scenario it draws has ``sigma_accel == 0`` (:func:`random_acceleration`). The same
+    as ``random_acceleration = False`` in the class body (``typing.NamedTuple`` copies body
+    attributes onto the class with ``setattr``), which type checkers would read as a field
+    without a default.
+    """
+    cast(Any, cls).random_acceleration = False
+    return cls
+
+
 def _check_samples(num_samples):
     if not (isinstance(num_samples, int) and 3 <= num_samples <= 10_000_000):
         raise ValueError(f"num_samples = {num_samples!r} is out of range: allowed integer >= 3")
 
 
+@_no_random_acceleration
 class Preset(NamedTuple):
     """A fixed paper preset ignoring the key: ``"scenario1"`` (Table 2) or ``"scenario2"``."""
 
     name: str = "scenario1"
     dtype: Any = None
-
-    #: Every scenario has ``sigma_accel == 0`` (:func:`random_acceleration`).
-    random_acceleration = False
 
     @property
     def max_samples(self):
@@ -224,6 +237,7 @@ def _scenario(dtype, **fields) -> Scenario:
     return Scenario(**out)
 
 
+@_no_random_acceleration
 class Paper(NamedTuple):
     """Paper-like geometry (Tables 2 and 4) with a fraction of manoeuvring targets.
 
@@ -241,9 +255,6 @@ class Paper(NamedTuple):
     dtype: Any = None
     onset_window: tuple | None = None
     observer_course_deg: float = 90.0
-
-    #: Every scenario has ``sigma_accel == 0`` (:func:`random_acceleration`).
-    random_acceleration = False
 
     @property
     def max_samples(self):
@@ -495,6 +506,7 @@ def true_min_range(scen: Scenario, num_samples: int):
     return closest_ranges(scen, r0[None], num_samples)[0][0]
 
 
+@_no_random_acceleration
 class Broad(NamedTuple):
     """Broad robustness family (module docstring), minimum range by resample-and-select.
 
@@ -509,9 +521,6 @@ class Broad(NamedTuple):
     candidates: int = 4
     overhead_fraction: float = 0.1
     dtype: Any = None
-
-    #: Every scenario has ``sigma_accel == 0`` (:func:`random_acceleration`).
-    random_acceleration = False
 
     @property
     def max_samples(self):

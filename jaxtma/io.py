@@ -495,8 +495,8 @@ def iter_log(
         ) from None
 
 
-def _header_index(header, header_line):
-    index = {}
+def _header_index(header: list[str], header_line: int) -> list[int]:
+    index: dict[str, int] = {}
     for i, name in enumerate(header):
         if name in LOG_COLUMNS:
             if name in index:
@@ -530,7 +530,7 @@ def _iter_log(path: Path, elevation_from_horizontal: bool, dtype, chunk_rows: in
         reader = csv.reader(fh)
         header_cells = None
         header_line = 0
-        columns = None
+        columns: list[int] = []  # from the header line
         rows = 0
         block_lines: list[int] = []
         block_values: list[list[float]] = []
@@ -567,12 +567,14 @@ def _iter_log(path: Path, elevation_from_horizontal: bool, dtype, chunk_rows: in
                 width = len(header_cells)
                 continue
             rows += 1
-            try:
-                values = [float(cells[k]) for k in columns] if len(cells) <= width else None
-                total = sum(values)
-                fast = total - total == 0.0  # all finite (NaN and inf take the slow path)
-            except (ValueError, IndexError, TypeError):
-                fast = False
+            fast = False
+            if len(cells) <= width:
+                try:
+                    values = [float(cells[k]) for k in columns]
+                    total = sum(values)
+                    fast = total - total == 0.0  # all finite (NaN and inf take the slow path)
+                except (ValueError, IndexError):
+                    pass
             if not fast:  # short or long rows, empty, non-numeric or non-finite cells
                 try:
                     values = _parse_row(cells, columns, width, rows, line)

@@ -103,7 +103,7 @@ def auto_block(num_runs: int, num_devices: int, max_block: int = 4096) -> tuple[
         ``(block, devices_used)``.
     """
     num_runs = check_int("num_runs", num_runs, 1)
-    best = None
+    best: tuple[int, int, float] | None = None
     for d in range(num_devices, 0, -1):
         steps = -(-num_runs // (max_block * d))
         block = -(-num_runs // (steps * d))
@@ -113,6 +113,7 @@ def auto_block(num_runs: int, num_devices: int, max_block: int = 4096) -> tuple[
             best = (block, d, padding)
         if padding <= MAX_PADDING:
             return block, d
+    assert best is not None  # num_devices >= 1: the loop ran
     return best[0], best[1]
 
 

@@ -29,7 +29,7 @@ Conventions and choices (README, "Conventions"; decisions where the paper is sil
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -306,7 +306,7 @@ def scenario1(dtype=None, **overrides) -> Scenario:
 
 def scenario2(dtype=None, **overrides) -> Scenario:
     """The paper's Table 4: scenario 1 turning at 3 deg/s from 255 to 290 deg at sample 300."""
-    kwargs = dict(maneuver_onset=300, next_course_deg=290.0, turn_rate_deg_s=3.0)
+    kwargs: dict[str, Any] = dict(maneuver_onset=300, next_course_deg=290.0, turn_rate_deg_s=3.0)
     kwargs.update(overrides)
     return make_scenario(dtype=dtype, **kwargs)
 

@@ -1,4 +1,4 @@
-"""Monte Carlo engine: bank shapes, blocking, sharding, keys, censoring, the ``mc`` command.
+"""Monte Carlo engine: bank shapes, blocking, sharding, keys, censoring (`jaxtma mc`: test_cli_mc).
 
 Compilation dominates the cost here, so most tests share one compiled configuration
 (:func:`base`): the UKF (its batch-last kernel), paper family with T = 40, a 2-member
@@ -8,7 +8,6 @@ comparing them with the blocked results also checks the online summaries. Tests 
 more compilations (another block shape, the vmapped reference) or many trajectories are ``slow``.
 """
 
-import json
 import os
 import subprocess
 import sys
@@ -21,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import cli, families, scenario, stats, summary
+from jaxtma import families, scenario, stats, summary
 from jaxtma import montecarlo as mc
 from jaxtma.filters import EKF, IMM, UKF, Vmapped
 from jaxtma.params import make_bank
@@ -378,50 +377,6 @@ def test_two_processes_global_mesh_bitwise(base, tmp_path):
         np.testing.assert_array_equal(got["maneuvering"], base.maneuvering)
 
 
-def test_cli_mc_tiny_run_writes_json(base, tmp_path, capsys):
-    path = tmp_path / "mc.json"
-    rc = cli.main(
-        [
-            "mc",
-            "--family",
-            "paper",
-            "--runs",
-            "5",
-            "--samples",
-            str(T),
-            "--bank",
-            "fudge=1,10",
-            "--block-size",
-            str(BLOCK),
-            "--seed",
-            str(SEED),
-            "--json",
-            str(path),
-            "--no-progress",
-        ]
-    )
-    assert rc == 0
-    out = capsys.readouterr().out
-    assert "fudge=1" in out and "fudge=10" in out
-    assert "padding 37.5 %" in out  # 5 runs in 2 blocks of 4
-    data = json.loads(path.read_text())
-    assert data["runs"] == 5 and len(data["results"]) == 2
-    assert data["padding_fraction"] == pytest.approx(3 / 8)
-    assert data["results"][1]["params"]["fudge"] == 10.0
-    expected = stats.summarise_bank(
-        base._replace(
-            summary=jax.tree_util.tree_map(lambda a: a[:, :5], base.summary),
-            maneuvering=base.maneuvering[:5],
-        )
-    )
-    assert data["results"][0]["total"] == expected[0]["total"]
-    # Bad input: a clear error before anything is traced.
-    assert cli.main(["mc", "--runs", "0"]) == 2
-    assert cli.main(["mc", "--bank", "fudge=0.5", "--runs", "2"]) == 2
-    err = capsys.readouterr().err
-    assert "--runs" in err and "fudge" in err
-
-
 @pytest.mark.slow
 def test_fast_kernel_matches_vmapped_reference(base):
     r = mc.run(
@@ -509,27 +464,6 @@ def test_broad_family_no_nonfinite(dtype, n):
         f"{r.wall_time_s:.1f} s (compile {r.compile_time_s:.1f} s), "
         f"repairs {int(np.sum(s.repairs))} in {int(np.sum(s.repairs > 0))} runs"
     )
-
-
-def test_cli_mc_refuses_bad_seeds_banks_and_json_paths(tmp_path, capsys):
-    for seed in ("-1", str(2**32)):
-        with pytest.raises(SystemExit) as exc:
-            cli.main(["mc", "--seed", seed])
-        assert exc.value.code == 2
-        assert "--seed" in capsys.readouterr().err
-    assert cli.main(["mc", "--json", str(tmp_path / "no_dir" / "m.json")]) == 2
-    assert "does not exist" in capsys.readouterr().err  # no longer created silently
-    big = tmp_path / "bank.json"
-    big.write_text('[{"fudge": ' + "9" * 401 + "}]")
-    assert cli.main(["mc", "--bank-file", str(big), "--runs", "2"]) == 2
-    assert "fudge = 999" in capsys.readouterr().err  # no OverflowError traceback
-    big.write_text('[{"fudge": ' + "9" * 5000 + "}]")
-    assert cli.main(["mc", "--bank-file", str(big), "--runs", "2"]) == 2
-    err = capsys.readouterr().err
-    assert "cannot read the bank" in err and len(err) < 400
-    assert cli.main(["mc", "--bank", "fudge=1,2;" + "x" * 10_000, "--runs", "2"]) == 2
-    assert len(capsys.readouterr().err) < 300
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["bank.json"]
 
 
 class _OverheadHold(NamedTuple):

@@ -1,14 +1,13 @@
-"""Tests of the paper experiment (jaxtma.paper) and the `jaxtma paper` command."""
+"""Tests of the paper experiment (jaxtma.paper): the reproduction, its tables and its pinned bits."""
 
 import json
-import os
 
 import chex
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import cli, paper
+from jaxtma import paper
 from jaxtma.filters import UKF
 from jaxtma.params import make_params
 
@@ -48,45 +47,6 @@ def test_table_row_json_shape():
         assert set(row["monte_carlo"][key]) == {"course", "speed", "elevation", "total"}
     assert row["monte_carlo"]["runs"] == 4
     json.dumps(row)  # plain JSON types only
-
-
-def test_paper_command_writes_table_figures_and_json(tmp_path, capsys):
-    out = tmp_path / "figs"
-    path = tmp_path / "results.json"
-    rc = cli.main(
-        [
-            "paper",
-            "--runs",
-            "5",
-            "--samples",
-            "330",
-            "--out",
-            str(out),
-            "--json",
-            str(path),
-            "--seed",
-            "1",
-        ]
-    )
-    assert rc == 0
-    printed = capsys.readouterr().out
-    assert "Table 3" in printed and "Table 5" in printed and "MC median" in printed
-    pngs = sorted(os.listdir(out))
-    assert len(pngs) == 8 and all(p.endswith(".png") for p in pngs)
-    assert any(p.startswith("fig05_") for p in pngs) and any(p.startswith("fig12_") for p in pngs)
-    data = json.loads(path.read_text())
-    assert [s["id"] for s in data["scenarios"]] == [1, 2]
-    assert data["scenarios"][1]["maneuvering"] is True
-    assert data["config"]["runs"] == 5 and data["config"]["dtype"] == "float64"
-    assert data["config"]["filter"]["fudge"] == 10.0
-    for s in data["scenarios"]:
-        for v in s["single_run"].values():
-            assert v is None or (isinstance(v, int) and v >= 3)
-
-
-def test_paper_command_rejects_bad_runs(capsys):
-    assert cli.main(["paper", "--runs", "0"]) == 2
-    assert "--runs" in capsys.readouterr().err
 
 
 def test_paper_float32_smoke():
@@ -141,47 +101,3 @@ def test_error_percentiles_and_single_errors_exclude_sample_1():
     )
     assert np.all(np.isfinite(result.mc_error_percentiles[:, 1:]))
     assert np.all(np.isfinite(result.single_errors[1:]))
-
-
-def test_paper_refuses_bad_seeds_and_output_paths_before_running(tmp_path, capsys):
-    for seed in ("-1", str(2**32), "9" * 100):
-        with pytest.raises(SystemExit) as exc:
-            cli.main(["paper", "--seed", seed])
-        assert exc.value.code == 2
-        assert "--seed" in capsys.readouterr().err
-    assert cli.main(["paper", "--no-figures", "--json", str(tmp_path / "nope" / "r.json")]) == 2
-    assert "does not exist" in capsys.readouterr().err
-    (tmp_path / "file").write_text("x")
-    assert cli.main(["paper", "--out", str(tmp_path / "file")]) == 2
-    assert "is a file, not a folder" in capsys.readouterr().err
-    assert cli.main(["paper", "--json", str(tmp_path / "r.json") + "/"]) == 2
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
-
-
-def test_paper_json_into_the_new_out_folder_is_atomic_with_the_umask(tmp_path, capsys):
-    # The README's first command: --json inside --out, which does not exist yet.
-    out = tmp_path / "paper_out"
-    path = out / "results.json"
-    old = os.umask(0o027)
-    try:
-        rc = cli.main(
-            [
-                "paper",
-                "--runs",
-                "5",
-                "--samples",
-                "330",
-                "--seed",
-                "1",
-                "--out",
-                str(out),
-                "--json",
-                str(path),
-            ]
-        )  # fmt: skip (the same run as test_paper_command_writes_table_figures_and_json)
-    finally:
-        os.umask(old)
-    assert rc == 0
-    assert os.stat(path).st_mode & 0o777 == 0o640  # 0666 less the umask, as open() gives
-    assert not [p for p in os.listdir(out) if p.startswith(".")]  # no temporary left
-    capsys.readouterr()

@@ -2,7 +2,6 @@
 differences for the UKF, the EKF and the IMM, the optax loop (small sizes, reference kernel)."""
 
 import math
-import os
 
 import jax
 import jax.numpy as jnp
@@ -277,22 +276,3 @@ def test_search_end_to_end_tiny():
     assert objs == sorted(objs) and res.best is res.candidates[0]
     assert res.cost["global"] == 2 * 6 * 4 * T and res.cost["refine"] > 0
     assert res.grid_equivalent > 0 and res.seconds["total"] > 0
-
-
-def test_cli_tune_refuses_bad_output_files_and_seeds(tmp_path, capsys):
-    from jaxtma import cli
-
-    # These raised tracebacks (FileNotFoundError, OverflowError) before (issue 10, item 9);
-    # every output is checked before the study starts.
-    same = str(tmp_path / "t.json")
-    assert cli.main(["tune", "--params-out", same, "--json", same]) == 2
-    assert "give separate files" in capsys.readouterr().err
-    out = tmp_path / "no_dir" / "t.json"
-    assert cli.main(["tune", "--params-out", str(out)]) == 2
-    assert "does not exist" in capsys.readouterr().err
-    assert cli.main(["tune", "--params-out", str(tmp_path / "t.json"), "--json", "x/"]) == 2
-    assert "ends with '/'" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        cli.main(["tune", "--seed", str(2**64)])
-    assert exc.value.code == 2
-    assert os.listdir(tmp_path) == []

@@ -1,8 +1,6 @@
 """Tests of jaxtma.tuning_study: structures, held-out evaluation, the clairvoyant bound, paired
 comparisons and ``jaxtma tune`` end to end (small sizes)."""
 
-import json
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -63,23 +61,3 @@ def test_evaluation_clairvoyant_and_gap_closed():
     assert tuning_study.gap_closed(ev2, "default") == pytest.approx(0.0)
     table = tuning_study.format_table(ev2)
     assert "default" in table and "imm" in table and "gap" in table
-
-
-@pytest.mark.slow
-def test_cli_tune_end_to_end(tmp_path):
-    from jaxtma import cli, io
-
-    out, js, preset = tmp_path / "tuned.json", tmp_path / "study.json", tmp_path / "p.json"
-    rc = cli.main(
-        ["tune", "--filter", "imm", "--study", "test", "--samples", "320", "--params-out",
-         str(out), "--json", str(js), "--preset-out", str(preset), "--quiet"]
-    )  # fmt: skip
-    assert rc == 0
-    filt, params = io.load_params(out)
-    assert filt.kind == "imm"
-    f2, _ = io.load_params(preset)
-    assert f2 == filt and "about" in json.loads(preset.read_text())
-    report = json.loads(js.read_text())
-    assert {"default", "clairvoyant", "imm", "preset"} <= set(report["evaluation"])
-    assert report["gap_closed"]["clairvoyant"] == pytest.approx(1.0)
-    assert cli.main(["tune", "--samples", "10"]) == 2

@@ -211,6 +211,7 @@ def main(args) -> int:
         filt, base = options.filter_from_args(args, dtype)
         if args.reference:
             filt = Vmapped(filt)
+        settings: dict | list | None
         if args.bank is not None:
             settings = _parse_grid(args.bank)
             varied = [k for k, v in settings.items() if len(v) > 1] or list(settings)

@@ -13,6 +13,7 @@ import argparse
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 from jaxtma.filters import FILTER_CLASSES
 
@@ -31,7 +32,7 @@ __all__ = [
 
 EXIT_BAD_INPUT = 2
 FILTER_KINDS = tuple(cls.kind for cls in FILTER_CLASSES)
-_CONFIG_FLAGS = {
+_CONFIG_FLAGS: dict[str, dict[str, Any]] = {
     "detector": dict(choices=("full", "bearing", "off"), help="NIS form of the detector (full)"),
     "gate": dict(choices=("hard", "soft", "straight_through"), help="gate form (hard)"),
     "window": dict(type=int, help="detector window, fused samples (5)"),

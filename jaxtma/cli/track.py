@@ -29,6 +29,7 @@ import argparse
 import math
 import sys
 import time as _time
+from typing import cast
 
 import numpy as np
 
@@ -167,11 +168,16 @@ def main(args) -> int:
                 dtype=dtype,
                 chunk_rows=CHUNK_ROWS,
             )
-            held = []
+            held: list[io.LogChunk] = []
             chunks = measurements(reader, held)
             for est, info in base.stream_filter(filt, params, chunks, chunk_length=CHUNK_ROWS):
                 chunk = held.pop(0)
-                meas = Measurements(chunk.time, chunk.z, chunk.observer_position)
+                # The file's numpy values: track_table only reads them (np.asarray).
+                meas = Measurements(
+                    cast(jax.Array, chunk.time),
+                    cast(jax.Array, chunk.z),
+                    cast(jax.Array, chunk.observer_position),
+                )
                 table = io.track_table(meas, est, info)
                 totals.add(chunk, est, info, table)
                 if totals.nonfinite is not None:

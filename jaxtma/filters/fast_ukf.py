@@ -66,7 +66,7 @@ Choices:
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -183,7 +183,7 @@ def _cholesky(P, n: int):
         ``(L, ok)``: dict ``(i, j) -> (B,)`` for ``i >= j`` and a bool ``(B,)`` that every pivot
         is positive (the matrix is numerically positive definite, as LAPACK's test).
     """
-    L = {}
+    L: dict[tuple[int, int], jax.Array] = {}
     ok = None
     for j in range(n):
         s = P[_k(j, j)]
@@ -211,7 +211,7 @@ def _pd(P, n: int):
 
 def _forward_solve(L, b, n: int):
     """Solve ``L y = b`` (``b`` a list of n vectors)."""
-    y = []
+    y: list[jax.Array] = []
     for i in range(n):
         s = b[i]
         for m in range(i):
@@ -395,7 +395,7 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
     coords = []
     for c in range(3):
         r = 3 + c
-        off = jnp.stack([O[r][j] if O[r][j] is not None else zero for j in range(N)])
+        off = jnp.stack([o if o is not None else zero for o in O[r]])
         xc = x_pred[r]
         coords.append(jnp.concatenate([xc[None], xc + off, xc - off], axis=0))
     X, Y, Z = coords
@@ -416,7 +416,11 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
                 e = e + R[a]
             Pyy.append(e)
     dd = [d[a][:N] - d[a][N:] for a in range(3)]
-    Pxy = [[w * sum(O[r][j] * dd[a][j] for j in range(r + 1)) for a in range(3)] for r in range(N)]
+    # O[r][j] is not None for j <= r.
+    Pxy = [
+        [w * sum(cast(jax.Array, O[r][j]) * dd[a][j] for j in range(r + 1)) for a in range(3)]
+        for r in range(N)
+    ]
 
     # ---- update through the whitened innovation
     nu = (safe_z[0] - y_hat[0], _wrap(safe_z[1] - y_hat[1]), safe_z[2] - y_hat[2])
@@ -610,7 +614,7 @@ def filter_batch(
     dtype = measurements.z.dtype
     params = _cast_params(params, dtype)
     B = measurements.z.shape[0]
-    xs = (
+    xs: tuple[jax.Array, ...] = (
         jnp.swapaxes(measurements.time.astype(dtype), 0, 1),
         jnp.transpose(measurements.z, (1, 2, 0)),
         jnp.transpose(measurements.observer_position.astype(dtype), (1, 2, 0)),
