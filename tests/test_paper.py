@@ -1,4 +1,4 @@
-"""Tests of the paper experiment (jaxtma.paper): the reproduction, its tables and its pinned bits."""
+"""Tests of the paper experiment (jaxtma.paper): the reproduction, its tables, its pinned bits."""
 
 import json
 
