@@ -305,7 +305,9 @@ def run(
         out_dir: folder for figures (None: no figures).
         reference, bound_row: labels of the paper-default row and of the clairvoyant row; when
             both are present every row gets ``gap_closed``, the fraction of the gap in mean
-            convergence (sample or delay, censored runs at their bound) that it closes.
+            convergence (sample or delay, censored runs at their bound) that it closes
+            (:func:`jaxtma.stats.gap_closed`: ``None``, printed ``-``, where the bound is less
+            than 5 % better than the default, as on scenario 1).
 
     Returns:
         ``(text, report)``: the printed tables and verdicts, and the JSON-ready report.
@@ -374,7 +376,7 @@ def run(
             d0 = results[reference]["convergence_mean"]
             b0 = results[bound_row]["convergence_mean"]
             for r in results.values():
-                r["gap_closed"] = (d0 - r["convergence_mean"]) / (d0 - b0) if d0 != b0 else None
+                r["gap_closed"] = stats.gap_closed(d0, b0, r["convergence_mean"])
         all_results[case] = (results, bound, label)
         tables.append(
             _table(

@@ -15,7 +15,19 @@ import numpy as np
 from jaxtma import params as params_lib
 from jaxtma import summary
 
-__all__ = ["QUANTITIES", "censored_percentile", "summarise_bank", "compare_summaries"]
+__all__ = [
+    "QUANTITIES",
+    "censored_percentile",
+    "summarise_bank",
+    "compare_summaries",
+    "gap_closed",
+    "MIN_GAP",
+]
+
+#: Smallest default-to-bound gap, relative to the default's mean delay, for which
+#: :func:`gap_closed` is defined: below it the bound is no better than the default, and the
+#: ratio would only divide noise by noise (scenario 1: both converge at the same sample).
+MIN_GAP = 0.05
 
 #: Quantities of ``TrajectorySummary.convergence_sample`` (last axis), in order.
 QUANTITIES = ("course", "speed", "elevation", "total")
@@ -182,3 +194,17 @@ def compare_summaries(a: summary.TrajectorySummary, b: summary.TrajectorySummary
         "max_rel_diff": max_rel,
         "pairs": int(gate.size),
     }
+
+
+def gap_closed(default: float, bound: float, value: float, min_gap: float = MIN_GAP):
+    """Fraction of the gap from ``default`` to ``bound`` (mean delays) that ``value`` closes.
+
+    ``(default - value) / (default - bound)``: 0 at the default, 1 at the bound, negative when
+    worse than the default. ``None`` when the bound is less than ``min_gap`` (relative) better
+    than the default: there is then no gap to close.
+    """
+    if any(v is None or not math.isfinite(v) for v in (default, bound, value)):
+        return None
+    if default - bound <= min_gap * abs(default):
+        return None
+    return (default - value) / (default - bound)

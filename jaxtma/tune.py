@@ -48,8 +48,10 @@ Choices made where the paper is silent:
 * **Gradients**: ``mode="forward"`` pushes the identity basis through ``jax.jvp`` under
   ``vmap`` (one primal pass, ``n`` tangents, nothing stored per step); ``mode="reverse"`` is
   ``jax.value_and_grad`` through the scan (stores the step history). Forward is the default.
-  The loss differentiates whatever filter it is given; ``jaxtma tune`` passes
-  ``Vmapped(UKF())`` (the reference kernel) for the UKF.
+  The loss differentiates whatever filter it is given; the search differentiates
+  ``filter.differentiable``: ``Vmapped(UKF())`` (the reference, cheaper to compile at the
+  refinement's small batches) for the UKF, the EKF and the IMM themselves. ``UKF()`` (the
+  batch-last kernel) differentiates too, with equal gradients.
 * **Key convention** of a trajectory as :mod:`jaxtma.montecarlo`: the scenario is
   ``family(fold_in(key, SCENARIO_SALT))``, the noise ``simulate(key, ...)``; so a training
   batch and :func:`jaxtma.montecarlo.run` over the same keys see the same trajectories.

@@ -242,7 +242,7 @@ def gap_closed(evaluation: dict, label: str, default: str = "default", bound: st
     d = evaluation[default]["all"]["mean"]
     b = evaluation[bound]["all"]["mean"]
     x = evaluation[label]["all"]["mean"]
-    return (d - x) / (d - b) if d != b else None
+    return stats.gap_closed(d, b, x)
 
 
 def format_table(evaluation: dict, compute: dict | None = None, default="default") -> str:

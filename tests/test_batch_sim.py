@@ -126,7 +126,7 @@ def test_threefry_matches_the_published_test_vector():
     assert [int(v) for v in out] == [0xC4923A9C, 0x483DF7A0]
 
 
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+@pytest.mark.parametrize("dtype", [jnp.float64, pytest.param(jnp.float32, marks=pytest.mark.slow)])
 def test_prefix_sum_bitwise_equal_to_cumsum(dtype):
     for n in (1, 2, 15, 16, 17, 31, 32, 33, 255, 256, 257, 599, 4097):
         x = jax.random.normal(jax.random.PRNGKey(n), (n, 3, 5), dtype)

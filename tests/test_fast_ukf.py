@@ -162,6 +162,7 @@ def _hard_fast64():
     return _HARD["fast"]
 
 
+@pytest.mark.slow
 def test_hard_gate_decisions_rarely_differ():
     keys, scen = _hard_batch()
     params = make_params()

@@ -440,7 +440,10 @@ def test_run_validates_before_tracing():
     assert mc.trace_count() == traces
 
 
-@pytest.mark.parametrize("dtype, n", [(jnp.float64, 20_000), (jnp.float32, 10_000)])
+@pytest.mark.parametrize(
+    "dtype, n",
+    [pytest.param(jnp.float64, 20_000, marks=pytest.mark.slow), (jnp.float32, 10_000)],
+)
 def test_broad_family_no_nonfinite(dtype, n):
     """No NaN/inf over 20,000 ``broad`` trajectories in float64 and 10,000 in float32."""
     r = mc.run(

@@ -65,6 +65,7 @@ def _hand_result():
         block_size=4,
         num_blocks=1,
         num_devices=1,
+        padding_fraction=0.0,
         dtype="float64",
         wall_time_s=0.0,
         compile_time_s=0.0,
@@ -106,3 +107,17 @@ def test_compare_summaries_counts_gate_and_discrete_differences():
     assert cmp["gate_differences"] == 1  # trajectory 1
     assert cmp["discrete_differences"] == 1  # trajectory 3 (repairs)
     assert cmp["max_rel_diff"] == pytest.approx(1e-10, rel=1e-3)
+
+
+def test_gap_closed_closed_forms_and_no_gap():
+    assert stats.gap_closed(40.0, 20.0, 40.0) == 0.0
+    assert stats.gap_closed(40.0, 20.0, 20.0) == 1.0
+    assert stats.gap_closed(40.0, 20.0, 30.0) == 0.5
+    assert stats.gap_closed(40.0, 20.0, 50.0) == -0.5
+    # No gap to close: the bound within 5 % of the default (or worse), or a censored mean.
+    assert stats.gap_closed(20.0, 20.0, 19.0) is None
+    assert stats.gap_closed(439.0, 437.0, 446.0) is None
+    assert stats.gap_closed(40.0, 20.0, None) is None
+    assert stats.gap_closed(40.0, 20.0, float("inf")) is None
+    assert stats.gap_closed(100.0, 94.0, 97.0) == pytest.approx(0.5)
+

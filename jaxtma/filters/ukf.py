@@ -261,8 +261,12 @@ class UKF(_DetectorFilter):
 
     @property
     def differentiable(self):
-        """``Vmapped(self)``: tuning differentiates the readable reference, whose forward-mode
-        gradients cost less than the batch-last kernel's (measured in benchmarks/)."""
+        """``Vmapped(self)``: tuning differentiates the readable reference. The batch-last
+        kernel's forward-mode gradients are equal (tested) and 2.6x faster per trajectory-step
+        at N = 1000, but compile in 24-28 s against 11 s, and at the refinement's batch sizes
+        (16-32 trajectories) the compile dominates: ``jaxtma tune --study quick --filter ukf``
+        took 86 s to refine on the kernel against 31 s on the reference (same run conditions).
+        """
         return base.Vmapped(self)
 
     def run(self, params, measurements, gates=None):
