@@ -120,4 +120,3 @@ def test_gap_closed_closed_forms_and_no_gap():
     assert stats.gap_closed(40.0, 20.0, None) is None
     assert stats.gap_closed(40.0, 20.0, float("inf")) is None
     assert stats.gap_closed(100.0, 94.0, 97.0) == pytest.approx(0.5)
-
