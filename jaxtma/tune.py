@@ -76,7 +76,6 @@ from jaxtma import scenario as scenario_lib
 from jaxtma.params import Field, Schema
 
 __all__ = [
-    "DEFAULT_TUNED",
     "LossSettings",
     "DEFAULT_LOSS",
     "TuneResult",
@@ -92,7 +91,6 @@ __all__ = [
     "optimise",
     "multistart",
     "Axis",
-    "SEARCH_NAMES",
     "search_names",
     "search_axes",
     "sobol_points",
@@ -107,12 +105,6 @@ __all__ = [
     "search",
 ]
 
-#: Parameters tuned by default, per filter kind.
-DEFAULT_TUNED = {
-    "ukf": ("fudge", "threshold"),
-    "ekf": ("fudge", "threshold"),
-    "imm": ("sigma_w_high", "rate_up"),
-}
 LOSS_KINDS = ("mean", "quantile", "post_maneuver")
 MODES = ("forward", "reverse")
 
@@ -310,13 +302,13 @@ def make_loss(
         filter: the filter value; the loss runs ``filter.with_gate(settings.gate)``.
         family: scenario family.
         base: the filter's params (untuned values, and the start).
-        names: tuned user keys (default :data:`DEFAULT_TUNED` of the filter's kind).
+        names: tuned user keys (default ``filter.tuned_names``).
         num_samples: run length.
         settings: :class:`LossSettings`.
 
     ``temperatures`` (3,) and ``gate_temperature`` are traced (annealing does not recompile).
     """
-    names = tuple(names or DEFAULT_TUNED[filter.kind])
+    names = tuple(names or filter.tuned_names)
     check_names(filter.schema, names)
     settings = settings.validate()
     loss = _relaxed_loss(filter, family, names, num_samples, settings)
@@ -445,7 +437,7 @@ def optimise(
         filter: the filter value to tune (e.g. ``Vmapped(UKF())``, ``IMM()``).
         family: scenario family ``key -> Scenario``.
         base: starting params (also supplies the untuned values); default the filter's.
-        names: tuned user keys (default :data:`DEFAULT_TUNED` of the filter's kind).
+        names: tuned user keys (default ``filter.tuned_names``).
         runs: trajectories per step (batch).
         steps: optimiser steps.
         key: PRNG key of the training batches (seed 0 if None).
@@ -498,7 +490,7 @@ def multistart(
     results are comparable. Arguments as :func:`optimise`; ``starts`` is a list of params.
     """
     filter.validate()
-    names = tuple(names or DEFAULT_TUNED[filter.kind])
+    names = tuple(names or filter.tuned_names)
     fields = check_names(filter.schema, names)
     settings = settings.validate()
     for nm, v, lo in (("runs", runs, 1), ("steps", steps, 1), ("num_samples", num_samples, 10)):
@@ -623,21 +615,9 @@ class Axis(NamedTuple):
     log: bool
 
 
-#: The parameters the search tunes, per filter kind and detector statistic.
-SEARCH_NAMES = {
-    ("ukf", "window"): ("fudge", "threshold", "sigma_w"),
-    ("ukf", "ewma"): (
-        "fudge", "threshold", "sigma_w", "forgetting", "weight_range", "weight_elevation",
-    ),
-    ("imm", None): ("sigma_w", "sigma_w_high", "rate_up", "rate_down", "initial_high_probability"),
-}  # fmt: skip
-SEARCH_NAMES[("ekf", "window")] = SEARCH_NAMES[("ukf", "window")]
-SEARCH_NAMES[("ekf", "ewma")] = SEARCH_NAMES[("ukf", "ewma")]
-
-
 def search_names(filter) -> tuple[str, ...]:
-    """Default searched keys of a filter value (:data:`SEARCH_NAMES`)."""
-    return SEARCH_NAMES[(filter.kind, getattr(filter, "statistic", None))]
+    """Default searched keys of a filter value (``filter.search_names``)."""
+    return tuple(filter.search_names)
 
 
 def search_axes(filter, names=None, ranges=None) -> tuple[Axis, ...]:

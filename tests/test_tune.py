@@ -239,7 +239,12 @@ def test_sobol_points_cover_log_axes():
 
 def test_search_axes_and_objective():
     axes = tune.search_axes(UKF(statistic="ewma"))
-    assert [a.key for a in axes] == list(tune.SEARCH_NAMES[("ukf", "ewma")])
+    assert [a.key for a in axes] == list(UKF(statistic="ewma").search_names)
+    assert [a.key for a in tune.search_axes(Vmapped(EKF()))] == ["fudge", "threshold", "sigma_w"]
+    # Every filter's default tuned and searched keys are keys of its own schema.
+    for filt in (UKF(), UKF(statistic="ewma"), EKF(), IMM(), Vmapped(UKF())):
+        keys = {f.key for f in filt.schema.fields}
+        assert set(filt.tuned_names) <= keys and set(filt.search_names) <= keys
     assert axes[0] == tune.Axis("fudge", 1.0, 1e8, True)
     assert [a.key for a in tune.search_axes(IMM())][2] == "rate_up"
     with pytest.raises(ValueError, match="fudge"):

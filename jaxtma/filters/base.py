@@ -19,7 +19,9 @@ separate params container of array leaves (:mod:`jaxtma.params`). Every filter o
 * its parameter schema (``schema``), ``make_params(**user_values)`` (validated, with the
   filter's own derived defaults) and ``default_params()``;
 * ``with_gate(gate)``: the same filter with another gate form (the relaxed filter of tuning);
-  ``differentiable``: the filter value that tuning differentiates in its place.
+  ``differentiable``: the filter value that tuning differentiates in its place;
+  ``tuned_names`` and ``search_names``: the user keys that :func:`jaxtma.tune.optimise` and
+  :func:`jaxtma.tune.search` tune by default (data of the filter, not a table keyed by name).
 
 The scaffold, written once here: the track bookkeeping (stage, first sample, time and observer
 of the estimate: :class:`TrackState`, :func:`begin_track`, :func:`advance_track`), the
@@ -161,6 +163,12 @@ class Filter(Protocol):
 
     @property
     def differentiable(self) -> Any: ...
+
+    @property
+    def tuned_names(self) -> tuple[str, ...]: ...
+
+    @property
+    def search_names(self) -> tuple[str, ...]: ...
 
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> Any: ...
 
@@ -827,6 +835,14 @@ class Vmapped(_VmappedFields):
     @property
     def differentiable(self):
         return self
+
+    @property
+    def tuned_names(self):
+        return self.filter.tuned_names
+
+    @property
+    def search_names(self):
+        return self.filter.search_names
 
     def make_params(self, *, dtype=None, prefix: str = "", **values):
         return self.filter.make_params(dtype=dtype, prefix=prefix, **values)

@@ -308,6 +308,12 @@ class IMM(base.ReferenceBatch, IMMConfig):
     def differentiable(self):
         return self
 
+    #: Keys :func:`jaxtma.tune.optimise` tunes by default.
+    tuned_names = ("sigma_w_high", "rate_up")
+    #: Keys :func:`jaxtma.tune.search` searches: both models' noises, both switching rates and
+    #: the initial probability of the high-noise model.
+    search_names = ("sigma_w", "sigma_w_high", "rate_up", "rate_down", "initial_high_probability")
+
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> IMMParams:
         """Validated :class:`IMMParams` from user-unit keywords (``jaxtma.params.IMM_SCHEMA``)."""
         self.validate()

@@ -212,6 +212,18 @@ class _DetectorFilter(FilterConfig):
         """The filter value tuning differentiates: this one (its own kernel)."""
         return self
 
+    #: Keys :func:`jaxtma.tune.optimise` tunes by default.
+    tuned_names = ("fudge", "threshold")
+
+    @property
+    def search_names(self) -> tuple[str, ...]:
+        """Keys :func:`jaxtma.tune.search` searches: the inflation and the detector's own
+        leaves (the EWMA statistic adds its forgetting factor and two component weights)."""
+        if self.statistic == "ewma":
+            return ("fudge", "threshold", "sigma_w", "forgetting", "weight_range",
+                    "weight_elevation")  # fmt: skip
+        return ("fudge", "threshold", "sigma_w")
+
     def user_defaults(self) -> dict:
         """Defaults that follow the configuration: the threshold of this detector, window and
         statistic (chi-square 99 % of the window's ``window * m`` dof; chi-square(3) 99 % for
