@@ -237,12 +237,20 @@ def _opt(v, width, prec):
     return f"{v:{width}.{prec}f}" if v is not None else "-".rjust(width)
 
 
-def gap_closed(evaluation: dict, label: str, default: str = "default", bound: str = "clairvoyant"):
-    """Fraction of the default-to-clairvoyant gap in mean delay that ``label`` closes."""
+def gap_closed(
+    evaluation: dict,
+    label: str,
+    default: str = "default",
+    bound: str = "clairvoyant",
+    min_gap: float = stats.MIN_GAP,
+):
+    """Fraction of the default-to-clairvoyant gap in mean delay that ``label`` closes
+    (:func:`jaxtma.stats.gap_closed`: ``None`` where the bound is less than ``min_gap``
+    better than the default, relative)."""
     d = evaluation[default]["all"]["mean"]
     b = evaluation[bound]["all"]["mean"]
     x = evaluation[label]["all"]["mean"]
-    return stats.gap_closed(d, b, x)
+    return stats.gap_closed(d, b, x, min_gap)
 
 
 def format_table(evaluation: dict, compute: dict | None = None, default="default") -> str:

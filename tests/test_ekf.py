@@ -113,18 +113,20 @@ def test_float32_smoke():
 
 
 @pytest.mark.slow
-def test_registered_with_monte_carlo_engine():
+def test_runs_in_the_monte_carlo_engine():
     from jaxtma import families
+    from jaxtma.filters import EKF
+    from jaxtma.params import make_bank
 
     res = montecarlo.run(
         jax.random.PRNGKey(0),
         families.scenario1,
-        montecarlo.make_bank(),
+        EKF(),
+        make_bank(EKF()),
         num_samples=60,
         num_runs=4,
-        filter="ekf",
-        backend="reference",
         progress=False,
     )
+    assert res.filter == EKF()
     conv = np.asarray(res.summary.converged)
     assert conv.shape[:2] == (1, 4) and conv[..., 3].all()

@@ -57,7 +57,9 @@ def test_evaluation_clairvoyant_and_gap_closed():
     ev2 = tuning_study.evaluate(jax.random.PRNGKey(2), FAMILY,
                                 {**settings, "clairvoyant": (cf, cp)}, num_runs=8,
                                 num_samples=T, progress=False)  # fmt: skip
-    assert tuning_study.gap_closed(ev2, "clairvoyant") == pytest.approx(1.0)
-    assert tuning_study.gap_closed(ev2, "default") == pytest.approx(0.0)
+    # (At these tiny sizes the bound may be within 5 % of the defaults: no threshold here.)
+    assert tuning_study.gap_closed(ev2, "clairvoyant", min_gap=0.0) == pytest.approx(1.0)
+    assert tuning_study.gap_closed(ev2, "default", min_gap=0.0) == pytest.approx(0.0)
+    assert tuning_study.gap_closed(ev2, "clairvoyant", min_gap=1.0) is None
     table = tuning_study.format_table(ev2)
     assert "default" in table and "imm" in table and "gap" in table
