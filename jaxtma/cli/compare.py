@@ -37,13 +37,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default="paper",
         help="scenario family of the third case (default paper)",
     )
-    parser.add_argument(
-        "--json",
-        dest="json_path",
-        default=None,
-        help="write results as JSON (an existing file is replaced atomically; its folder must "
-        "exist, or be --out)",
-    )
+    options.add_results_json_argument(parser)
     parser.add_argument(
         "--out",
         default=None,

@@ -26,6 +26,7 @@ __all__ = [
     "SEED_RANGE",
     "seed_value",
     "add_seed_argument",
+    "add_results_json_argument",
     "check_output_folder",
     "check_output_file",
 ]
@@ -190,6 +191,17 @@ def add_seed_argument(parser: argparse.ArgumentParser, help: str = "random seed"
     low, high = SEED_RANGE
     parser.add_argument(
         "--seed", type=seed_value, default=0, help=f"{help}, integer [{low}, {high}] (default 0)"
+    )
+
+
+def add_results_json_argument(parser: argparse.ArgumentParser) -> None:
+    """``--json`` (``args.json_path``) of a command that also writes figures into ``--out``."""
+    parser.add_argument(
+        "--json",
+        dest="json_path",
+        default=None,
+        help="write results as JSON (an existing file is replaced atomically; its folder must "
+        "exist, or be --out)",
     )
 
 

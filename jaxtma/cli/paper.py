@@ -34,13 +34,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default="paper_out",
         help="output folder for figures (created if missing; existing figures are replaced)",
     )
-    parser.add_argument(
-        "--json",
-        dest="json_path",
-        default=None,
-        help="write results as JSON (an existing file is replaced atomically; its folder must "
-        "exist, or be --out)",
-    )
+    options.add_results_json_argument(parser)
     parser.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     options.add_filter_arguments(parser)
