@@ -91,7 +91,6 @@ __all__ = [
     "optimise",
     "multistart",
     "Axis",
-    "search_names",
     "search_axes",
     "sobol_points",
     "search_coordinates",
@@ -615,22 +614,17 @@ class Axis(NamedTuple):
     log: bool
 
 
-def search_names(filter) -> tuple[str, ...]:
-    """Default searched keys of a filter value (``filter.search_names``)."""
-    return tuple(filter.search_names)
-
-
 def search_axes(filter, names=None, ranges=None) -> tuple[Axis, ...]:
     """Axes over the schema's full ``search`` ranges (log scale where the field spans decades).
 
     Args:
         filter: the filter value.
-        names: keys (default :func:`search_names`).
+        names: keys (default ``filter.search_names``).
         ranges: ``{key: (low, high)}`` overrides, in user units.
     """
     ranges = dict(ranges or {})
     out = []
-    for f in check_names(filter.schema, names or search_names(filter)):
+    for f in check_names(filter.schema, names or filter.search_names):
         low, high = ranges.get(f.key, f.search if f.search is not None else (f.low, f.high))
         f.check(low), f.check(high)
         out.append(Axis(f.key, float(low), float(high), f.scale == "log"))
@@ -899,7 +893,7 @@ def search(
     t0 = time.perf_counter()
     refinements, finalists = [], []
     for filt, starts in zip(structures, starts_by_structure, strict=True):
-        names = search_names(filt)
+        names = tuple(filt.search_names)
         results = multistart(
             filt.differentiable, family, starts, names=names, num_samples=num_samples,
             runs=refine_runs, steps=steps, key=jax.random.fold_in(key, REFINE_SALT),
