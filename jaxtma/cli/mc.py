@@ -108,7 +108,7 @@ def _read_bank_file(path: str) -> list:
     if p.is_dir():
         raise ValueError(f"--bank-file {path}: is a folder, not a JSON file")
     try:
-        data = io._read_json(p, "cannot read the bank")
+        data = io.read_json(p, "cannot read the bank")
     except ValueError as err:
         raise ValueError(f"--bank-file {err}") from None
     if isinstance(data, dict) and "bank" in data:

@@ -10,8 +10,6 @@ Precedence: the filter's defaults, then ``--params FILE`` or ``--preset NAME``, 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -90,15 +88,7 @@ def add_filter_arguments(parser: argparse.ArgumentParser, *, flags: bool = True)
 def _read_settings_file(path: str) -> dict:
     from jaxtma import io
 
-    p = Path(path)
-    if p.is_dir():
-        raise ValueError(f"--params {path}: is a folder, not a JSON file")
-    if not p.exists():
-        raise ValueError(f"--params {path}: no such file")
-    data = io._read_json(p, "cannot read the parameters")
-    if not isinstance(data, dict):
-        raise ValueError(f"--params {path}: top level must be a JSON object")
-    return data
+    return io.load_settings(path, flag="--params")
 
 
 def filter_from_args(args, dtype):
@@ -108,8 +98,6 @@ def filter_from_args(args, dtype):
         ValueError: naming the flag, file or field at fault.
         OSError: for an unreadable file.
     """
-    from importlib import resources
-
     from jaxtma import io
 
     if args.params is not None and args.preset is not None:
@@ -118,14 +106,10 @@ def filter_from_args(args, dtype):
     if args.params is not None:
         data, source = _read_settings_file(args.params), args.params
     elif args.preset is not None:
-        names = io.preset_names()
-        if args.preset not in names:
-            raise ValueError(f"--preset {args.preset!r}: allowed {', '.join(names)}")
-        ref = resources.files("jaxtma.presets").joinpath(args.preset.replace("-", "_") + ".json")
-        data, source = json.loads(ref.read_text(encoding="utf-8")), f"preset {args.preset}"
+        data, source = io.read_preset(args.preset, label="--preset"), f"preset {args.preset}"
     else:
         data = {"filter": args.filter or "ukf"}
-    kind = io._kind(data, f"{source}: " if source else "")
+    kind = io.filter_kind(data, source)
     if args.filter is not None and kind != args.filter:
         raise ValueError(
             f"--filter {args.filter} but {source} holds {kind!r} settings; drop --filter or "
@@ -206,29 +190,20 @@ def add_results_json_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def check_output_folder(path: str, flag: str) -> Path:
-    """Check a folder the command will create (if missing) and write figures into.
+    """Check a folder the command will create (if missing) and write figures into
+    (:func:`jaxtma.io.files.check_output_folder`).
 
     Raises:
         ValueError: if ``path`` is empty or names an existing file (not a folder).
         OSError: if the nearest existing folder above it is not writable.
     """
-    if not str(path).strip():
-        raise ValueError(f"{flag}: empty path; give a folder")
-    folder = Path(os.path.realpath(path))
-    if folder.exists() and not folder.is_dir():
-        raise ValueError(f"{flag} {path}: is a file, not a folder")
-    existing = folder
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        raise ValueError(f"{flag} {path}: {existing} is a file, not a folder")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise PermissionError(f"{flag} {path}: folder {existing} is not writable")
-    return folder
+    from jaxtma import io
+
+    return io.check_output_folder(path, flag)
 
 
 def check_output_file(path: str, flag: str, *, inputs=(), created_folder=None) -> None:
-    """:func:`jaxtma.io.check_output_path` of a file the command will write.
+    """Check a file the command will write (:func:`jaxtma.io.files.check_output_file`).
 
     ``created_folder``: a folder the command creates before writing (its ``--out``); a file
     directly inside it may name a folder that does not exist yet.
@@ -238,10 +213,4 @@ def check_output_file(path: str, flag: str, *, inputs=(), created_folder=None) -
     """
     from jaxtma import io
 
-    if created_folder is not None:
-        parent = Path(os.path.realpath(path)).parent
-        if parent == Path(os.path.realpath(created_folder)) and not parent.exists():
-            if str(path).endswith(("/", os.sep)):
-                raise ValueError(f"{flag} {path}: ends with '/'; give a file name, not a folder")
-            return
-    io.check_output_path(path, inputs=[p for p in inputs if p is not None], flag=flag)
+    io.check_output_file(path, flag, inputs=inputs, created_folder=created_folder)
