@@ -54,8 +54,9 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -245,10 +246,11 @@ def read_log(
     z = np.concatenate([c.z for c in chunks])
     observer = np.concatenate([c.observer_position for c in chunks])
     dtype = dtype or jnp.result_type(float)
-    measurements = Measurements(time, z, observer)
     if recentre:
-        return shift_origin(measurements, dtype)
-    return Measurements(*(jnp.asarray(a, dtype=dtype) for a in measurements))
+        # The numpy values as read (shift_origin only reads them, np.asarray).
+        as_read = Measurements(cast(jax.Array, time), cast(jax.Array, z), cast(jax.Array, observer))
+        return shift_origin(as_read, dtype)
+    return Measurements(*(jnp.asarray(a, dtype=dtype) for a in (time, z, observer)))
 
 
 def iter_log(
