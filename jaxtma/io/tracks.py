@@ -9,11 +9,11 @@ fused flag and the covariance diagonal. Rows before initialisation have empty es
 Floats are written with the shortest text that reads back to the same float64 (``repr``), or 9
 significant digits for float32 results.
 
-The table is plain numpy: the angles are computed in the estimates' dtype with the same
-operations, in the same order, as :func:`jaxtma.geometry.cartesian_to_polar`,
-:func:`~jaxtma.geometry.course` and :func:`~jaxtma.geometry.wrap_to_2pi` run op by op on
-XLA:CPU (``jnp.hypot`` rounds ``1 + t**2`` once, as the fused multiply-add XLA emits), so the
-written digits are those the JAX functions give (tested bit for bit).
+The table is plain numpy: the angles are computed in the estimates' dtype with the formulas of
+:func:`jaxtma.geometry.cartesian_to_polar`, :func:`~jaxtma.geometry.course` and
+:func:`~jaxtma.geometry.wrap_to_2pi`. They agree with those JAX functions to a few ulps, not bit
+for bit: libm's ``hypot`` and XLA's compiled one round differently (XLA may contract
+``1 + t**2`` into a fused multiply-add, depending on the CPU), as every CPU's XLA code does.
 
 :func:`track_log` is the whole ``jaxtma track`` pipeline as a library call: read and validate
 the log in chunks (:func:`jaxtma.io.logs.iter_log`), recentre them on the first row
@@ -82,40 +82,6 @@ TRACK_COLUMNS = (
 
 
 _TWO_PI = 2.0 * np.pi
-_SPLIT = 134217729.0  # 2**27 + 1: Veltkamp's split of a float64 into two 26-bit halves
-
-
-def _one_plus_square(t):
-    """``1 + t * t`` rounded once (a fused multiply-add), for ``t`` in [0, 1] of t's dtype."""
-    if t.dtype == np.float32:
-        t64 = t.astype(np.float64)
-        p = t64 * t64  # exact: 24 + 24 significant bits
-        s = 1.0 + p
-        err = p - (s - 1.0)  # exact remainder of the sum (1 >= p)
-        r = s.astype(np.float32)
-        toward = np.where(s > r, np.float32(np.inf), np.float32(-np.inf)).astype(np.float32)
-        other = np.nextafter(r, toward)
-        tie = (s != r) & ((r.astype(np.float64) + other.astype(np.float64)) * 0.5 == s)
-        above = np.where(err > 0, np.maximum(r, other), np.minimum(r, other))
-        return np.where(tie & (err != 0), above, r)
-    p = t * t
-    c = _SPLIT * t
-    hi = c - (c - t)
-    lo = t - hi
-    e = ((hi * hi - p) + 2.0 * hi * lo) + lo * lo  # exact error of p (Dekker)
-    s = 1.0 + p
-    err = p - (s - 1.0)
-    return s + (err + e)
-
-
-def _hypot(x, y):
-    x, y = np.abs(x), np.abs(y)
-    big, small = np.maximum(x, y), np.minimum(x, y)
-    one = np.ones_like(big)
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        h = big * np.sqrt(_one_plus_square(small / np.where(big == 0, one, big)))
-    h = np.where(big == 0, big, h)
-    return np.where(np.isposinf(x) | np.isposinf(y), np.asarray(np.inf, big.dtype), h)
 
 
 def _wrap_to_2pi(a):
@@ -127,7 +93,7 @@ def _track_angles(x):
     """Course, range, bearing, elevation (rad) of ``x (T, 6)``, computed in x's dtype, as
     float64."""
     v, r = x[:, :3], x[:, 3:]
-    horizontal = _hypot(r[:, 0], r[:, 1])
+    horizontal = np.hypot(r[:, 0], r[:, 1])
     rng = np.sqrt(horizontal**2 + r[:, 2] ** 2)
     angles = (
         _wrap_to_2pi(np.arctan2(v[:, 0], v[:, 1])),
