@@ -28,6 +28,9 @@ computes the same floating-point operations on the same operands, so the bits ag
   additions in the same order as one ``lax.scan`` over time on ``(3, B)`` vectors (on the CPU;
   other platforms keep ``jnp.cumsum``, so there the simulator agrees with the reference to
   rounding).
+* **Observer legs.** Evaluated (by :func:`jaxtma.scenario.legs_velocity`, the reference's
+  function) only when some trajectory of the batch follows legs (``lax.cond``); otherwise
+  the observer's profile is the single-turn one below, untouched.
 * **Velocity profiles.** The velocity at sample ``k`` is a function of the elapsed samples
   since the onset, ``m = max(k - onset, 0)``, which is constant (``m = 0``) before the onset
   and constant again once every ramp has reached its final value. If no trajectory of the
@@ -244,7 +247,7 @@ def _rounded_product(a, b):
 def _profile(speed, course, pitch, onset, next_speed, speed_rate, next_course, turn_rate,
              next_pitch, pitch_rate, samples, dt):  # fmt: skip
     """``scenario._velocity_profile`` on ``(S, B)`` sample numbers: 3 ``(S, B)`` arrays."""
-    ramp = scenario_lib._ramp
+    ramp = scenario_lib.ramp
     c = ramp(course, next_course, turn_rate, onset, samples, dt, angular=True)
     s = ramp(speed, next_speed, speed_rate, onset, samples, dt, angular=False)
     p = ramp(pitch, next_pitch, pitch_rate, onset, samples, dt, angular=False)
@@ -253,7 +256,7 @@ def _profile(speed, course, pitch, onset, next_speed, speed_rate, next_course, t
 
 
 def _settled(start, end, rate, dt, angular):
-    """Whether ``_ramp`` is at its final value from ``RAMP_TABLE + 1`` samples on."""
+    """Whether :func:`jaxtma.scenario.ramp` is at its final value from ``RAMP_TABLE + 1`` samples on."""
     delta = geometry.wrap_angle(end - start) if angular else end - start
     elapsed = jnp.asarray(RAMP_TABLE + 1, jnp.int32).astype(dt.dtype) * dt
     # min(rate * elapsed, |delta|) is |delta| from here on (rate * elapsed only grows), or
@@ -262,7 +265,7 @@ def _settled(start, end, rate, dt, angular):
 
 
 def _constant(start, end, rate, onset, num_samples, angular):
-    """Whether ``_ramp`` never moves during the run (no rate, no change, or a late onset)."""
+    """Whether :func:`jaxtma.scenario.ramp` never moves during the run (no rate, no change, or a late onset)."""
     delta = geometry.wrap_angle(end - start) if angular else end - start
     return (rate == 0) | (delta == 0) | (onset >= num_samples)
 
@@ -341,6 +344,23 @@ def simulate_batch(keys, scenarios: Scenario, num_samples: int, *, random_accele
     )  # fmt: skip
     observer_ramps = (((sc.observer_course, sc.observer_next_course, sc.observer_turn_rate), True),)
     observer_velocity = _velocity(observer_args, observer_ramps, dt, T)  # (T, 3, B)
+    legs_on = scenario_lib.observer_legs(sc)  # (B,)
+
+    def follow_legs(straight):
+        legs = [
+            [leaf[:, j] for j in range(scenario_lib.MAX_LEGS)]
+            for leaf in (
+                sc.observer_leg_onset, sc.observer_leg_course, sc.observer_leg_speed,
+                sc.observer_leg_depth_rate, sc.observer_leg_turn_rate,
+            )
+        ]  # fmt: skip
+        leg_velocity = jnp.stack(scenario_lib.legs_velocity(*legs, samples, dt), axis=1)
+        return jnp.where(legs_on, leg_velocity, straight)
+
+    # Families without legs (every built-in one) skip the leg profile altogether.
+    observer_velocity = lax.cond(
+        jnp.any(legs_on), follow_legs, lambda straight: straight, observer_velocity
+    )
     target_args = (
         sc.target_speed, sc.target_course, sc.target_pitch, sc.maneuver_onset, sc.next_speed,
         sc.speed_rate, sc.next_course, sc.turn_rate, sc.next_pitch, sc.pitch_rate,

@@ -15,6 +15,15 @@ Conventions and choices (README, "Conventions"; decisions where the paper is sil
   Scenario 2: onset 300, 3 deg/s, course 288 deg at sample 311, 290 deg at sample 312.
 * The observer (default 5 m/s, course 90 deg, horizontal) may turn the same way
   (``observer_turn_onset``, ``observer_next_course``, ``observer_turn_rate``).
+* Or the observer follows **legs** (``observer_leg_*``, :data:`MAX_LEGS` of them, padded):
+  leg ``j`` has a course, a horizontal speed and a depth rate; the turn from leg ``j - 1``
+  into leg ``j`` starts at sample ``observer_leg_onset[j]`` and ramps the course the shorter
+  way round at ``observer_leg_turn_rate[j]`` exactly like the target's turn, while the new
+  leg's speed and depth rate apply from the sample after the onset (the turn's first step).
+  Legs are used when ``observer_leg_onset[0] == 0`` (:func:`observer_legs`); then the
+  single-turn observer fields above are ignored. Padding legs repeat the last leg with the
+  onset :data:`NO_MANEUVER`. A turn that has not finished when the next one starts goes on
+  at the same time (their course changes add up).
 * ``sigma_accel > 0`` adds random white acceleration to the target, drawn from the filter's own
   model ``v += dt w``, ``r += dt v + dt^2/2 w`` with ``w ~ N(0, sigma_accel^2 I3)``: the "matched"
   truth used for consistency tests.
@@ -44,6 +53,12 @@ __all__ = [
     "Measurements",
     "MIN_RANGE_M",
     "NO_MANEUVER",
+    "MAX_LEGS",
+    "ramp",
+    "observer_legs",
+    "legs_velocity",
+    "closest_ranges",
+    "true_min_range",
     "make_scenario",
     "scenario1",
     "scenario2",
@@ -57,6 +72,8 @@ __all__ = [
 MIN_RANGE_M = 50.0
 #: Onset sample used to mean "no manoeuvre".
 NO_MANEUVER = 2**30
+#: Number of observer legs a :class:`Scenario` holds (static shape; fewer legs are padded).
+MAX_LEGS = 8
 
 
 class Scenario(NamedTuple):
@@ -88,6 +105,13 @@ class Scenario(NamedTuple):
         sigma_elevation: elevation noise standard deviation (rad).
         dt: measurement interval (s).
         sigma_accel: random target acceleration standard deviation (m/s^2); 0 = deterministic.
+        observer_leg_onset: ``(MAX_LEGS,)`` int32: sample number at which the turn into leg
+            ``j`` starts (``[0]``: 0 when the observer follows legs, else ``NO_MANEUVER``;
+            padding legs ``NO_MANEUVER``).
+        observer_leg_course: ``(MAX_LEGS,)`` course of each leg (rad).
+        observer_leg_speed: ``(MAX_LEGS,)`` horizontal speed of each leg (m/s).
+        observer_leg_depth_rate: ``(MAX_LEGS,)`` depth rate of each leg (m/s, positive down).
+        observer_leg_turn_rate: ``(MAX_LEGS,)`` rate of the turn into each leg (rad/s).
     """
 
     observer_position: jax.Array
@@ -115,6 +139,11 @@ class Scenario(NamedTuple):
     sigma_elevation: jax.Array
     dt: jax.Array
     sigma_accel: jax.Array
+    observer_leg_onset: jax.Array
+    observer_leg_course: jax.Array
+    observer_leg_speed: jax.Array
+    observer_leg_depth_rate: jax.Array
+    observer_leg_turn_rate: jax.Array
 
 
 class Truth(NamedTuple):
@@ -199,9 +228,16 @@ def make_scenario(
     sigma_elevation_deg: float = 0.33,
     dt_s: float = 1.0,
     sigma_accel_mps2: float = 0.0,
+    observer_legs=None,
+    observer_leg_turns=None,
     dtype=None,
 ) -> Scenario:
     """Build a validated :class:`Scenario` from user units (degrees, metres, seconds).
+
+    ``observer_legs``: ``None`` (the single-turn observer of the ``observer_*`` arguments) or
+    up to :data:`MAX_LEGS` legs ``(course_deg, speed_mps, depth_rate_mps)``, with
+    ``observer_leg_turns`` one ``(onset_sample, turn_rate_deg_s)`` per leg change (increasing
+    onsets); the observer's other motion arguments are then ignored.
 
     Raises:
         ValueError: naming the field and its allowed range, before anything is traced.
@@ -258,6 +294,7 @@ def make_scenario(
     if next_pitch_deg is not None:
         _check("next_pitch_deg", next_pitch_deg, 0.0, 180.0, "deg")
 
+    legs = _check_legs(observer_legs, observer_leg_turns)
     dtype = float_dtype(dtype)
     rad = np.deg2rad
 
@@ -296,6 +333,74 @@ def make_scenario(
         sigma_elevation=f(rad(sigma_elevation_deg)),
         dt=f(dt_s),
         sigma_accel=f(sigma_accel_mps2),
+        **leg_fields(legs, dtype),
+    )
+
+
+def _check_legs(legs, turns):
+    """Validated legs ``[(onset, course_rad, speed, depth_rate, turn_rate_rad_s)]`` or None."""
+    if legs is None:
+        if turns:
+            raise ValueError("observer_leg_turns given without observer_legs")
+        return None
+    legs = list(legs)
+    turns = list(turns or [])
+    if not 1 <= len(legs) <= MAX_LEGS:
+        raise ValueError(f"observer_legs: {len(legs)} legs: allowed 1 to {MAX_LEGS}")
+    if len(turns) != len(legs) - 1:
+        raise ValueError(
+            f"observer_leg_turns: {len(turns)} turns for {len(legs)} legs: allowed one turn "
+            "per leg change"
+        )
+    out = []
+    last = 0
+    for j, leg in enumerate(legs):
+        if len(leg) != 3:
+            raise ValueError(
+                f"observer_legs[{j}] = {_short(leg)}: must be (course_deg, speed_mps, "
+                "depth_rate_mps)"
+            )
+        course = _check(f"observer_legs[{j}] course_deg", leg[0], -360.0, 360.0, "deg")
+        speed = _check(f"observer_legs[{j}] speed_mps", leg[1], 0.0, 1e3, "m/s")
+        depth_rate = _check(f"observer_legs[{j}] depth_rate_mps", leg[2], -1e2, 1e2, "m/s")
+        onset, rate = 0, 0.0
+        if j > 0:
+            if len(turns[j - 1]) != 2:
+                raise ValueError(
+                    f"observer_leg_turns[{j - 1}] = {_short(turns[j - 1])}: must be "
+                    "(onset_sample, turn_rate_deg_s)"
+                )
+            onset = check_int(f"observer_leg_turns[{j - 1}] onset", turns[j - 1][0], last + 1,
+                              NO_MANEUVER - 1)  # fmt: skip
+            rate = _check(f"observer_leg_turns[{j - 1}] turn_rate_deg_s", turns[j - 1][1],
+                          0.0, 180.0, "deg/s", low_open=True)  # fmt: skip
+            last = onset
+        out.append((onset, math.radians(course), speed, depth_rate, math.radians(rate)))
+    return out
+
+
+def leg_fields(legs, dtype) -> dict:
+    """The ``observer_leg_*`` fields of a :class:`Scenario` (padded to :data:`MAX_LEGS`).
+
+    Args:
+        legs: ``None`` (no legs: the single-turn observer) or validated legs
+            ``[(onset, course_rad, speed_mps, depth_rate_mps, turn_rate_rad_s), ...]``.
+        dtype: floating dtype.
+    """
+    if legs is None:
+        rows = [(NO_MANEUVER, 0.0, 0.0, 0.0, 0.0)] * MAX_LEGS
+    else:
+        last = legs[-1]
+        rows = list(legs) + [(NO_MANEUVER, last[1], last[2], last[3], 0.0)] * (
+            MAX_LEGS - len(legs)
+        )
+    cols = list(zip(*rows, strict=True))
+    return dict(
+        observer_leg_onset=jnp.asarray(np.asarray(cols[0], np.int64), jnp.int32),
+        observer_leg_course=jnp.asarray(np.asarray(cols[1], float), dtype),
+        observer_leg_speed=jnp.asarray(np.asarray(cols[2], float), dtype),
+        observer_leg_depth_rate=jnp.asarray(np.asarray(cols[3], float), dtype),
+        observer_leg_turn_rate=jnp.asarray(np.asarray(cols[4], float), dtype),
     )
 
 
@@ -311,13 +416,68 @@ def scenario2(dtype=None, **overrides) -> Scenario:
     return make_scenario(dtype=dtype, **kwargs)
 
 
-def _ramp(start, end, rate, onset, samples, dt, *, angular):
-    """Value at each sample of a quantity ramping from ``start`` to ``end`` at ``rate``."""
+def ramp(start, end, rate, onset, samples, dt, *, angular, relative=False):
+    """A quantity ramping from ``start`` towards ``end`` at ``rate`` from sample ``onset`` on.
+
+    The one ramp of the package: the simulator's target and observer motion
+    (:func:`simulate`, :func:`jaxtma.batch_sim.simulate_batch`, observer legs) and the
+    noiseless integrator :func:`closest_ranges` all evaluate it. The value at sample ``k`` is
+    ``start + sign(delta) min(rate max(k - onset, 0) dt, |delta|)`` with
+    ``delta = end - start`` (wrapped for an angle: the shorter way round), so the value at the
+    onset sample is still ``start`` and the last step is shortened to land on ``end``.
+
+    Args:
+        start, end, rate: arrays broadcasting with ``samples`` (rate per second).
+        onset: int32 onset sample numbers.
+        samples: int32 sample numbers (any shape broadcasting with the others).
+        dt: measurement interval (s); its dtype is the computation's.
+        angular: wrap ``delta`` (and the value) to (-pi, pi].
+        relative: return the change from ``start`` (unwrapped) instead of the value.
+
+    Returns:
+        The value (or change) at every sample, broadcast shape.
+    """
     delta = geometry.wrap_angle(end - start) if angular else end - start
     elapsed = jnp.maximum(samples - onset, 0).astype(dt.dtype) * dt
     change = jnp.sign(delta) * jnp.minimum(rate * elapsed, jnp.abs(delta))
+    if relative:
+        return change
     value = start + change
     return geometry.wrap_angle(value) if angular else value
+
+
+def observer_legs(scenario: Scenario):
+    """Whether the observer follows its legs (``observer_leg_onset[..., 0] == 0``; bool)."""
+    return scenario.observer_leg_onset[..., 0] == 0
+
+
+def legs_velocity(onsets, courses, speeds, depth_rates, turn_rates, samples, dt):
+    """Observer velocity along legs at ``samples`` (the module's leg convention).
+
+    Shared by :func:`simulate` and the batch-last simulator so both run the same operations
+    in the same order (the course changes are added leg by leg, from the first).
+
+    Args:
+        onsets, courses, speeds, depth_rates, turn_rates: sequences of ``MAX_LEGS`` arrays
+            (one per leg) broadcasting with ``samples``.
+        samples: int32 sample numbers, e.g. ``(T,)`` or ``(T, B)``.
+        dt: measurement interval.
+
+    Returns:
+        ``(vx, vy, vz)``, each of the broadcast shape of ``samples``.
+    """
+    course = courses[0] + jnp.zeros(samples.shape, dt.dtype)
+    speed, depth_rate = speeds[0], depth_rates[0]
+    for j in range(1, len(courses)):
+        course = course + ramp(
+            courses[j - 1], courses[j], turn_rates[j], onsets[j], samples, dt,
+            angular=True, relative=True,
+        )  # fmt: skip
+        after = samples > onsets[j]
+        speed = jnp.where(after, speeds[j], speed)
+        depth_rate = jnp.where(after, depth_rates[j], depth_rate)
+    course = geometry.wrap_angle(course)
+    return speed * jnp.sin(course), speed * jnp.cos(course), depth_rate + jnp.zeros_like(course)
 
 
 def _velocity_profile(
@@ -334,9 +494,9 @@ def _velocity_profile(
     samples,
     dt,
 ):
-    c = _ramp(course_, next_course, turn_rate, onset, samples, dt, angular=True)
-    s = _ramp(speed_, next_speed, speed_rate, onset, samples, dt, angular=False)
-    p = _ramp(pitch_, next_pitch, pitch_rate, onset, samples, dt, angular=False)
+    c = ramp(course_, next_course, turn_rate, onset, samples, dt, angular=True)
+    s = ramp(speed_, next_speed, speed_rate, onset, samples, dt, angular=False)
+    p = ramp(pitch_, next_pitch, pitch_rate, onset, samples, dt, angular=False)
     return geometry.velocity_from_course(s, c, p)
 
 
@@ -397,6 +557,14 @@ def simulate(
     is traced. The dtype follows ``scenario.dt``. The key is split into an acceleration key
     and a measurement-noise key, so skipping the acceleration draw leaves the noise as it is.
 
+    This is the readable reference. Contract with the batch simulator:
+    :func:`jaxtma.batch_sim.simulate_batch` returns, for the same keys and scenarios, every
+    bit of ``jax.vmap(simulate, in_axes=(0, 0, None))`` with the batch axis moved last (on
+    the CPU; elsewhere equal to rounding), for straight, turning and leg-following observers
+    (``tests/test_batch_sim.py``). A change to the motion here must be made there too; both
+    evaluate the one ramp (:func:`ramp`) and the one leg profile (:func:`legs_velocity`).
+    A straight or single-turn observer (no legs) is computed exactly as before legs existed.
+
     Args:
         key: PRNG key.
         scenario: the engagement parameters.
@@ -434,6 +602,19 @@ def simulate(
         samples,
         dt,
     )
+    legs = [
+        [leaf[j] for j in range(MAX_LEGS)]
+        for leaf in (
+            scenario.observer_leg_onset,
+            scenario.observer_leg_course,
+            scenario.observer_leg_speed,
+            scenario.observer_leg_depth_rate,
+            scenario.observer_leg_turn_rate,
+        )
+    ]
+    leg_velocity = jnp.stack(legs_velocity(*legs, samples, dt), axis=-1)
+    # A select: a straight observer keeps every bit of the single-turn profile.
+    observer_velocity = jnp.where(observer_legs(scenario), leg_velocity, observer_velocity)
     observer_steps = jnp.cumsum(observer_velocity[:-1] * dt, axis=0)
     observer_position = scenario.observer_position + jnp.concatenate(
         [jnp.zeros((1, 3), dtype), observer_steps], axis=0
@@ -486,6 +667,92 @@ def simulate(
         polar=polar,
     )
     return truth, Measurements(time=time, z=z, observer_position=observer_position)
+
+
+def _sin_cos_small(x):
+    """sin and cos of small angles (|x| <= 0.2 rad) by Taylor series, errors below 2e-12."""
+    x2 = x * x
+    sin = x * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0 * (1.0 - x2 / 72.0))))
+    cos = 1.0 - x2 / 2.0 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0 * (1.0 - x2 / 56.0)))
+    return sin, cos
+
+
+def _rotate(sc, inc):
+    s, c = sc
+    si, ci = _sin_cos_small(inc)
+    return s * ci + c * si, c * ci - s * si
+
+
+def closest_ranges(scen: Scenario, initial_positions, num_samples: int):
+    """Noiseless closest range for several initial positions sharing one motion.
+
+    Steps the same discrete motion as :func:`simulate` (velocity at sample ``k`` used from
+    ``k`` to ``k + 1``; no random acceleration; the single-turn observer: legs are not
+    followed here) with a ``lax.scan`` that carries the relative displacement and rotates
+    course and pitch by their per-sample increments of :func:`ramp` (small-angle series,
+    valid for steps up to 0.2 rad = 11 deg per sample; the families draw at most 6 deg), so no
+    trigonometric call or ``(T, 3)`` array per sample. The initial target position in
+    ``scen`` is ignored. Computed in the widest enabled float.
+
+    Args:
+        scen: the motion (scalar leaves).
+        initial_positions: ``(K, 3)`` candidate initial relative positions (m).
+        num_samples: run length ``T`` (static).
+
+    Returns:
+        ``(closest, max_displacement)``: ``(K,)`` smallest range over samples ``1..T`` of each
+        candidate and the largest relative displacement from the start (m).
+    """
+    cdt = jnp.result_type(float)
+    s = jax.tree_util.tree_map(
+        lambda v: v if jnp.issubdtype(v.dtype, jnp.integer) else v.astype(cdt), scen
+    )
+    r0 = jnp.asarray(initial_positions, cdt)
+    dt = s.dt
+    zero = jnp.zeros((), cdt)
+    obs_sp = jnp.sin(s.observer_pitch), jnp.cos(s.observer_pitch)
+
+    def step_of(k, start, end, rate, onset, angular):
+        # The ramp's change from sample k to k + 1.
+        def change(j):
+            return ramp(start, end, rate, onset, j, dt, angular=angular, relative=True)
+
+        return change(k + 1) - change(k)
+
+    def step(carry, k):
+        d, tc, tp, oc, closest, far = carry
+        closest = jnp.minimum(closest, jnp.sum((r0 + d) ** 2, axis=-1))
+        far = jnp.maximum(far, jnp.sum(d**2))
+        speed = ramp(s.target_speed, s.next_speed, s.speed_rate, s.maneuver_onset, k, dt,
+                     angular=False)  # fmt: skip
+        v_t = speed * jnp.stack([tc[0] * tp[0], tc[1] * tp[0], tp[1]])
+        v_o = s.observer_speed * jnp.stack([oc[0] * obs_sp[0], oc[1] * obs_sp[0], obs_sp[1]])
+        d = d + (v_t - v_o) * dt
+        tc = _rotate(tc, step_of(k, s.target_course, s.next_course, s.turn_rate,
+                                 s.maneuver_onset, True))  # fmt: skip
+        tp = _rotate(tp, step_of(k, s.target_pitch, s.next_pitch, s.pitch_rate,
+                                 s.maneuver_onset, False))  # fmt: skip
+        oc = _rotate(oc, step_of(k, s.observer_course, s.observer_next_course,
+                                 s.observer_turn_rate, s.observer_turn_onset, True))  # fmt: skip
+        return (d, tc, tp, oc, closest, far), None
+
+    init = (
+        jnp.zeros((3,), cdt),
+        (jnp.sin(s.target_course), jnp.cos(s.target_course)),
+        (jnp.sin(s.target_pitch), jnp.cos(s.target_pitch)),
+        (jnp.sin(s.observer_course), jnp.cos(s.observer_course)),
+        jnp.full((r0.shape[0],), jnp.inf, cdt),
+        zero,
+    )
+    ks = jnp.arange(1, num_samples + 1, dtype=jnp.int32)
+    (_, _, _, _, closest, far), _ = jax.lax.scan(step, init, ks)
+    return jnp.sqrt(closest), jnp.sqrt(far)
+
+
+def true_min_range(scen: Scenario, num_samples: int):
+    """Smallest noiseless true range of ``scen`` over samples ``1..num_samples`` (m)."""
+    r0 = geometry.polar_to_cartesian(scen.target_range, scen.target_bearing, scen.target_elevation)
+    return closest_ranges(scen, r0[None], num_samples)[0][0]
 
 
 def min_range(truth: Truth):
