@@ -77,7 +77,7 @@ def _case_scenarios(case, keys, family, sigma_w, dtype):
 
 def _batch_fn(filt, num_samples):
     def fn(keys, scens, params):
-        truth, meas = montecarlo.simulate_batch(keys, scens, num_samples)
+        truth, meas = montecarlo.simulate_vmapped(keys, scens, num_samples)
         if getattr(filt, "gate_source", "detector") == "truth":
             gates = jax.vmap(lambda s: base.truth_gates(filt, s, num_samples, meas.z.dtype))(scens)
             est, info = filt.histories(params, meas, gates)
@@ -108,7 +108,7 @@ def _batch_fn(filt, num_samples):
 
 def _truth_fn(num_samples):
     def fn(keys, scens):
-        truth, meas = montecarlo.simulate_batch(keys, scens, num_samples)
+        truth, meas = montecarlo.simulate_vmapped(keys, scens, num_samples)
         return truth.state, meas.time
 
     return jax.jit(fn)

@@ -74,7 +74,7 @@ __all__ = [
     "Histories",
     "trajectory_keys",
     "scenario_keys",
-    "simulate_batch",
+    "simulate_vmapped",
     "draw",
     "run",
     "trace_count",
@@ -134,8 +134,12 @@ def _cast_floats(tree, dtype):
     )
 
 
-def simulate_batch(keys, scenarios, num_samples: int):
-    """``vmap`` of :func:`jaxtma.scenario.simulate` over keys ``(B,)``, scenarios ``(B, ...)``."""
+def simulate_vmapped(keys, scenarios, num_samples: int):
+    """``vmap`` of :func:`jaxtma.scenario.simulate` over keys ``(B,)``, scenarios ``(B, ...)``.
+
+    Batch axis first (leaves ``(B, T, ...)``); :func:`jaxtma.batch_sim.simulate_batch` is the
+    same simulation, bit for bit, with the batch axis last.
+    """
     return jax.vmap(scenario_lib.simulate, in_axes=(0, 0, None))(keys, scenarios, num_samples)
 
 
@@ -154,7 +158,7 @@ def draw(keys, family, num_samples: int, dtype=None):
     scen = jax.vmap(family)(scenario_keys(keys))
     if dtype is not None:
         scen = _cast_floats(scen, dtype)
-    truth, meas = simulate_batch(keys, scen, num_samples)
+    truth, meas = simulate_vmapped(keys, scen, num_samples)
     return scen, truth, meas
 
 

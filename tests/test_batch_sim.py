@@ -51,6 +51,9 @@ _SLOW = pytest.mark.slow
     [
         ("paper", jnp.float64),
         ("broad", jnp.float32),
+        ("two_leg", jnp.float64),
+        ("zigzag", jnp.float32),
+        pytest.param("zigzag", jnp.float64, marks=_SLOW),
         pytest.param("paper", jnp.float32, marks=_SLOW),
         pytest.param("broad", jnp.float64, marks=_SLOW),
         pytest.param("scenario2", jnp.float64, marks=_SLOW),
@@ -58,6 +61,7 @@ _SLOW = pytest.mark.slow
     ],
 )
 def test_families_bitwise_equal_to_vmapped_simulate(name, dtype):
+    # two_leg and zigzag: observer legs (the batch's lax.cond branch that follows them).
     family = families.get_family(name, T, dtype)
     assert not families.random_acceleration(family)
     keys, scens = _draw(family, 64)
@@ -154,3 +158,14 @@ def test_long_turns_take_the_direct_velocity_path():
             np.moveaxis(np.asarray(_fast(keys, scens, 400, False)[0].target_velocity), -1, 0),
             np.asarray(ref[0].target_velocity),
         )
+
+
+def test_mixed_batch_of_legs_and_straight_observers_bitwise():
+    # Half the batch follows legs, half keeps the single-turn observer: the select inside the
+    # legs branch keeps the straight half's bits (both halves checked against vmap(simulate)).
+    _, legs = _draw(families.get_family("two_leg", T), 32, seed=3)
+    keys, straight = _draw(families.get_family("paper", T), 32, seed=4)
+    mixed = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[:16], b[16:]]), legs, straight)
+    assert np.asarray(scenario.observer_legs(mixed)).tolist() == [True] * 16 + [False] * 16
+    ref = _reference(keys, mixed, T)
+    assert _mismatches(ref, _fast(keys, mixed, T, False)) == {}

@@ -1,5 +1,6 @@
 """Scenario families: stated ranges, minimum true range over the run, dtype, vmappability."""
 
+import json
 import math
 
 import chex
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from jaxtma import families, scenario
+from jaxtma.families import broad_family as broad_lib
 
 T = 600
 
@@ -79,7 +81,7 @@ def test_mixed_fraction_and_validation():
     all_ = _draw(families.mixed(1.0), 64)
     assert not np.any(jax.vmap(scenario.has_maneuver)(none))
     assert np.all(jax.vmap(scenario.has_maneuver)(all_))
-    with pytest.raises(ValueError, match="maneuver_fraction"):
+    with pytest.raises(ValueError, match=r"maneuver\.fraction = 1\.5"):
         families.mixed(1.5)
     with pytest.raises(ValueError, match="family"):
         families.get_family("nope")
@@ -148,7 +150,7 @@ def test_closest_ranges_matches_simulator_and_fallback_holds():
     # including the ones that come closer than the minimum.
     keys = jax.random.split(jax.random.PRNGKey(13), 4 * N)
     cand = jax.device_get(
-        jax.jit(jax.vmap(lambda k: families._broad_general(k, T, jnp.dtype(jnp.float64))))(keys)
+        jax.jit(jax.vmap(lambda k: broad_lib._broad_general(k, T, jnp.dtype(jnp.float64))))(keys)
     )
     # keep the N candidates with the smallest initial range (the ones that can come close)
     order = np.argsort(cand.target_range)[:N]
@@ -163,7 +165,7 @@ def test_float32_family_and_vmappable():
     s = _draw(fam, N, seed=7)
     for field in scenario.Scenario._fields:
         leaf = getattr(s, field)
-        if field in ("maneuver_onset", "observer_turn_onset"):
+        if field in ("maneuver_onset", "observer_turn_onset", "observer_leg_onset"):
             assert leaf.dtype == np.int32
         else:
             assert leaf.dtype == np.float32, field
@@ -183,3 +185,271 @@ def test_same_key_same_scenario():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     c = draw(jax.random.PRNGKey(43))
     assert float(c.target_range) != float(a.target_range)
+
+
+# --------------------------------------------------------------------------------------------
+# Family files (specs)
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from jaxtma.families import spec as spec_lib  # noqa: E402
+
+
+def test_scenario_presets_are_the_scenario_module_bit_for_bit():
+    # Independent construction (make_scenario) of the shipped scenario1/scenario2 files.
+    for name, ref in (("scenario1", scenario.scenario1()), ("scenario2", scenario.scenario2())):
+        got = families.resolve(name)(jax.random.PRNGKey(3))
+        for field in scenario.Scenario._fields:
+            np.testing.assert_array_equal(np.asarray(getattr(got, field)),
+                                          np.asarray(getattr(ref, field)), err_msg=field)  # fmt: skip
+
+
+def _numpy_paper(u, T, fraction):
+    """The documented paper transforms of the 10 core uniforms (numpy, radians)."""
+    d = math.pi / 180
+    turning = u[:, 0] < fraction
+    course = 225 * d + (285 * d - 225 * d) * u[:, 1]
+    sign = np.where(u[:, 2] < 0.5, 1.0, -1.0)
+    angle = 20 * d + (50 * d - 20 * d) * u[:, 3]
+    lo, hi = max(3, (5 * T) // 12), max(3, (7 * T) // 12)
+    onset = np.clip(np.floor(lo + (hi - lo + 1) * u[:, 4]), lo, hi).astype(np.int32)
+    nxt = np.where(turning, course + sign * angle, course)
+    return dict(
+        target_range=2000 + 2000 * u[:, 5],
+        target_bearing=15 * d + (75 * d - 15 * d) * u[:, 6],
+        target_elevation=30 * d + (60 * d - 30 * d) * u[:, 7],
+        target_course=course,
+        target_speed=8 + 4 * u[:, 8],
+        turn_rate=np.where(turning, 2 * d + (4 * d - 2 * d) * u[:, 9], 0.0),
+        maneuver_onset=np.where(turning, onset, scenario.NO_MANEUVER),
+        next_course=np.angle(np.exp(1j * nxt)),
+    )
+
+
+@pytest.mark.parametrize("name, T, fraction", [("paper", 600, 0.5), ("mixed", 300, 0.2)])
+def test_paper_file_against_numpy_transforms_of_the_same_uniforms(name, T, fraction):
+    fam = families.get_family(name, T, maneuver_fraction=fraction)
+    keys = jax.random.split(jax.random.PRNGKey(21), 256)
+    got = jax.device_get(jax.vmap(fam)(keys))
+    u = np.asarray(jax.vmap(lambda k: jax.random.uniform(k, (10,), jnp.float64))(keys))
+    for field, ref in _numpy_paper(u, T, fraction).items():
+        if field == "maneuver_onset":
+            np.testing.assert_array_equal(got.maneuver_onset, ref)
+        else:  # rounding only (numpy vs XLA evaluation order): relative 1e-12
+            np.testing.assert_allclose(getattr(got, field), ref, rtol=1e-12, atol=1e-15,
+                                       err_msg=field)  # fmt: skip
+    np.testing.assert_array_equal(got.observer_course, np.full(256, math.pi / 2))
+    assert not np.any(np.asarray(scenario.observer_legs(got)))  # the straight fast path
+
+
+def test_distribution_transforms_against_numpy():
+    doc = {"target": {"range": {"loguniform": [100.0, 1e4]},
+                      "speed": {"choice": [3.0, 5.0, 7.0]},
+                      "course": {"normal": [10.0, 30.0, -20.0, 90.0]}},
+           "noise": {"range": {"uniform": [2.0, 4.0]}}}  # fmt: skip
+    fam = families.parse(doc)
+    keys = jax.random.split(jax.random.PRNGKey(2), 512)
+    got = jax.device_get(jax.vmap(fam)(keys))
+    core = np.asarray(jax.vmap(lambda k: jax.random.uniform(k, (10,), jnp.float64))(keys))
+    extra = np.asarray(jax.vmap(lambda k: jax.random.uniform(
+        jax.random.fold_in(k, spec_lib.EXTRA_SALT), (45,), jnp.float64))(keys))  # fmt: skip
+    from scipy import stats as sps
+
+    np.testing.assert_allclose(got.target_range, 100 * 100 ** core[:, 5], rtol=1e-12)
+    np.testing.assert_array_equal(got.target_speed, np.array([3.0, 5.0, 7.0])[
+        np.minimum((3 * core[:, 8]).astype(int), 2)])  # fmt: skip
+    tn = sps.truncnorm((-20 - 10) / 30, (90 - 10) / 30, loc=10, scale=30)
+    np.testing.assert_allclose(np.degrees(got.target_course), tn.ppf(core[:, 1]), rtol=1e-9)
+    np.testing.assert_allclose(got.sigma_range, 2 + 2 * extra[:, 5], rtol=1e-12)
+
+
+def test_every_named_family_round_trips_through_show():
+    for name in families.names():
+        fam = families.resolve(name)
+        if not isinstance(fam, families.Spec):
+            continue
+        text = families.to_toml(fam._replace(dtype=None))
+        assert families.loads(text) == fam._replace(dtype=None), name
+        as_json = json.dumps(families.to_dict(fam))
+        assert families.loads(as_json, fmt="json") == fam._replace(dtype=None), name
+        assert hash(fam) == hash(families.loads(text)._replace(dtype=fam.dtype))
+
+
+def test_load_files_and_resolve(tmp_path):
+    p = tmp_path / "mine.toml"
+    p.write_text(families.to_toml(families.shipped("zigzag")))
+    assert families.load(p) == families.shipped("zigzag")
+    fam = families.resolve(str(p), 300, jnp.float32)
+    assert fam.samples == 300 and fam.dtype == jnp.float32
+    with pytest.raises(ValueError, match="allowed broad, mixed, paper"):
+        families.resolve("nope")
+    with pytest.raises(ValueError, match="cannot read"):
+        families.resolve(str(tmp_path / "missing.toml"))
+    (tmp_path / "bad.toml").write_text("samples = [")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        families.load(tmp_path / "bad.toml")
+
+
+def test_random_acceleration_is_stated_by_the_spec():
+    assert not families.random_acceleration(families.paper)
+    assert not families.random_acceleration(families.broad)
+    fam = families.parse({"target": {"sigma_accel": 0.1}})
+    assert families.random_acceleration(fam)
+    assert float(fam(jax.random.PRNGKey(0)).sigma_accel) == pytest.approx(0.1)
+
+
+def _observer_closed_form(p0, c0, speed, onset, turn, rate, T):
+    """Positions of a two-leg observer: straight, a chord polygon on a circle, straight.
+
+    The velocity at sample k is used from k to k + 1; during the turn the course after m
+    steps is c0 + m d (d = rate dt, signed), so the m-th displacement of the arc part sums
+    the arithmetic progression of angles in closed form.
+    """
+    d = math.copysign(math.radians(rate), turn)
+    n_turn = round(abs(turn) / math.radians(rate))
+    out = np.zeros((T, 3))
+    for n in range(1, T + 1):  # position at sample n: sum of v_k for k = 1 .. n - 1
+        k_last = n - 1
+        straight1 = min(k_last, onset)  # samples 1..onset at c0
+        m = min(max(k_last - onset, 0), n_turn)  # turn steps m = 1..M at c0 + m d
+        straight2 = max(k_last - onset - n_turn, 0)  # after the turn at c0 + turn
+        x = speed * straight1 * math.sin(c0)
+        y = speed * straight1 * math.cos(c0)
+        if m:
+            f = math.sin(m * d / 2) / math.sin(d / 2)
+            x += speed * f * math.sin(c0 + (m + 1) * d / 2)
+            y += speed * f * math.cos(c0 + (m + 1) * d / 2)
+        x += speed * straight2 * math.sin(c0 + turn)
+        y += speed * straight2 * math.cos(c0 + turn)
+        out[n - 1] = p0 + np.array([x, y, 0.0])
+    return out
+
+
+def test_two_leg_example_observer_follows_straight_legs_and_a_circular_arc():
+    fam = families.resolve("two_leg", T)
+    s = fam(jax.random.PRNGKey(0))
+    assert bool(scenario.observer_legs(s))
+    truth, _ = scenario.simulate(jax.random.PRNGKey(1), s, T, random_acceleration=False)
+    ref = _observer_closed_form(np.array([0.0, 0.0, 100.0]), math.radians(90.0), 4.0, 150,
+                                math.radians(-60.0), 3.0, T)  # fmt: skip
+    # rounding only: 1e-9 of the 2.4 km path
+    np.testing.assert_allclose(np.asarray(truth.observer_position), ref, rtol=0, atol=2.4e-6)
+    course = np.degrees(np.arctan2(truth.observer_velocity[:, 0], truth.observer_velocity[:, 1]))
+    np.testing.assert_allclose(course[:150], 90.0)
+    np.testing.assert_allclose(course[170:], 30.0, atol=1e-9)
+    # turning to port at 3 deg/s: sample 150 (the onset) still 90, sample 170 on 30
+    np.testing.assert_allclose(np.diff(course[149:170]), -3.0, atol=1e-9)
+
+
+def test_zigzag_legs_and_depth_rate():
+    s = families.resolve("zigzag", T)(jax.random.PRNGKey(0))
+    truth, _ = scenario.simulate(jax.random.PRNGKey(1), s, T, random_acceleration=False)
+    v = np.asarray(truth.observer_velocity)
+    course = np.degrees(np.arctan2(v[:, 0], v[:, 1]))
+    # 90 deg turns at 2 deg/s from samples 100, 200, ...: 45 samples each (index = sample - 1)
+    for lo, hi, c in ((0, 100, 45.0), (145, 200, -45.0), (245, 300, 45.0), (345, 400, -45.0),
+                      (445, 600, 45.0)):  # fmt: skip
+        np.testing.assert_allclose(course[lo:hi], c, atol=1e-9)
+    np.testing.assert_array_equal(v[:400, 2], 0.0)  # level until the turn at sample 400
+    np.testing.assert_allclose(v[400:, 2], 0.5)  # then diving
+    z = np.asarray(truth.observer_position[:, 2])
+    np.testing.assert_allclose(z[-1], 50.0 + 0.5 * (T - 401), rtol=1e-12)
+
+
+_VALID = {
+    "samples": 600,
+    "target": {"range": {"uniform": [2000.0, 4000.0]}, "speed": 10.0},
+    "maneuver": {"fraction": 0.5, "onset": {"randint": [200, 300]}, "turn_rate": 3.0},
+    "observer": {"legs": [{"course": 90.0, "speed": 5.0},
+                          {"start": 100, "turn": 30.0, "turn_rate": 2.0}]},
+    "noise": {"bearing": 0.5},
+}  # fmt: skip
+# (path, malformed value, a fragment the message must contain)
+_BAD_VALUES = [
+    (("samples",), 2, "samples"), (("samples",), "600", "samples"),
+    (("target", "range"), -5.0, "target.range"),
+    (("target", "range"), {"uniform": [4000.0, 2000.0]}, "target.range.uniform"),
+    (("target", "range"), {"loguniform": [0.0, 10.0]}, "target.range.loguniform"),
+    (("target", "range"), {"gamma": [1.0, 2.0]}, "target.range"),
+    (("target", "range"), {"normal": [1.0, -2.0, 0.5, 3.0]}, "target.range.normal"),
+    (("target", "range"), {"choice": []}, "target.range.choice"),
+    (("target", "speed"), True, "target.speed"), (("target", "speed"), 2e3, "target.speed"),
+    (("maneuver", "fraction"), 1.5, "maneuver.fraction"),
+    (("maneuver", "onset"), {"randint": [300, 200]}, "maneuver.onset.randint"),
+    (("maneuver", "onset"), 2.5, "maneuver.onset"),
+    (("maneuver", "turn_rate"), {"uniform": [1.0]}, "maneuver.turn_rate.uniform"),
+    (("noise", "bearing"), 0.0, "noise.bearing"), (("noise", "bearing"), "x", "noise.bearing"),
+    (("observer", "legs", 1, "start"), 0, "observer.legs[1].start"),
+    (("observer", "legs", 1, "turn_rate"), 0.0, "observer.legs[1].turn_rate"),
+    (("observer", "legs", 0, "speed"), -1.0, "observer.legs[0].speed"),
+    (("observer", "legs"), [], "observer.legs"),
+    (("observer", "position"), [0.0, 0.0], "observer.position"),
+]  # fmt: skip
+_TABLES = [(), ("target",), ("maneuver",), ("observer",), ("noise",), ("observer", "legs", 0)]
+
+
+def _put(doc, path, value):
+    doc = json.loads(json.dumps(doc))
+    node = doc
+    for p in path[:-1]:
+        node = node.setdefault(p, {}) if isinstance(p, str) else node[p]
+    node[path[-1]] = value
+    return doc
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    case=st.one_of(
+        st.tuples(st.just("value"), st.sampled_from(_BAD_VALUES)),
+        st.tuples(st.just("unknown"), st.tuples(
+            st.sampled_from(_TABLES),
+            st.text("abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=12))),
+    ),
+    fmt=st.sampled_from(["toml", "json"]),
+)  # fmt: skip
+def test_parser_refuses_malformed_files_naming_the_key(case, fmt):
+    kind, what = case
+    if kind == "value":
+        path, value, fragment = what
+        doc = _put(_VALID, path, value)
+    else:
+        table, key = what
+        node_keys = {(): spec_lib._TOP, ("target",): spec_lib._TARGET,
+                     ("maneuver",): spec_lib._MANEUVER, ("observer",): spec_lib._OBSERVER,
+                     ("noise",): spec_lib._NOISE, ("observer", "legs", 0): spec_lib._LEG}
+        if key in node_keys[table]:
+            key = key + "_x"
+        doc = _put(_VALID, (*table, key), 1.0)
+        fragment = key
+    families.parse(_VALID)  # the unmodified document is valid
+    text = json.dumps(doc) if fmt == "json" else _toml(doc)
+    with pytest.raises(ValueError) as err:
+        families.loads(text, "f", fmt)
+    assert fragment in str(err.value)
+    if kind == "unknown":
+        assert "allowed" in str(err.value)
+
+
+def _toml(doc) -> str:
+    # A small writer for the test documents (tables, arrays of tables, inline values).
+    out, tables = [], []
+    for k, v in doc.items():
+        if isinstance(v, dict) and k != "dt":
+            tables.append((k, v))
+        else:
+            out.append(f"{k} = {spec_lib._toml_value(v)}")
+    for name, table in tables:
+        out.append(f"[{name}]")
+        arrays = []
+        for k, v in table.items():
+            if isinstance(v, list) and v and all(isinstance(x, dict) and "uniform" not in x
+                                                 for x in v) and k == "legs":  # fmt: skip
+                arrays.append((k, v))
+            else:
+                out.append(f"{k} = {spec_lib._toml_value(v)}")
+        for k, rows in arrays:
+            for row in rows:
+                out.append(f"[[{name}.{k}]]")
+                out += [f"{a} = {spec_lib._toml_value(b)}" for a, b in row.items()]
+    return "\n".join(out) + "\n"

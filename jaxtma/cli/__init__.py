@@ -1,4 +1,4 @@
-"""Command-line entry point: ``jaxtma paper | track | mc | tune | compare``.
+"""Command-line entry point: ``jaxtma paper | track | mc | tune | compare | families``.
 
 A thin layer: each sub-command lives in its own module of this package exposing
 ``configure(parser)`` and ``main(args) -> int``; they parse, call the library, print and write
@@ -24,6 +24,7 @@ COMMANDS = {
     "mc": ("jaxtma.cli.mc", "batched Monte Carlo over a scenario family and a filter bank"),
     "tune": ("jaxtma.cli.tune", "tune a filter's parameters (UKF, EKF or IMM)"),
     "compare": ("jaxtma.cli.compare", "compare the UKF, EKF and IMM against the CRLB"),
+    "families": ("jaxtma.cli.families", "list the engagement families; show one as a file"),
 }
 
 

@@ -16,6 +16,7 @@ import json
 import sys
 
 from jaxtma.cli import options
+from jaxtma.cli.families import add_family_argument
 from jaxtma.params import _short
 
 FILTER_NAMES = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant", "tuned")
@@ -31,12 +32,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per case (200)")
     parser.add_argument("--samples", type=int, default=600, help="run length (default 600)")
-    parser.add_argument(
-        "--family",
-        choices=("paper", "broad"),
-        default="paper",
-        help="scenario family of the third case (default paper)",
-    )
+    add_family_argument(parser, help="scenario family of the third case")
     options.add_results_json_argument(parser)
     parser.add_argument(
         "--out",
@@ -152,10 +148,10 @@ def main(args) -> int:
 
     try:
         rows = _rows(filter_names, args, jnp.float64)
+        family = families.get_family(args.family, args.samples, jnp.float64)
     except (ValueError, OSError) as err:
         print(f"jaxtma compare: {err}", file=sys.stderr)
         return 2
-    family = families.get_family(args.family, args.samples, jnp.float64)
     text, report = compare.run(
         rows,
         cases=cases,

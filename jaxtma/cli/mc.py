@@ -5,6 +5,10 @@ Examples::
     jaxtma mc --family paper --runs 10000 --bank 'fudge=1,10,100;threshold=22.307,30.578'
     jaxtma mc --family broad --runs 20000 --dtype float32 --json broad.json
     jaxtma mc --family scenario2 --runs 500 --params tuned.json --bank-file bank.json
+    jaxtma mc --family my_engagements.toml --runs 2000
+
+``--family`` is a name (``jaxtma families`` lists them: paper, mixed, broad, scenario1, ...)
+or the path of a family file (README, "Your own engagements: family files").
 
 ``--bank`` is a grid: ``field=v1,v2,...`` groups separated by ``;`` (Cartesian product, last
 field varying fastest). ``--bank-file`` is a JSON list of settings (``[{"fudge": 5}, ...]``)
@@ -26,24 +30,24 @@ import sys
 from pathlib import Path
 
 from jaxtma.cli import options
+from jaxtma.cli.families import add_family_argument, family_from_args
 from jaxtma.params import _short
-
-FAMILY_NAMES = ("paper", "broad", "scenario1", "scenario2")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--family", default="paper", choices=FAMILY_NAMES, help="scenario family (default: paper)"
-    )
+    add_family_argument(parser)
     parser.add_argument("--runs", type=int, default=1000, help="trajectories N (default 1000)")
     parser.add_argument(
-        "--samples", type=int, default=600, help="samples per trajectory T (default 600)"
+        "--samples",
+        type=int,
+        default=None,
+        help="samples per trajectory T (default: the family file's, 600 for the shipped ones)",
     )
     parser.add_argument(
         "--maneuver-fraction",
         type=float,
-        default=0.5,
-        help="fraction of manoeuvring targets of the paper family (default 0.5)",
+        default=None,
+        help="fraction of manoeuvring targets (default: the family's, 0.5 for paper/mixed)",
     )
     parser.add_argument(
         "--bank",
@@ -177,11 +181,11 @@ def format_table(stats: list, varied) -> str:
 def _validate(args) -> None:
     if args.runs < 1:
         raise ValueError(f"--runs = {args.runs}: allowed integer >= 1")
-    if args.samples < 3:
+    if args.samples is not None and args.samples < 3:
         raise ValueError(f"--samples = {args.samples}: allowed integer >= 3")
     if args.block_size is not None and args.block_size < 1:
         raise ValueError(f"--block-size = {args.block_size}: allowed integer >= 1")
-    if not 0.0 <= args.maneuver_fraction <= 1.0:
+    if args.maneuver_fraction is not None and not 0.0 <= args.maneuver_fraction <= 1.0:
         raise ValueError(f"--maneuver-fraction = {args.maneuver_fraction}: allowed [0, 1]")
     if args.bank is not None and args.bank_file is not None:
         raise ValueError("--bank and --bank-file are exclusive: give one")
@@ -202,7 +206,7 @@ def main(args) -> int:
         jax.config.update("jax_enable_x64", True)  # the CLI chooses; the library never does
     import jax.numpy as jnp
 
-    from jaxtma import families, io, montecarlo
+    from jaxtma import io, montecarlo
     from jaxtma import params as params_lib
     from jaxtma.filters import Vmapped
 
@@ -221,16 +225,17 @@ def main(args) -> int:
         else:
             settings, varied = None, []
         bank = params_lib.make_bank(filt, settings, base=base, dtype=dtype)
-        if args.family == "paper":
-            family = families.Paper(args.maneuver_fraction, args.samples, dtype).validate()
-        else:
-            family = families.get_family(args.family, args.samples, dtype)
+        family = family_from_args(args, args.samples, dtype,
+                                  maneuver_fraction=args.maneuver_fraction)  # fmt: skip
+        num_samples = args.samples if args.samples is not None else getattr(
+            family, "samples", 600
+        )
         result = montecarlo.run(
             jax.random.PRNGKey(args.seed),
             family,
             filt,
             bank,
-            args.samples,
+            num_samples,
             args.runs,
             block_size=args.block_size,
             progress=not args.no_progress,

@@ -18,7 +18,7 @@ hashable NamedTuple that is itself the family), and the shipped files
 * ``scenario1``, ``scenario2``: the paper's Tables 2 and 4 (fixed; the key is ignored).
 * ``two_leg``, ``zigzag``: examples with observer legs (a 60 deg leg change at sample 150; a
   five-leg zig-zag against a closing target).
-* ``broad`` (Python, :mod:`jaxtma.families.broad`): the robustness family.
+* ``broad`` (Python, :mod:`jaxtma.families.broad_family`): the robustness family.
 
 They draw exactly (bit for bit, the same keys giving the same Scenario leaves) what the
 historical ``Paper`` and ``Preset`` classes drew: the spec sampler consumes the uniforms in
@@ -77,7 +77,7 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-from jaxtma.families.broad import MAX_RELATIVE_SPEED, RANGE_MARGIN_M, Broad
+from jaxtma.families.broad_family import MAX_RELATIVE_SPEED, RANGE_MARGIN_M, Broad
 from jaxtma.families.spec import (
     Dist,
     Leg,
@@ -138,8 +138,7 @@ SHIPPED = tuple(sorted(p.name[: -len(".toml")] for p in _DATA.iterdir()
                        if p.name.endswith(".toml")))  # fmt: skip
 #: Other names of shipped families.
 ALIASES = {"mixed": "paper"}
-_PYTHON = {"broad": "robustness family (Python: ranges 100 m-50 km, all bearings, observer "
-           "turns, overhead passes; minimum range by resample-and-select)"}  # fmt: skip
+_PYTHON = {"broad": "robustness (Python): 100 m-50 km, all bearings, observer turns, overhead"}
 _CACHE: dict[str, Spec] = {}
 
 
