@@ -256,7 +256,7 @@ def _profile(speed, course, pitch, onset, next_speed, speed_rate, next_course, t
 
 
 def _settled(start, end, rate, dt, angular):
-    """Whether :func:`jaxtma.scenario.ramp` is at its final value from ``RAMP_TABLE + 1`` samples on."""
+    """Whether the ramp (:func:`jaxtma.scenario.ramp`) is final from ``RAMP_TABLE + 1`` on."""
     delta = geometry.wrap_angle(end - start) if angular else end - start
     elapsed = jnp.asarray(RAMP_TABLE + 1, jnp.int32).astype(dt.dtype) * dt
     # min(rate * elapsed, |delta|) is |delta| from here on (rate * elapsed only grows), or
@@ -265,7 +265,7 @@ def _settled(start, end, rate, dt, angular):
 
 
 def _constant(start, end, rate, onset, num_samples, angular):
-    """Whether :func:`jaxtma.scenario.ramp` never moves during the run (no rate, no change, or a late onset)."""
+    """Whether the ramp never moves during the run (no rate, no change, or a late onset)."""
     delta = geometry.wrap_angle(end - start) if angular else end - start
     return (rate == 0) | (delta == 0) | (onset >= num_samples)
 
@@ -354,7 +354,10 @@ def simulate_batch(keys, scenarios: Scenario, num_samples: int, *, random_accele
                 sc.observer_leg_depth_rate, sc.observer_leg_turn_rate,
             )
         ]  # fmt: skip
-        leg_velocity = jnp.stack(scenario_lib.legs_velocity(*legs, samples, dt), axis=1)
+        leg_velocity = jnp.stack(
+            scenario_lib.legs_velocity(legs[0], legs[1], legs[2], legs[3], legs[4], samples, dt),
+            axis=1,
+        )
         return jnp.where(legs_on, leg_velocity, straight)
 
     # Families without legs (every built-in one) skip the leg profile altogether.

@@ -391,9 +391,7 @@ def leg_fields(legs, dtype) -> dict:
         rows = [(NO_MANEUVER, 0.0, 0.0, 0.0, 0.0)] * MAX_LEGS
     else:
         last = legs[-1]
-        rows = list(legs) + [(NO_MANEUVER, last[1], last[2], last[3], 0.0)] * (
-            MAX_LEGS - len(legs)
-        )
+        rows = list(legs) + [(NO_MANEUVER, last[1], last[2], last[3], 0.0)] * (MAX_LEGS - len(legs))
     cols = list(zip(*rows, strict=True))
     return dict(
         observer_leg_onset=jnp.asarray(np.asarray(cols[0], np.int64), jnp.int32),
@@ -612,7 +610,9 @@ def simulate(
             scenario.observer_leg_turn_rate,
         )
     ]
-    leg_velocity = jnp.stack(legs_velocity(*legs, samples, dt), axis=-1)
+    leg_velocity = jnp.stack(
+        legs_velocity(legs[0], legs[1], legs[2], legs[3], legs[4], samples, dt), axis=-1
+    )
     # A select: a straight observer keeps every bit of the single-turn profile.
     observer_velocity = jnp.where(observer_legs(scenario), leg_velocity, observer_velocity)
     observer_steps = jnp.cumsum(observer_velocity[:-1] * dt, axis=0)

@@ -201,8 +201,8 @@ def test_scenario_presets_are_the_scenario_module_bit_for_bit():
     for name, ref in (("scenario1", scenario.scenario1()), ("scenario2", scenario.scenario2())):
         got = families.resolve(name)(jax.random.PRNGKey(3))
         for field in scenario.Scenario._fields:
-            np.testing.assert_array_equal(np.asarray(getattr(got, field)),
-                                          np.asarray(getattr(ref, field)), err_msg=field)  # fmt: skip
+            a, b = np.asarray(getattr(got, field)), np.asarray(getattr(ref, field))
+            np.testing.assert_array_equal(a, b, err_msg=field)
 
 
 def _numpy_paper(u, T, fraction):
@@ -415,9 +415,14 @@ def test_parser_refuses_malformed_files_naming_the_key(case, fmt):
         doc = _put(_VALID, path, value)
     else:
         table, key = what
-        node_keys = {(): spec_lib._TOP, ("target",): spec_lib._TARGET,
-                     ("maneuver",): spec_lib._MANEUVER, ("observer",): spec_lib._OBSERVER,
-                     ("noise",): spec_lib._NOISE, ("observer", "legs", 0): spec_lib._LEG}
+        node_keys = {
+            (): spec_lib._TOP,
+            ("target",): spec_lib._TARGET,
+            ("maneuver",): spec_lib._MANEUVER,
+            ("observer",): spec_lib._OBSERVER,
+            ("noise",): spec_lib._NOISE,
+            ("observer", "legs", 0): spec_lib._LEG,
+        }
         if key in node_keys[table]:
             key = key + "_x"
         doc = _put(_VALID, (*table, key), 1.0)

@@ -432,3 +432,42 @@ def test_maneuver_window_float32_exact_multiples():
             assert int(scenario.maneuver_window(s)[1]) == 50 + round(change / rate), (dtype, rate)
     s = scenario.make_scenario(maneuver_onset=300, next_course_deg=290.0, dtype=jnp.float32)
     assert tuple(int(v) for v in scenario.maneuver_window(s)) == (300, 312)  # 35/3: not exact
+
+
+def test_observer_legs_closed_form_and_validation():
+    # Two legs: north at 5 m/s, then a 90 deg turn to the east at 9 deg/s from sample 10
+    # (10 steps) with a dive at 1 m/s; positions against straight segments + the chord
+    # polygon of the turn (its vertices lie on a circle), summed in closed form.
+    s = scenario.make_scenario(observer_legs=[(0.0, 5.0, 0.0), (90.0, 5.0, 1.0)],
+                               observer_leg_turns=[(10, 9.0)])  # fmt: skip
+    assert bool(scenario.observer_legs(s))
+    chex.assert_shape(s.observer_leg_course, (scenario.MAX_LEGS,))
+    truth, _ = scenario.simulate(jax.random.PRNGKey(0), s, 40, random_acceleration=False)
+    d = np.radians(9.0)
+    ref = []
+    for n in range(1, 41):
+        k = n - 1
+        a, m, b = min(k, 10), min(max(k - 10, 0), 10), max(k - 20, 0)
+        x = 5 * np.sin(m * d / 2) / np.sin(d / 2) * np.sin((m + 1) * d / 2) if m else 0.0
+        y = 5 * a + (5 * np.sin(m * d / 2) / np.sin(d / 2) * np.cos((m + 1) * d / 2) if m else 0)
+        ref.append([x + 5 * b, y, float(max(k - 10, 0))])
+    np.testing.assert_allclose(np.asarray(truth.observer_position), np.array(ref), atol=1e-9)
+    with pytest.raises(ValueError, match="observer_leg_turns: 0 turns for 2 legs"):
+        scenario.make_scenario(observer_legs=[(0.0, 5.0, 0.0), (90.0, 5.0, 0.0)])
+    with pytest.raises(ValueError, match=r"observer_leg_turns\[0\] turn_rate_deg_s = 0.0"):
+        scenario.make_scenario(observer_legs=[(0.0, 5.0, 0.0), (90.0, 5.0, 0.0)],
+                               observer_leg_turns=[(10, 0.0)])  # fmt: skip
+
+
+def test_ramp_is_the_one_ramp_of_the_simulator():
+    # The target course of scenario 2 is the public ramp at every sample (relative: the change).
+    s = scenario.scenario2()
+    truth, _ = scenario.simulate(jax.random.PRNGKey(0), s, 400)
+    k = jnp.arange(1, 401, dtype=jnp.int32)
+    c = scenario.ramp(s.target_course, s.next_course, s.turn_rate, s.maneuver_onset, k, s.dt,
+                      angular=True)  # fmt: skip
+    v = np.asarray(truth.target_velocity)
+    np.testing.assert_allclose(np.arctan2(v[:, 0], v[:, 1]), np.asarray(c), atol=1e-12)
+    change = scenario.ramp(s.target_course, s.next_course, s.turn_rate, s.maneuver_onset, k,
+                           s.dt, angular=True, relative=True)  # fmt: skip
+    np.testing.assert_allclose(float(change[-1]), np.radians(35.0), rtol=1e-12)

@@ -227,9 +227,7 @@ def main(args) -> int:
         bank = params_lib.make_bank(filt, settings, base=base, dtype=dtype)
         family = family_from_args(args, args.samples, dtype,
                                   maneuver_fraction=args.maneuver_fraction)  # fmt: skip
-        num_samples = args.samples if args.samples is not None else getattr(
-            family, "samples", 600
-        )
+        num_samples = args.samples if args.samples is not None else getattr(family, "samples", 600)
         result = montecarlo.run(
             jax.random.PRNGKey(args.seed),
             family,

@@ -219,8 +219,13 @@ def resolve(name_or_path, num_samples: int | None = None, dtype=None, *,
     return spec._replace(dtype=dtype).validate()
 
 
-def Paper(maneuver_fraction: float = 0.5, num_samples: int = 600, dtype=None,
-          onset_window: tuple | None = None, observer_course_deg: float = 90.0) -> Spec:  # fmt: skip
+def Paper(
+    maneuver_fraction: float = 0.5,
+    num_samples: int = 600,
+    dtype=None,
+    onset_window: tuple | None = None,
+    observer_course_deg: float = 90.0,
+) -> Spec:
     """The shipped ``paper`` spec with a manoeuvre fraction, run length and dtype.
 
     Kept for the historical ``Paper(...)`` constructor: ``onset_window`` ``(low, high)``

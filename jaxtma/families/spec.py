@@ -36,7 +36,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.scipy.special import ndtri
 from scipy.special import ndtr
 
@@ -380,7 +379,7 @@ def _sample(spec: Spec, key) -> Scenario:
     position = jnp.stack(
         [_draw(d, extra[10 + i], "observer.position", dt) for i, d in enumerate(obs.position)]
     )
-    legs = []  # (onset, course, speed, depth_rate, turn_rate) in SI units
+    legs: list[tuple] = []  # (onset, course, speed, depth_rate, turn_rate) in SI units
     for j, leg in enumerate(obs.legs):
         base = len(EXTRA_SLOTS) + 4 * j
         if leg.course is not None:
@@ -488,7 +487,7 @@ def _dist(v, key: str, name: str, source: str) -> Dist:
         return fixed(_check_number(v, key, name, source))
     if not isinstance(v, dict) or len(v) != 1:
         _fail(source, f"{key} = {_short(v)}: must be {forms}")
-    (kind, args), = v.items()
+    ((kind, args),) = v.items()
     if kind not in ("uniform", "loguniform", "choice", "normal"):
         _fail(source, f"{key}: unknown distribution {kind!r}: allowed uniform, loguniform, "
                       "choice, normal")  # fmt: skip
@@ -536,7 +535,7 @@ def _onset(v, key: str, source: str) -> Dist:
         return fixed(_int(v, key, 1, high, source))
     if not isinstance(v, dict) or len(v) != 1:
         _fail(source, f"{key} = {_short(v)}: must be {forms}")
-    (kind, args), = v.items()
+    ((kind, args),) = v.items()
     if kind not in ("randint", "choice"):
         _fail(source, f"{key}: unknown distribution {kind!r}: allowed randint, choice")
     k = f"{key}.{kind}"
