@@ -23,6 +23,14 @@ Definitions (README, "Conventions"):
 * False alarms: gate-on samples among the straight-motion samples that are at least 20 samples
   past the start (sample >= 21) and either before the onset or at least 50 samples after the
   end of the turn. Counts, so that rates aggregate exactly: rate = sum(alarms) / sum(samples).
+* Consistency (diagnostics; no gradient flows through them): the NEES ``e^T P^-1 e`` of the
+  6-state estimate (``e = x_hat - x``) at every initialised sample from :data:`NEES_START` = 10
+  (the two-point start's covariance is still settling before it), skipping a sample whose ``P``
+  is not positive definite. ``nees_sum`` and ``nees_count`` give the ANEES (6 for a consistent
+  filter); ``nees_outliers`` counts the samples above :data:`NEES_OUTLIER`, the chi-square(6)
+  99.5 % point (18.55: 0.5 % of samples for a consistent filter); ``nees_peak`` is the largest
+  NEES from ``max(k0, NEES_START)``: for a manoeuvring run, the peak during and after the turn.
+  A sample with a non-finite ``P`` is skipped too (it is counted in ``nonfinite``).
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from scipy.stats import chi2
 
 from jaxtma import metrics
 from jaxtma import scenario as scenario_lib
@@ -42,6 +51,9 @@ __all__ = [
     "DEFAULT_TEMPERATURES",
     "DEFAULT_TEMPERATURE_SCALE",
     "FIRST_UPDATE_SAMPLE",
+    "NEES_START",
+    "NEES_OUTLIER_PROBABILITY",
+    "NEES_OUTLIER",
     "first_counted_sample",
     "false_alarm_mask",
     "summarise",
@@ -54,6 +66,12 @@ FALSE_ALARM_SETTLE = 50
 DEFAULT_TEMPERATURE_SCALE = 50.0
 #: Soft-violation temperatures (course rad, speed m/s, elevation rad): a fiftieth of each bound.
 DEFAULT_TEMPERATURES = tuple(b / DEFAULT_TEMPERATURE_SCALE for b in metrics.BOUNDS)
+#: First sample whose NEES is counted.
+NEES_START = 10
+#: Probability of the chi-square(6) point above which a sample's NEES is an outlier.
+NEES_OUTLIER_PROBABILITY = 0.995
+#: The outlier threshold, chi-square(6) at :data:`NEES_OUTLIER_PROBABILITY` (18.548).
+NEES_OUTLIER = float(chi2.ppf(NEES_OUTLIER_PROBABILITY, 6))
 
 
 class TrajectorySummary(NamedTuple):
@@ -73,6 +91,10 @@ class TrajectorySummary(NamedTuple):
         false_alarm_samples: int32 samples in the false-alarm region.
         repairs: int32 covariance repairs.
         nonfinite: int32 count of non-finite values in the estimates (x and P).
+        nees_sum: sum of the NEES over the counted samples (module docstring).
+        nees_count: int32 samples whose NEES is counted.
+        nees_outliers: int32 counted samples with NEES above :data:`NEES_OUTLIER`.
+        nees_peak: largest counted NEES from ``max(k0, NEES_START)`` (0 if none).
     """
 
     convergence_sample: jax.Array
@@ -89,6 +111,10 @@ class TrajectorySummary(NamedTuple):
     false_alarm_samples: jax.Array
     repairs: jax.Array
     nonfinite: jax.Array
+    nees_sum: jax.Array
+    nees_count: jax.Array
+    nees_outliers: jax.Array
+    nees_peak: jax.Array
 
 
 def first_counted_sample(scen: scenario_lib.Scenario):
@@ -143,6 +169,12 @@ def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES, h
 
     fa_mask = false_alarm_mask(scen, T)
     nonfinite = jnp.sum(~jnp.isfinite(estimates.x)) + jnp.sum(~jnp.isfinite(estimates.P))
+
+    # A diagnostic: no gradient, and a non-positive-definite P (NaN NEES) is skipped.
+    nees = metrics.nees(*jax.lax.stop_gradient((truth.state, estimates.x, estimates.P)))
+    finite_P = jnp.all(jnp.isfinite(estimates.P), axis=(-2, -1))
+    nees_ok = info.initialised & (samples >= NEES_START) & finite_P & jnp.isfinite(nees)
+    nees = jnp.where(nees_ok, nees, 0.0)
     return TrajectorySummary(
         convergence_sample=conv.sample,
         converged=conv.converged,
@@ -159,4 +191,8 @@ def summarise(truth, estimates, info, scen, temperatures=DEFAULT_TEMPERATURES, h
         false_alarm_samples=jnp.sum(fa_mask, dtype=jnp.int32),
         repairs=jnp.sum(info.repaired, dtype=jnp.int32),
         nonfinite=nonfinite.astype(jnp.int32),
+        nees_sum=jnp.sum(nees).astype(dtype),
+        nees_count=jnp.sum(nees_ok, dtype=jnp.int32),
+        nees_outliers=jnp.sum(nees > NEES_OUTLIER, dtype=jnp.int32),
+        nees_peak=jnp.max(jnp.where(samples >= k0, nees, 0.0)).astype(dtype),
     )

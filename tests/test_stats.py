@@ -51,6 +51,10 @@ def _hand_result():
         false_alarm_samples=np.array([[100, 100, 50, 50]], np.int32),
         repairs=np.array([[0, 2, 0, 0]], np.int32),
         nonfinite=np.array([[0, 0, 6, 0]], np.int32),
+        nees_sum=z + 600.0,
+        nees_count=np.full((F, n), 100, np.int32),
+        nees_outliers=np.array([[0, 1, 5, 2]], np.int32),
+        nees_peak=z + 20.0,
     )
     bank = jax.tree_util.tree_map(lambda v: np.asarray(v)[None], make_params())
     return mc.BankResult(

@@ -222,3 +222,31 @@ def test_summary_float32():
         assert getattr(s, name).dtype == jnp.float32, name
     np.testing.assert_array_equal(np.asarray(s.convergence_sample), [321, 306, 331, 331])
     assert int(s.false_alarms) == 9 and int(s.detection_delay) == 10
+
+
+def test_nees_diagnostics_against_numpy():
+    """NEES sum, count, outliers and peak against a numpy computation of e^T P^-1 e."""
+    truth, est, info = _history(GATES)
+    rng = np.random.default_rng(5)
+    # Random SPD covariances with a spread of NEES values, the two non-finite samples kept.
+    A = rng.normal(size=(T, 6, 6)) * rng.uniform(0.05, 3.0, size=(T, 1, 1))
+    P = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(6)
+    P[99, 0, 0], P[100, 1, 1] = np.nan, np.inf
+    P[150] = -np.eye(6)  # not positive definite: skipped
+    est = est._replace(P=jnp.asarray(P))
+    scen = scenario.scenario2()
+    s = _summarise(truth, est, info, scen)
+
+    e = np.asarray(est.x) - np.asarray(truth.state)
+    samples = np.arange(1, T + 1)
+    counted = np.asarray(info.initialised) & (samples >= summary.NEES_START)
+    counted[[99, 100, 150]] = False
+    nees = np.array([e[i] @ np.linalg.solve(P[i], e[i]) if counted[i] else 0.0 for i in range(T)])
+    assert summary.NEES_OUTLIER == pytest.approx(18.5475841785, rel=1e-9)  # chi2(6) at 99.5 %
+    np.testing.assert_allclose(float(s.nees_sum), nees.sum(), rtol=1e-10)
+    assert int(s.nees_count) == counted.sum()
+    assert 0 < int(s.nees_outliers) < counted.sum()
+    assert int(s.nees_outliers) == int(np.sum(nees > summary.NEES_OUTLIER))
+    k0 = int(s.k0)
+    np.testing.assert_allclose(float(s.nees_peak), nees[samples >= k0].max(), rtol=1e-10)
+    assert s.nees_sum.dtype == est.x.dtype and s.nees_count.dtype == jnp.int32

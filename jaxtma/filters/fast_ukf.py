@@ -676,6 +676,10 @@ class _Acc(NamedTuple):
     false_alarm_samples: jax.Array
     repairs: jax.Array
     nonfinite: jax.Array
+    nees_sum: jax.Array
+    nees_count: jax.Array
+    nees_outliers: jax.Array
+    nees_peak: jax.Array
 
 
 def run_summaries(
@@ -779,10 +783,20 @@ def run_summaries(
         )
         finite = [jnp.isfinite(jax.lax.stop_gradient(v)) for v in x]
         nonfinite = acc.nonfinite + sum((~f).astype(jnp.int32) for f in finite)
+        finite_P = jnp.ones_like(out.initialised)
         for i in range(N):
             for j in range(i + 1):
-                bad = (~jnp.isfinite(jax.lax.stop_gradient(out.P[_k(i, j)]))).astype(jnp.int32)
+                entry_ok = jnp.isfinite(jax.lax.stop_gradient(out.P[_k(i, j)]))
+                finite_P = finite_P & entry_ok
+                bad = (~entry_ok).astype(jnp.int32)
                 nonfinite = nonfinite + (bad if i == j else 2 * bad)
+        # Consistency diagnostics (summary module docstring): NEES = |L^-1 e|^2, no gradient.
+        P_diag = tuple(jax.lax.stop_gradient(p) for p in out.P)
+        L, pd = _cholesky(P_diag, N)
+        e = [jax.lax.stop_gradient(x[i] - true_state[i]) for i in range(N)]
+        nees = _rowsum([w * w for w in _forward_solve(L, e, N)])
+        nees_ok = out.initialised & (k >= summary.NEES_START) & pd & finite_P & jnp.isfinite(nees)
+        nees = jnp.where(nees_ok, nees, 0.0)
         acc = _Acc(
             last_violation=last_violation,
             soft=soft,
@@ -796,6 +810,10 @@ def run_summaries(
             false_alarm_samples=acc.false_alarm_samples + fa_mask.astype(jnp.int32),
             repairs=acc.repairs + out.repaired.astype(jnp.int32),
             nonfinite=nonfinite,
+            nees_sum=acc.nees_sum + nees,
+            nees_count=acc.nees_count + nees_ok.astype(jnp.int32),
+            nees_outliers=acc.nees_outliers + (nees > summary.NEES_OUTLIER).astype(jnp.int32),
+            nees_peak=jnp.maximum(acc.nees_peak, jnp.where(k >= k0, nees, 0.0)),
         )
         return (state, acc), None
 
@@ -814,6 +832,10 @@ def run_summaries(
         false_alarm_samples=izero,
         repairs=izero,
         nonfinite=izero,
+        nees_sum=zero,
+        nees_count=izero,
+        nees_outliers=izero,
+        nees_peak=zero,
     )
     carry0 = (_initial_state(B, dtype, config), acc0)
     (state, acc), _ = jax.lax.scan(jax.checkpoint(body, prevent_cse=False), carry0, xs)
@@ -848,4 +870,8 @@ def run_summaries(
         false_alarm_samples=acc.false_alarm_samples,
         repairs=acc.repairs,
         nonfinite=acc.nonfinite,
+        nees_sum=acc.nees_sum,
+        nees_count=acc.nees_count,
+        nees_outliers=acc.nees_outliers,
+        nees_peak=acc.nees_peak,
     )
