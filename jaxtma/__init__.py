@@ -6,15 +6,16 @@ pure JAX functions: simulate, filter, measure convergence, batch, tune, compare.
 
 Filters are values (:mod:`jaxtma.filters`: :class:`UKF`, :class:`EKF`, :class:`IMM`,
 :class:`Vmapped`) that the drivers receive (:func:`jaxtma.montecarlo.run`,
-:mod:`jaxtma.tune`, :mod:`jaxtma.paper`, :mod:`jaxtma.compare`); their tunable parameters are
-array leaves described by one schema per filter (:mod:`jaxtma.params`).
+:mod:`jaxtma.tune`, and the experiments of :mod:`jaxtma.experiments`, which the library never
+imports); their tunable parameters are array leaves described by one schema per filter
+(:mod:`jaxtma.params`).
 """
 
 from jaxtma import (
-    compare,
     consistency,
     crlb,
     detect,
+    experiments,
     families,
     filters,
     geometry,
@@ -22,13 +23,11 @@ from jaxtma import (
     metrics,
     models,
     montecarlo,
-    paper,
     params,
     scenario,
     stats,
     summary,
     tune,
-    tuning_study,
 )
 from jaxtma.crlb import Bound, posterior_crlb
 from jaxtma.filters import EKF, IMM, UKF, Estimates, StepInfo, Vmapped
@@ -72,12 +71,12 @@ __all__ = [
     "UKF",
     "Vmapped",
     "censored_percentile",
-    "compare",
     "consistency",
     "convergence",
     "crlb",
     "detect",
     "errors",
+    "experiments",
     "families",
     "filters",
     "geometry",
@@ -90,7 +89,6 @@ __all__ = [
     "metrics",
     "models",
     "montecarlo",
-    "paper",
     "params",
     "posterior_crlb",
     "read_log",
@@ -107,6 +105,5 @@ __all__ = [
     "summarise_bank",
     "summary",
     "tune",
-    "tuning_study",
     "write_track",
 ]

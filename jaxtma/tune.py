@@ -6,7 +6,7 @@ simulated trajectories from a scenario family, run through the *relaxed* filter
 already) -> soft convergence delays -> a scalar loss -> its gradient (forward or reverse mode)
 -> an optax ``GradientTransformation``. The filter is a value the functions receive
 (:mod:`jaxtma.filters`); the study that evaluates tuned settings on held-out runs is
-:mod:`jaxtma.tuning_study`.
+:mod:`jaxtma.experiments.tuning_study`.
 
 Choices made where the paper is silent:
 
@@ -816,7 +816,7 @@ def search(
     3. **Selection.** Every global starting cell and every refined point, with the reference,
        is run on ``selection_runs`` other trajectories; the lowest penalised mean delay wins.
        Nothing here sees a held-out evaluation set: report the winner on one
-       (:func:`jaxtma.tuning_study.evaluate`).
+       (:func:`jaxtma.experiments.tuning_study.evaluate`).
 
     Args:
         structures: filter values to search (their static fields are enumerated by listing

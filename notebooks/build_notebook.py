@@ -33,7 +33,8 @@ jax.config.update("jax_enable_x64", True)
 import matplotlib.pyplot as plt
 import numpy as np
 
-from jaxtma import families, metrics, scenario, tune, tuning_study
+from jaxtma import families, metrics, scenario, tune
+from jaxtma.experiments import tuning_study
 from jaxtma.filters import IMM, UKF, base
 
 SIZE = os.environ.get("JAXTMA_NB_SIZE", "medium")

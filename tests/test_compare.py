@@ -1,11 +1,12 @@
-"""The comparison experiment (jaxtma.compare): the paired verdict on hand-made delays, and a
+"""The comparison experiment (jaxtma.experiments.compare): the paired verdict on hand-made delays, and a
 tiny run of every filter kind."""
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import compare, families
+from jaxtma import families
+from jaxtma.experiments import compare
 from jaxtma.filters import EKF, IMM, UKF
 
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import paper
+from jaxtma.experiments import paper
 from jaxtma.filters import UKF
 from jaxtma.params import make_params
 

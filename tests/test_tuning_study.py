@@ -1,13 +1,14 @@
-"""Tests of jaxtma.tuning_study: structures, held-out evaluation, the clairvoyant bound, paired
-comparisons and ``jaxtma tune`` end to end (small sizes)."""
+"""Tests of jaxtma.experiments.tuning_study: structures, held-out evaluation, the clairvoyant
+bound, paired comparisons and ``jaxtma tune`` end to end (small sizes)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import families, tune, tuning_study
+from jaxtma import families, tune
 from jaxtma import montecarlo as mc
+from jaxtma.experiments import tuning_study
 from jaxtma.filters import IMM, UKF
 from jaxtma.params import make_params
 

@@ -27,7 +27,7 @@ CLAIRVOYANT_MARGIN = 2
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from jaxtma import compare
+    from jaxtma.experiments import compare
 
     parser.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per case (200)")
     parser.add_argument("--samples", type=int, default=600, help="run length (default 600)")
@@ -62,7 +62,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _validate(args):
-    from jaxtma import compare
+    from jaxtma.experiments import compare
 
     if not 2 <= args.runs <= 100000:
         raise ValueError(f"--runs = {args.runs} is out of range: allowed [2, 100000]")
@@ -148,7 +148,8 @@ def main(args) -> int:
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from jaxtma import compare, families, io
+    from jaxtma import families, io
+    from jaxtma.experiments import compare
 
     try:
         rows = _rows(filter_names, args, jnp.float64)

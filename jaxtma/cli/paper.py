@@ -156,7 +156,8 @@ def main(args) -> int:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from jaxtma import io, paper
+    from jaxtma import io
+    from jaxtma.experiments import paper
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     try:

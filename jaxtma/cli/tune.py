@@ -83,7 +83,8 @@ def main(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from jaxtma import io, tuning_study
+    from jaxtma import io
+    from jaxtma.experiments import tuning_study
 
     kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
     overrides = {} if args.eval_runs is None else {"eval_runs": args.eval_runs}
