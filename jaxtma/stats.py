@@ -1,4 +1,4 @@
-"""Statistics of Monte Carlo results: censored percentiles, bank summaries, paired comparisons.
+"""Statistics of Monte Carlo results: censored percentiles, per-member metrics, paired comparisons.
 
 Kept apart from the engine (:mod:`jaxtma.montecarlo`), which only produces per-trajectory
 summaries. Censoring: a run that has not converged by its last sample is right-censored; it
@@ -9,7 +9,9 @@ counts as ``+inf`` in percentiles, and a percentile that falls among censored ru
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from jaxtma import params as params_lib
@@ -18,6 +20,13 @@ from jaxtma import summary
 __all__ = [
     "QUANTITIES",
     "censored_percentile",
+    "Convergence",
+    "Delays",
+    "MemberMetrics",
+    "summary_metrics",
+    "member_metrics",
+    "bank_metrics",
+    "as_dict",
     "summarise_bank",
     "compare_summaries",
     "gap_closed",
@@ -69,11 +78,100 @@ def censored_percentile(samples, converged, q):
     return float(values[lo] + frac * (values[hi] - values[lo]))
 
 
-def _percentiles(samples, converged, prefix):
-    return {
-        f"{prefix}_{name}": censored_percentile(samples, converged, q)
-        for name, q in (("p10", 10), ("median", 50), ("p90", 90))
-    }
+class Convergence(NamedTuple):
+    """Convergence of one quantity over a member's runs (censored runs: ``+inf`` in percentiles,
+    a percentile among them ``None``; at their bound, ``T + 1``, in means).
+
+    Attributes:
+        fraction_converged: share of runs converged by their last sample.
+        sample_p10, sample_median, sample_p90: censored percentiles of the convergence sample.
+        sample_mean: mean convergence sample (a lower bound where runs are censored).
+        delay_p10, delay_median, delay_p90: the same of the delay (sample - ``k0``).
+        delay_mean: mean delay.
+        soft_mean: mean soft convergence sample (non-finite values left out).
+    """
+
+    fraction_converged: float | None = None
+    sample_p10: float | None = None
+    sample_median: float | None = None
+    sample_p90: float | None = None
+    sample_mean: float | None = None
+    delay_p10: float | None = None
+    delay_median: float | None = None
+    delay_p90: float | None = None
+    delay_mean: float | None = None
+    soft_mean: float | None = None
+
+
+class Delays(NamedTuple):
+    """Total-convergence delay (samples after ``k0``) over a subset of a member's runs.
+
+    Attributes:
+        n: runs in the subset.
+        mean: mean delay, censored runs at their bound (a lower bound); ``None`` if ``n == 0``.
+        mean_se: its standard error ``std / sqrt(n)``; ``None`` if ``n < 2``.
+        median, p90: censored percentiles (``None`` where they fall among censored runs).
+        p90_at_bound: numpy's 90th percentile with censored runs at their bound (always a number
+            where ``n > 0``: what a constraint can compare).
+        fraction_converged: share converged; ``None`` if ``n == 0``.
+    """
+
+    n: int = 0
+    mean: float | None = None
+    mean_se: float | None = None
+    median: float | None = None
+    p90: float | None = None
+    p90_at_bound: float | None = None
+    fraction_converged: float | None = None
+
+
+class MemberMetrics(NamedTuple):
+    """Hard metrics of one filter setting over its runs: the one set that the Monte Carlo
+    summary, the tuning objective, the study's evaluation and the comparison all read.
+
+    Every field defaults to ``None`` (unknown), so a field added here is optional for every
+    consumer until it reads it. Empty counts give ``None``, never ``0``: a false-alarm rate
+    without counted samples, a detected fraction without manoeuvring runs, a delay statistic
+    of an empty subset.
+
+    Attributes:
+        course, speed, elevation, total: :class:`Convergence` per quantity of :data:`QUANTITIES`.
+        delays, straight, maneuvering: :class:`Delays` of the total delay over all runs, the
+            straight runs and the manoeuvring ones.
+        position_rmse_mean, velocity_rmse_mean, mean_nis, gate_fraction: means over runs of
+            the per-trajectory values (m, m/s; non-finite values left out).
+        maneuvering_runs: runs whose target manoeuvres.
+        fraction_detected: detected among the manoeuvring runs.
+        detection_delay_median, detection_delay_p90: among the detected runs.
+        false_alarms, false_alarm_samples: totals (alarms on straight-motion samples, samples
+            counted).
+        false_alarm_rate: pooled, ``false_alarms / false_alarm_samples``.
+        repairs, runs_with_repairs: covariance repairs (total, runs with any).
+        nonfinite, runs_nonfinite: non-finite values (total, runs with any).
+    """
+
+    course: Convergence | None = None
+    speed: Convergence | None = None
+    elevation: Convergence | None = None
+    total: Convergence | None = None
+    delays: Delays | None = None
+    straight: Delays | None = None
+    maneuvering: Delays | None = None
+    position_rmse_mean: float | None = None
+    velocity_rmse_mean: float | None = None
+    mean_nis: float | None = None
+    gate_fraction: float | None = None
+    maneuvering_runs: int | None = None
+    fraction_detected: float | None = None
+    detection_delay_median: float | None = None
+    detection_delay_p90: float | None = None
+    false_alarms: int | None = None
+    false_alarm_samples: int | None = None
+    false_alarm_rate: float | None = None
+    repairs: int | None = None
+    runs_with_repairs: int | None = None
+    nonfinite: int | None = None
+    runs_nonfinite: int | None = None
 
 
 def _mean(x):
@@ -82,61 +180,118 @@ def _mean(x):
     return float(np.mean(x)) if x.size else None
 
 
+def _convergence(samples, converged, k0, soft) -> Convergence:
+    delay = samples - k0
+    pct = {
+        f"{prefix}_{name}": censored_percentile(values, converged, q)
+        for prefix, values in (("sample", samples), ("delay", delay))
+        for name, q in (("p10", 10), ("median", 50), ("p90", 90))
+    }
+    return Convergence(
+        fraction_converged=float(np.mean(converged)),
+        sample_mean=float(np.mean(samples.astype(float))),
+        delay_mean=float(np.mean(delay.astype(float))),
+        soft_mean=_mean(soft),
+        **pct,
+    )
+
+
+def _delays(delay, converged) -> Delays:
+    n = delay.size
+    if n == 0:
+        return Delays(n=0)
+    return Delays(
+        n=int(n),
+        mean=float(delay.mean()),
+        mean_se=float(delay.std(ddof=1) / math.sqrt(n)) if n > 1 else None,
+        median=censored_percentile(delay, converged, 50.0),
+        p90=censored_percentile(delay, converged, 90.0),
+        p90_at_bound=float(np.percentile(delay, 90)),
+        fraction_converged=float(converged.mean()),
+    )
+
+
+def summary_metrics(s: summary.TrajectorySummary, maneuvering) -> MemberMetrics:
+    """:class:`MemberMetrics` of one setting's runs.
+
+    Args:
+        s: :class:`jaxtma.summary.TrajectorySummary` with leaves ``(N, ...)`` (numpy or JAX).
+        maneuvering: ``(N,)`` bool, the run's target manoeuvres.
+
+    Returns:
+        :class:`MemberMetrics` (Python floats, ints and ``None``).
+    """
+    s = summary.TrajectorySummary(*(np.asarray(v) for v in s))
+    man = np.asarray(maneuvering, bool)
+    quantities = {
+        name: _convergence(
+            s.convergence_sample[:, qi], s.converged[:, qi], s.k0, s.soft_convergence[:, qi]
+        )
+        for qi, name in enumerate(QUANTITIES)
+    }
+    delay = (s.convergence_sample[:, 3] - s.k0).astype(float)
+    conv = s.converged[:, 3].astype(bool)
+    detected = s.detected.astype(bool) & man
+    delays = s.detection_delay[detected]
+    fa = int(np.sum(s.false_alarms))
+    fa_n = int(np.sum(s.false_alarm_samples))
+    return MemberMetrics(
+        **quantities,
+        delays=_delays(delay, conv),
+        straight=_delays(delay[~man], conv[~man]),
+        maneuvering=_delays(delay[man], conv[man]),
+        position_rmse_mean=_mean(s.position_rmse),
+        velocity_rmse_mean=_mean(s.velocity_rmse),
+        mean_nis=_mean(s.mean_nis),
+        gate_fraction=_mean(s.gate_fraction),
+        maneuvering_runs=int(man.sum()),
+        fraction_detected=float(detected.sum() / man.sum()) if man.any() else None,
+        detection_delay_median=float(np.median(delays)) if delays.size else None,
+        detection_delay_p90=float(np.percentile(delays, 90)) if delays.size else None,
+        false_alarms=fa,
+        false_alarm_samples=fa_n,
+        false_alarm_rate=fa / fa_n if fa_n else None,
+        repairs=int(np.sum(s.repairs)),
+        runs_with_repairs=int(np.sum(s.repairs > 0)),
+        nonfinite=int(np.sum(s.nonfinite)),
+        runs_nonfinite=int(np.sum(s.nonfinite > 0)),
+    )
+
+
+def member_metrics(result, member: int) -> MemberMetrics:
+    """:class:`MemberMetrics` of bank member ``member`` of a
+    :class:`jaxtma.montecarlo.BankResult` (:func:`summary_metrics` of its runs)."""
+    one = jax.tree_util.tree_map(lambda v: np.asarray(v)[member], result.summary)
+    return summary_metrics(one, result.maneuvering)
+
+
+def bank_metrics(result) -> list[MemberMetrics]:
+    """:func:`member_metrics` of every member of a :class:`jaxtma.montecarlo.BankResult`."""
+    return [member_metrics(result, f) for f in range(params_lib.bank_size(result.bank))]
+
+
+def as_dict(value):
+    """A NamedTuple (nested ones too) as plain dicts, JSON-ready where its leaves are."""
+    if isinstance(value, tuple) and hasattr(value, "_asdict"):
+        return {k: as_dict(v) for k, v in value._asdict().items()}
+    return value
+
+
 def summarise_bank(result) -> list[dict]:
-    """Statistics per bank member (JSON-ready: floats, ints, ``None``).
+    """Statistics per bank member, JSON-ready (floats, ints, ``None``): what ``jaxtma mc``
+    prints and writes.
 
     Args:
         result: a :class:`jaxtma.montecarlo.BankResult`.
 
-    Per member: ``params`` (user units) and, for each quantity ``q`` of :data:`QUANTITIES`,
-    ``q`` -> ``{sample_p10, sample_median, sample_p90, delay_p10, delay_median, delay_p90,
-    fraction_converged, soft_mean}`` (censored runs as +inf: a percentile among them is
-    ``None``; delay = sample - k0); ``position_rmse_mean`` (m), ``velocity_rmse_mean`` (m/s),
-    ``mean_nis`` (means over trajectories of the per-trajectory values, non-finite values
-    left out), ``gate_fraction``; ``maneuvering_runs``, ``fraction_detected`` (among
-    manoeuvring runs, ``None`` if none), ``detection_delay_median``/``_p90`` (among detected
-    runs); ``false_alarm_rate`` (pooled: sum of alarms / sum of counted samples);
-    ``repairs`` (total), ``runs_with_repairs``; ``nonfinite`` (total count), ``runs_nonfinite``.
+    Returns:
+        Per member, ``params`` (user units) and the fields of its :class:`MemberMetrics`
+        (:func:`member_metrics`), nested NamedTuples as dicts.
     """
-    s = result.summary
-    man = np.asarray(result.maneuvering, bool)
-    out = []
-    F = params_lib.bank_size(result.bank)
-    for f in range(F):
-        entry: dict = {"params": params_lib.to_user(result.filter.schema, result.bank, f)}
-        samples = np.asarray(s.convergence_sample[f])
-        conv = np.asarray(s.converged[f])
-        k0 = np.asarray(s.k0[f])
-        soft = np.asarray(s.soft_convergence[f])
-        for qi, name in enumerate(QUANTITIES):
-            d = {"fraction_converged": float(np.mean(conv[:, qi]))}
-            d.update(_percentiles(samples[:, qi], conv[:, qi], "sample"))
-            d.update(_percentiles(samples[:, qi] - k0, conv[:, qi], "delay"))
-            d["soft_mean"] = _mean(soft[:, qi])
-            entry[name] = d
-        detected = np.asarray(s.detected[f]) & man
-        delays = np.asarray(s.detection_delay[f])[detected]
-        fa = int(np.sum(s.false_alarms[f]))
-        fa_n = int(np.sum(s.false_alarm_samples[f]))
-        entry.update(
-            position_rmse_mean=_mean(s.position_rmse[f]),
-            velocity_rmse_mean=_mean(s.velocity_rmse[f]),
-            mean_nis=_mean(s.mean_nis[f]),
-            gate_fraction=_mean(s.gate_fraction[f]),
-            maneuvering_runs=int(man.sum()),
-            fraction_detected=float(detected.sum() / man.sum()) if man.any() else None,
-            detection_delay_median=float(np.median(delays)) if delays.size else None,
-            detection_delay_p90=float(np.percentile(delays, 90)) if delays.size else None,
-            false_alarms=fa,
-            false_alarm_samples=fa_n,
-            false_alarm_rate=fa / fa_n if fa_n else None,
-            repairs=int(np.sum(s.repairs[f])),
-            runs_with_repairs=int(np.sum(np.asarray(s.repairs[f]) > 0)),
-            nonfinite=int(np.sum(s.nonfinite[f])),
-            runs_nonfinite=int(np.sum(np.asarray(s.nonfinite[f]) > 0)),
-        )
-        out.append(entry)
-    return out
+    return [
+        {"params": params_lib.to_user(result.filter.schema, result.bank, f), **as_dict(m)}
+        for f, m in enumerate(bank_metrics(result))
+    ]
 
 
 _DISCRETE = (

@@ -70,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxtma import metrics, montecarlo
+from jaxtma import metrics, montecarlo, stats
 from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
 from jaxtma.params import Field, Schema
@@ -86,7 +86,6 @@ __all__ = [
     "batch_summaries",
     "make_loss",
     "value_and_grad",
-    "measure_gradient_cost",
     "default_optimizer",
     "optimise",
     "multistart",
@@ -94,11 +93,10 @@ __all__ = [
     "search_axes",
     "sobol_points",
     "search_coordinates",
-    "global_local",
     "Constraints",
     "DEFAULT_CONSTRAINTS",
-    "hard_metrics",
     "objective",
+    "constrained_figures",
     "Candidate",
     "SearchResult",
     "search",
@@ -338,30 +336,6 @@ def value_and_grad(loss, mode: str = "forward"):
         return value, grad
 
     return vg
-
-
-def _time(fn, *args, repeats=3):
-    jax.block_until_ready(fn(*args))  # compile
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
-def measure_gradient_cost(loss, theta, args, modes=MODES, repeats=3) -> dict:
-    """Wall time (best of ``repeats``, after compiling) of the loss and of its gradient.
-
-    Returns:
-        ``{"forward_pass_s": t, "<mode>_s": t_mode, "<mode>_ratio": t_mode / t}``.
-    """
-    out = {"forward_pass_s": _time(jax.jit(loss), theta, *args, repeats=repeats)}
-    for m in modes:
-        t = _time(jax.jit(value_and_grad(loss, m)), theta, *args, repeats=repeats)
-        out[f"{m}_s"] = t
-        out[f"{m}_ratio"] = t / out["forward_pass_s"]
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -655,37 +629,6 @@ def search_coordinates(axes, values) -> np.ndarray:
     )
 
 
-def global_local(score, refine, points, *, top: int = 3):
-    """The generic two-stage search: score a space-filling design, refine the best points.
-
-    Args:
-        score: ``(n, d) user values -> (n,)`` objective to minimise (the hard metric of a
-            filter bank, or any vectorised function).
-        refine: ``(d,) user values -> (d,) user values``, a local optimiser started there
-            (multi-start gradient descent).
-        points: ``(n, d)`` the global design (e.g. :func:`sobol_points`).
-        top: how many of the best points to refine.
-
-    Returns:
-        ``(best (d,), table)``: the best of the refined and global points by ``score``, and
-        a dict with the global scores, the refined points and their scores.
-    """
-    points = np.asarray(points, float)
-    scores = np.asarray(score(points), float)
-    order = np.argsort(scores)[: max(1, int(top))]
-    refined = np.stack([np.asarray(refine(points[i]), float) for i in order])
-    refined_scores = np.asarray(score(refined), float)
-    everything = np.concatenate([points[order], refined])
-    all_scores = np.concatenate([scores[order], refined_scores])
-    best = everything[int(np.argmin(all_scores))]
-    return best, {
-        "global_scores": scores,
-        "starts": points[order],
-        "refined": refined,
-        "refined_scores": refined_scores,
-    }
-
-
 class Constraints(NamedTuple):
     """What a tuned setting must respect, judged with the hard metric on the same runs as a
     reference setting (the paper's defaults).
@@ -704,31 +647,39 @@ class Constraints(NamedTuple):
     penalty: float = 1000.0
 
 
-def hard_metrics(result, member: int) -> dict:
-    """Mean delay, straight-target p90, false-alarm rate and more of one bank member of a
-    :class:`jaxtma.montecarlo.BankResult` (censored runs count at their bound)."""
-    s = result.summary
-    man = np.asarray(result.maneuvering, bool)
-    delay = (s.convergence_sample[member, :, 3] - s.k0[member]).astype(float)
-    fa_n = int(np.sum(s.false_alarm_samples[member]))
-    straight = delay[~man]
+def objective(
+    metrics: stats.MemberMetrics, reference: stats.MemberMetrics, constraints: Constraints
+) -> float:
+    """Mean delay plus exact penalties for violated constraints (and for non-finite runs).
+
+    Args:
+        metrics, reference: :class:`jaxtma.stats.MemberMetrics` of the setting and of the
+            reference on the same runs (:func:`jaxtma.stats.member_metrics`); the straight
+            runs' p90 counts censored runs at their bound. A false-alarm rate without counted
+            samples (``None``) has nothing to exceed, nor has a p90 without straight runs.
+        constraints: :class:`Constraints`.
+    """
+    excess_fa = max(0.0, (metrics.false_alarm_rate or 0.0) - constraints.false_alarm_rate)
+    p90_ref = max(reference.straight.p90_at_bound or 0.0, 1.0)
+    p90 = metrics.straight.p90_at_bound or 0.0
+    excess_p90 = max(0.0, p90 / p90_ref - constraints.straight_p90_ratio)
+    bad = 1.0 if metrics.nonfinite else 0.0
+    return metrics.delays.mean + constraints.penalty * (100.0 * excess_fa + excess_p90 + bad)
+
+
+def constrained_figures(metrics: stats.MemberMetrics) -> dict:
+    """The figures of a :class:`jaxtma.stats.MemberMetrics` that :func:`objective` weighs,
+    JSON-ready: ``mean`` (total delay, censored runs at their bound), ``maneuvering_mean``,
+    ``straight_p90`` (censored runs at their bound), ``false_alarm_rate``, ``converged``
+    (fraction, total), ``nonfinite``; ``None`` where a count is empty."""
     return {
-        "mean": float(delay.mean()),
-        "maneuvering_mean": float(delay[man].mean()) if man.any() else None,
-        "straight_p90": float(np.percentile(straight, 90)) if straight.size else 0.0,
-        "false_alarm_rate": float(np.sum(s.false_alarms[member]) / fa_n) if fa_n else 0.0,
-        "converged": float(np.mean(s.converged[member, :, 3])),
-        "nonfinite": int(np.sum(s.nonfinite[member])),
+        "mean": metrics.delays.mean,
+        "maneuvering_mean": metrics.maneuvering.mean,
+        "straight_p90": metrics.straight.p90_at_bound,
+        "false_alarm_rate": metrics.false_alarm_rate,
+        "converged": metrics.total.fraction_converged,
+        "nonfinite": metrics.nonfinite,
     }
-
-
-def objective(metrics: dict, reference: dict, constraints: Constraints) -> float:
-    """Mean delay plus exact penalties for violated constraints (and for non-finite runs)."""
-    excess_fa = max(0.0, metrics["false_alarm_rate"] - constraints.false_alarm_rate)
-    p90_ref = max(reference["straight_p90"], 1.0)
-    excess_p90 = max(0.0, metrics["straight_p90"] / p90_ref - constraints.straight_p90_ratio)
-    bad = 1.0 if metrics["nonfinite"] else 0.0
-    return metrics["mean"] + constraints.penalty * (100.0 * excess_fa + excess_p90 + bad)
 
 
 class Candidate(NamedTuple):
@@ -738,14 +689,14 @@ class Candidate(NamedTuple):
         filter: the filter value (static structure).
         params: its parameters.
         stage: ``"global"`` or ``"refined"``.
-        selection: :func:`hard_metrics` on the selection set.
+        selection: :class:`jaxtma.stats.MemberMetrics` on the selection set.
         objective: :func:`objective` on the selection set.
     """
 
     filter: Any
     params: Any
     stage: str
-    selection: dict
+    selection: stats.MemberMetrics
     objective: float
 
 
@@ -757,7 +708,7 @@ class SearchResult(NamedTuple):
         candidates: every finalist, sorted by selection objective.
         reference: the reference's selection metrics.
         landscape: per structure, the global design ``{"filter", "axes", "points" (n, d),
-            "metrics": [dict], "objective" (n,)}`` (for plots).
+            "metrics": [MemberMetrics], "objective" (n,)}`` (for plots).
         refinements: :class:`TuneResult` per refined start.
         cost: trajectory-steps per stage (gradients at their measured cost).
         grid_equivalent: trajectory-steps a plain grid over the same ranges would need to
@@ -767,7 +718,7 @@ class SearchResult(NamedTuple):
 
     best: Candidate
     candidates: list
-    reference: dict
+    reference: stats.MemberMetrics
     landscape: list
     refinements: list
     cost: dict
@@ -870,7 +821,7 @@ def search(
     ref_run = montecarlo.run(gkey, family, reference[0].with_gate("hard"), reference[1],
                              num_samples, global_runs, block_size=min(global_runs, selection_runs),
                              progress=False)  # fmt: skip
-    ref_global = hard_metrics(ref_run, 0)
+    ref_global = stats.member_metrics(ref_run, 0)
     landscape, starts_by_structure = [], []
     for s_i, filt in enumerate(structures):
         axes = search_axes(filt, ranges=ranges)
@@ -880,7 +831,7 @@ def search(
         res = montecarlo.run(gkey, family, filt.with_gate("hard"), bank, num_samples,
                              global_runs, progress=progress)  # fmt: skip
         cost["global"] += float(len(members) * global_runs * num_samples)
-        mets = [hard_metrics(res, f) for f in range(len(members))]
+        mets = stats.bank_metrics(res)
         obj = np.array([objective(m, ref_global, constraints) for m in mets])
         landscape.append(
             {"filter": filt, "axes": axes, "points": pts, "metrics": mets, "objective": obj}
@@ -909,7 +860,7 @@ def search(
     t0 = time.perf_counter()
     skey = jax.random.fold_in(key, SELECTION_SALT)
     block = min(global_runs, selection_runs)  # the reference's global compilation serves
-    ref_sel = hard_metrics(
+    ref_sel = stats.member_metrics(
         montecarlo.run(skey, family, reference[0].with_gate("hard"), reference[1], num_samples,
                        selection_runs, block_size=block, progress=False), 0,
     )  # fmt: skip
@@ -923,7 +874,7 @@ def search(
                              selection_runs, block_size=block, progress=progress)  # fmt: skip
         cost["selection"] += float(len(idx) * selection_runs * num_samples)
         for f, i in enumerate(idx):
-            metrics[i] = hard_metrics(res, f)
+            metrics[i] = stats.member_metrics(res, f)
     candidates = sorted(
         (
             Candidate(filt, p, stage, metrics[i], objective(metrics[i], ref_sel, constraints))

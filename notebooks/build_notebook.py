@@ -65,7 +65,7 @@ statistic of signed normalised innovations) and the IMM, each over its full rang
 res = tune.search(structures, family, num_samples=T, progress=False, **cfg)
 for c in res.candidates[:6]:
     print(f"{c.filter.kind} {getattr(c.filter, 'statistic', '-'):6s} {c.stage:8s} "
-          f"selection mean delay {c.selection['mean']:6.1f}  objective {c.objective:7.1f}")
+          f"selection mean delay {c.selection.delays.mean:6.1f}  objective {c.objective:7.1f}")
 print("cost (trajectory-steps):", {k: f"{v:.3g}" for k, v in res.cost.items()},
       f"; a plain grid at the winner's resolution: {res.grid_equivalent:.3g}")""",
     ),
@@ -76,7 +76,7 @@ print("cost (trajectory-steps):", {k: f"{v:.3g}" for k, v in res.cost.items()},
 for ax, lands in zip(axes, res.landscape[:2]):
     names = [a.key for a in lands["axes"]]
     i, j = names.index("fudge"), names.index("threshold")
-    mean = np.array([m["mean"] for m in lands["metrics"]])
+    mean = np.array([m.delays.mean for m in lands["metrics"]])
     feasible = lands["objective"] <= mean + 1e-9  # no constraint penalty
     sc = ax.scatter(lands["points"][feasible, i], lands["points"][feasible, j],
                     c=mean[feasible], cmap="viridis_r", s=28,
@@ -100,7 +100,7 @@ for ax, lands in zip(axes, res.landscape[:2]):
 names = [a.key for a in lands["axes"]]
 i, j = names.index("rate_up"), names.index("sigma_w_high")
 fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
-mean = np.array([m["mean"] for m in lands["metrics"]])
+mean = np.array([m.delays.mean for m in lands["metrics"]])
 feasible = lands["objective"] <= mean + 1e-9
 sc = ax.scatter(lands["points"][feasible, i], lands["points"][feasible, j], c=mean[feasible],
                 cmap="viridis_r", s=28, norm=plt.matplotlib.colors.LogNorm())

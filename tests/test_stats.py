@@ -95,6 +95,36 @@ def test_summarise_bank_censoring_and_pooling():
     json.dumps(st, allow_nan=False)
 
 
+def test_member_metrics_delays_by_motion_and_empty_counts():
+    result = _hand_result()
+    m = stats.member_metrics(result, 0)
+    # Total delays 12-3, 25-3, 601-300, 601-300 = 9, 22, 301, 301 (the last two censored).
+    assert m.delays.n == 4 and m.delays.mean == pytest.approx(158.25)
+    assert m.delays.mean_se == pytest.approx(np.std([9, 22, 301, 301], ddof=1) / 2.0)
+    assert m.total.delay_mean == m.delays.mean and m.total.sample_mean == pytest.approx(309.75)
+    assert m.straight == stats.Delays(
+        n=2, mean=15.5, mean_se=pytest.approx(6.5), median=15.5, p90=pytest.approx(20.7),
+        p90_at_bound=pytest.approx(20.7), fraction_converged=1.0,
+    )  # fmt: skip
+    man = m.maneuvering
+    assert man.n == 2 and man.mean == 301.0 and man.fraction_converged == 0.0
+    assert man.median is None and man.p90 is None and man.p90_at_bound == 301.0
+    # Empty counts are None, never 0: no counted samples, no manoeuvring or detected runs.
+    s = result.summary._replace(
+        false_alarm_samples=np.zeros((1, 4), np.int32), detected=np.zeros((1, 4), bool)
+    )
+    empty = stats.member_metrics(result._replace(summary=s, maneuvering=np.zeros(4, bool)), 0)
+    assert empty.false_alarm_rate is None and empty.fraction_detected is None
+    assert empty.detection_delay_median is None and empty.detection_delay_p90 is None
+    assert empty.maneuvering == stats.Delays(n=0) and empty.straight.n == 4
+    assert empty.maneuvering_runs == 0 and empty.false_alarms == 3
+    # summarise_bank is the same metrics as JSON, with the member's parameters.
+    (st,) = stats.summarise_bank(result)
+    assert {k: v for k, v in st.items() if k != "params"} == stats.as_dict(m)
+    assert st["straight"]["p90_at_bound"] == pytest.approx(20.7)
+    assert stats.bank_metrics(result) == [m]
+
+
 def test_compare_summaries_counts_gate_and_discrete_differences():
     a = _hand_result().summary
     b = a._replace(

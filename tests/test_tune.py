@@ -9,7 +9,7 @@ import numpy as np
 import optax
 import pytest
 
-from jaxtma import families, montecarlo, tune
+from jaxtma import families, montecarlo, stats, tune
 from jaxtma.filters import EKF, IMM, UKF, Vmapped
 from jaxtma.params import IMM_SCHEMA, UKF_SCHEMA, make_params
 
@@ -189,41 +189,10 @@ def test_loss_kinds_and_float32_smoke():
 # ------------------------------------------------------------------------- the global search
 
 
-def _landscape(u, y):
-    """Multimodal: a broad shallow basin at x = 1 (u = log10 x = 0), the global minimum two and a
-    half decades away in a narrow one (u = 2.5), a gentle bowl in y."""
-    return -0.5 * jnp.exp(-(u**2) / 0.5) - 1.0 * jnp.exp(-((u - 2.5) ** 2) / 0.1) + 0.05 * y**2
-
-
-def _descend(start, steps=300):
-    """Plain optax (Adam) on the landscape in search coordinates (log10 x, y)."""
-    grad = jax.jit(jax.grad(lambda z: _landscape(z[0], z[1])))
-    tx = optax.adam(0.02)
-    z = jnp.asarray(start, jnp.float64)
-    state = tx.init(z)
-    for _ in range(steps):
-        upd, state = tx.update(grad(z), state, z)
-        z = optax.apply_updates(z, upd)
-    return np.asarray(z)
-
-
-def test_search_recovers_a_global_optimum_two_decades_away():
+def test_search_coordinates_are_log10_on_log_axes():
     axes = (tune.Axis("x", 1e-3, 1e3, True), tune.Axis("y", -1.0, 1.0, False))
-
-    def score(values):
-        z = tune.search_coordinates(axes, values)
-        return np.asarray(_landscape(jnp.asarray(z[:, 0]), jnp.asarray(z[:, 1])))
-
-    def refine(value):
-        z = _descend(tune.search_coordinates(axes, value[None])[0])
-        return np.array([10.0 ** z[0], z[1]])
-
-    best, table = tune.global_local(score, refine, tune.sobol_points(axes, 64, seed=1), top=3)
-    assert abs(math.log10(best[0]) - 2.5) < 0.02 and abs(best[1]) < 0.05
-    assert table["global_scores"].shape == (64,)
-    # Plain optax from the start x = 1 (two and a half decades away) stays in its basin.
-    local = _descend([0.0, 0.3])
-    assert abs(local[0]) < 0.3 and float(_landscape(*local)) > -0.6
+    z = tune.search_coordinates(axes, np.array([[1e-3, -1.0], [100.0, 0.25]]))
+    np.testing.assert_allclose(z, [[-3.0, -1.0], [2.0, 0.25]], rtol=1e-12)
 
 
 def test_sobol_points_cover_log_axes():
@@ -237,7 +206,7 @@ def test_sobol_points_cover_log_axes():
     assert np.all((pts[:, 1] >= 0.1) & (pts[:, 1] <= 0.5))
 
 
-def test_search_axes_and_objective():
+def test_search_axes():
     axes = tune.search_axes(UKF(statistic="ewma"))
     assert [a.key for a in axes] == list(UKF(statistic="ewma").search_names)
     assert [a.key for a in tune.search_axes(Vmapped(EKF()))] == ["fudge", "threshold", "sigma_w"]
@@ -249,13 +218,29 @@ def test_search_axes_and_objective():
     assert [a.key for a in tune.search_axes(IMM())][2] == "rate_up"
     with pytest.raises(ValueError, match="fudge"):
         tune.search_axes(UKF(), ranges={"fudge": (0.5, 10.0)})
-    ref = {"mean": 40.0, "straight_p90": 28.0, "false_alarm_rate": 0.005, "nonfinite": 0}
+
+
+def _metrics(mean, straight_p90, false_alarm_rate, nonfinite=0):
+    return stats.MemberMetrics(
+        delays=stats.Delays(n=10, mean=mean),
+        straight=stats.Delays(n=5, p90_at_bound=straight_p90),
+        false_alarm_rate=false_alarm_rate,
+        nonfinite=nonfinite,
+    )
+
+
+def test_objective_penalties_closed_forms():
+    ref = _metrics(40.0, 28.0, 0.005)
     c = tune.Constraints()
-    ok = {"mean": 30.0, "straight_p90": 29.0, "false_alarm_rate": 0.009, "nonfinite": 0}
-    assert tune.objective(ok, ref, c) == 30.0  # 29 / 28 = 1.036 < 1.05
-    wander = dict(ok, straight_p90=31.0)
-    alarms = dict(ok, false_alarm_rate=0.02)
-    assert tune.objective(wander, ref, c) > 60.0 and tune.objective(alarms, ref, c) > 1000.0
+    assert tune.objective(_metrics(30.0, 29.0, 0.009), ref, c) == 30.0  # 29 / 28 < 1.05
+    # p90 31 / 28 = 1.107: 1000 * (1.107 - 1.05); false alarms 0.02: 1000 * 100 * 0.01.
+    assert tune.objective(_metrics(30.0, 31.0, 0.009), ref, c) == pytest.approx(
+        30.0 + 1000.0 * (31.0 / 28.0 - 1.05)
+    )
+    assert tune.objective(_metrics(30.0, 29.0, 0.02), ref, c) == pytest.approx(1030.0)
+    assert tune.objective(_metrics(30.0, 29.0, 0.009, nonfinite=3), ref, c) == 1030.0
+    # Empty counts are None: no counted samples, no straight runs -> nothing to exceed.
+    assert tune.objective(_metrics(30.0, None, None), _metrics(40.0, None, None), c) == 30.0
 
 
 def test_ewma_parameters_gradients_match_central_differences():

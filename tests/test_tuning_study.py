@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import families, tune
+from jaxtma import families, stats
 from jaxtma import montecarlo as mc
 from jaxtma.experiments import tuning_study
 from jaxtma.filters import IMM, UKF
@@ -14,7 +14,6 @@ from jaxtma.params import make_params
 
 T = 48
 FAMILY = families.mixed(0.5, T)
-SMOOTH = tune.LossSettings(temperature_scale=10.0, gate_temperature=3.0, horizon=None)
 
 
 def test_structures_enumerate_the_static_choices():
@@ -51,9 +50,9 @@ def test_evaluation_clairvoyant_and_gap_closed():
     )  # fmt: skip
     assert cf.gate_source == "truth" and len(cells) == 4 and steps == 4 * 8 * T
     assert min(c[3] for c in cells) == pytest.approx(
-        tune.hard_metrics(mc.run(jax.random.PRNGKey(2), FAMILY, cf, cp, T, 8, progress=False), 0)[
-            "mean"
-        ]
+        stats.member_metrics(
+            mc.run(jax.random.PRNGKey(2), FAMILY, cf, cp, T, 8, progress=False), 0
+        ).delays.mean
     )
     ev2 = tuning_study.evaluate(jax.random.PRNGKey(2), FAMILY,
                                 {**settings, "clairvoyant": (cf, cp)}, num_runs=8,

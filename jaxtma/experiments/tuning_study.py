@@ -104,7 +104,7 @@ def clairvoyant_bound(
         bank = params_lib.make_bank(filt, {"fudge": list(fudges), "sigma_w": list(sigma_ws)})
         res = montecarlo.run(key, family, filt, bank, num_samples, num_runs, progress=progress)
         for f in range(params_lib.bank_size(bank)):
-            mean = tune.hard_metrics(res, f)["mean"]
+            mean = stats.member_metrics(res, f).delays.mean
             user = params_lib.to_user(filt.schema, bank, f)
             table.append((int(m), user["fudge"], user["sigma_w"], mean))
             if best is None or mean < best[0]:
@@ -124,19 +124,20 @@ def _bootstrap_se(values, converged, q, rng, n=200):
     return float(np.std(out)) if len(out) > 1 else None
 
 
-def _stats(delay, converged, rng):
-    n = len(delay)
-    if n == 0:
+def _stats(d: stats.Delays, delay, converged, rng):
+    """The table's figures of a :class:`jaxtma.stats.Delays`, with bootstrap standard errors
+    of its percentiles from the runs' ``delay`` and ``converged``."""
+    if d.n == 0:
         return {"n": 0}
     return {
-        "n": int(n),
-        "mean": float(delay.mean()),
-        "mean_se": float(delay.std(ddof=1) / math.sqrt(n)) if n > 1 else None,
-        "median": stats.censored_percentile(delay, converged, 50.0),
+        "n": d.n,
+        "mean": d.mean,
+        "mean_se": d.mean_se,
+        "median": d.median,
         "median_se": _bootstrap_se(delay, converged, 0.5, rng),
-        "p90": stats.censored_percentile(delay, converged, 90.0),
+        "p90": d.p90,
         "p90_se": _bootstrap_se(delay, converged, 0.9, rng),
-        "fraction_converged": float(converged.mean()),
+        "fraction_converged": d.fraction_converged,
     }
 
 
@@ -161,10 +162,11 @@ def evaluate(
 
     Returns:
         ``{label: {"all"|"straight"|"maneuvering": stats, "false_alarm_rate",
-        "fraction_detected", "detection_delay_median", "delays", "converged",
-        "maneuvering_mask", "filter", "params"}}``; stats hold n, mean, mean_se, median(_se),
-        p90(_se), fraction_converged (delays in samples; censored runs at their bound in the
-        mean).
+        "fraction_detected", "detection_delay_median", "nonfinite", "metrics", "delays",
+        "converged", "maneuvering_mask", "filter", "params"}}``; stats hold n, mean, mean_se,
+        median(_se), p90(_se), fraction_converged (delays in samples; censored runs at their
+        bound in the mean), from ``metrics``, the setting's
+        :class:`jaxtma.stats.MemberMetrics` (``None`` where a count is empty).
     """
     groups: dict = {}
     for label, (filt, p) in settings.items():
@@ -179,22 +181,20 @@ def evaluate(
     out = {}
     for label in settings:
         filt, p, res, f = results[label]
+        m = stats.member_metrics(res, f)
         s, man = res.summary, np.asarray(res.maneuvering, bool)
         delay = (s.convergence_sample[f, :, 3] - s.k0[f]).astype(float)
         conv = np.asarray(s.converged[f, :, 3], bool)
         rng = np.random.default_rng(0)
-        det = np.asarray(s.detected[f], bool) & man
-        fa_n = int(np.sum(s.false_alarm_samples[f]))
         out[label] = {
-            "all": _stats(delay, conv, rng),
-            "straight": _stats(delay[~man], conv[~man], rng),
-            "maneuvering": _stats(delay[man], conv[man], rng),
-            "false_alarm_rate": float(np.sum(s.false_alarms[f]) / fa_n) if fa_n else None,
-            "fraction_detected": float(det.sum() / man.sum()) if man.any() else None,
-            "detection_delay_median": (
-                float(np.median(s.detection_delay[f][det])) if det.any() else None
-            ),
-            "nonfinite": int(np.sum(s.nonfinite[f])),
+            "all": _stats(m.delays, delay, conv, rng),
+            "straight": _stats(m.straight, delay[~man], conv[~man], rng),
+            "maneuvering": _stats(m.maneuvering, delay[man], conv[man], rng),
+            "false_alarm_rate": m.false_alarm_rate,
+            "fraction_detected": m.fraction_detected,
+            "detection_delay_median": m.detection_delay_median,
+            "nonfinite": m.nonfinite,
+            "metrics": m,
             "delays": delay.tolist(),
             "converged": conv.tolist(),
             "maneuvering_mask": man.tolist(),
@@ -394,7 +394,7 @@ def search_study(
     seconds = time.perf_counter() - t0
 
     def lean(e):
-        drop = ("delays", "converged", "maneuvering_mask", "filter")
+        drop = ("delays", "converged", "maneuvering_mask", "filter", "metrics")
         out = {k: v for k, v in e.items() if k not in drop}
         out["filter"] = e["filter"].kind
         out["config"] = dict(getattr(e["filter"], "filter", e["filter"])._asdict())
@@ -418,14 +418,16 @@ def search_study(
                 "best": {"filter": r.best.filter.kind,
                          "config": dict(r.best.filter._asdict()),
                          "params": params_lib.to_user(r.best.filter.schema, r.best.params),
-                         "selection": r.best.selection, "objective": r.best.objective},
-                "reference_selection": r.reference,
+                         "selection": tune.constrained_figures(r.best.selection),
+                         "objective": r.best.objective},
+                "reference_selection": tune.constrained_figures(r.reference),
                 "cost": r.cost,
                 "grid_equivalent": r.grid_equivalent,
                 "seconds": r.seconds,
                 "candidates": [
                     {"config": dict(c.filter._asdict()), "stage": c.stage,
-                     "objective": c.objective, "selection": c.selection}
+                     "objective": c.objective,
+                     "selection": tune.constrained_figures(c.selection)}
                     for c in r.candidates
                 ],
             }
