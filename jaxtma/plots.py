@@ -23,6 +23,7 @@ __all__ = [
     "consistency_figure",
     "rmse_bound_figure",
     "gate_figure",
+    "comparison_figures",
     "save",
 ]
 
@@ -224,6 +225,39 @@ def gate_figure(mean_gates, title: str = "", path=None):
     if path is not None:
         _write(fig, path, 120)
     return fig
+
+
+def comparison_figures(comparison, out_dir) -> list:
+    """The figures of a :class:`jaxtma.experiments.compare.Comparison`, written into ``out_dir``
+    (created if missing; files replaced): per case ``rmse_bound_<case>.png`` (every row's RMSE
+    against ``sqrt`` of the bound), per row of the matched case
+    ``consistency_matched_<row>.png``, and for scenario 2 ``gate_scenario2.png``.
+
+    Returns:
+        The paths written.
+    """
+    from pathlib import Path
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, case in comparison.cases.items():
+        path = out / f"rmse_bound_{name}.png"
+        rmse = {n: (r.position_rmse, r.velocity_rmse) for n, r in case.rows.items()}
+        rmse_bound_figure(rmse, case.bound, f"{case.label}: RMSE vs sqrt(PCRLB)", path)
+        paths.append(path)
+        if name == "matched":
+            for n, r in case.rows.items():
+                path = out / f"consistency_{name}_{n}.png"
+                consistency_figure(r.consistency, f"{case.label}: {n}", path)
+                paths.append(path)
+        if name == "scenario2":
+            path = out / "gate_scenario2.png"
+            gates = {n: r.mean_gate for n, r in case.rows.items()}
+            title = "scenario 2: mean gate (UKF/EKF) and high-noise mode probability (IMM)"
+            gate_figure(gates, title, path)
+            paths.append(path)
+    return paths
 
 
 def _write(fig, path, dpi, fmt=None):

@@ -129,8 +129,8 @@ class MemberMetrics(NamedTuple):
     """Hard metrics of one filter setting over its runs: the one set that the Monte Carlo
     summary, the tuning objective, the study's evaluation and the comparison all read.
 
-    Every field defaults to ``None`` (unknown), so a field added here is optional for every
-    consumer until it reads it. Empty counts give ``None``, never ``0``: a false-alarm rate
+    Every field defaults to ``None`` (unknown; the groups to groups of unknowns), so a field
+    added here is optional for every consumer until it reads it. Empty counts give ``None``, never ``0``: a false-alarm rate
     without counted samples, a detected fraction without manoeuvring runs, a delay statistic
     of an empty subset.
 
@@ -150,13 +150,13 @@ class MemberMetrics(NamedTuple):
         nonfinite, runs_nonfinite: non-finite values (total, runs with any).
     """
 
-    course: Convergence | None = None
-    speed: Convergence | None = None
-    elevation: Convergence | None = None
-    total: Convergence | None = None
-    delays: Delays | None = None
-    straight: Delays | None = None
-    maneuvering: Delays | None = None
+    course: Convergence = Convergence()
+    speed: Convergence = Convergence()
+    elevation: Convergence = Convergence()
+    total: Convergence = Convergence()
+    delays: Delays = Delays()
+    straight: Delays = Delays()
+    maneuvering: Delays = Delays()
     position_rmse_mean: float | None = None
     velocity_rmse_mean: float | None = None
     mean_nis: float | None = None
@@ -221,7 +221,7 @@ def summary_metrics(s: summary.TrajectorySummary, maneuvering) -> MemberMetrics:
     Returns:
         :class:`MemberMetrics` (Python floats, ints and ``None``).
     """
-    s = summary.TrajectorySummary(*(np.asarray(v) for v in s))
+    s = jax.tree_util.tree_map(np.asarray, s)
     man = np.asarray(maneuvering, bool)
     quantities = {
         name: _convergence(

@@ -664,6 +664,8 @@ def objective(
     p90 = metrics.straight.p90_at_bound or 0.0
     excess_p90 = max(0.0, p90 / p90_ref - constraints.straight_p90_ratio)
     bad = 1.0 if metrics.nonfinite else 0.0
+    if metrics.delays.mean is None:
+        raise ValueError("metrics.delays.mean is None: the objective needs at least one run")
     return metrics.delays.mean + constraints.penalty * (100.0 * excess_fa + excess_p90 + bad)
 
 

@@ -48,10 +48,27 @@ def test_tiny_compare_writes_json(tmp_path, capsys):
     assert len(data["cases"]["matched"]["bound"]["position_m"]) == 30
     assert data["cases"]["matched"]["bound"]["defined"][0] is False
     assert "ukf-full" in data["matched_check"]
+    assert "gap_closed" not in r  # no clairvoyant row: no gap measured
+    assert not [k for k in r if k.startswith("_")]
+    assert set(data["matched_check"]["ukf-full"]) >= {"from_sample", "anees_band", "passed"}
     assert (tmp_path / "figs" / "rmse_bound_scenario1.png").exists()
     assert (tmp_path / "figs" / "consistency_matched_ukf-full.png").exists()
     out = capsys.readouterr().out
     assert "scenario 1" in out and "Matched-truth check" in out
+
+
+def test_verdict_text():
+    from jaxtma.experiments.compare import PairedDelay, Verdict
+
+    v = Verdict("b", 32.5, {"a": PairedDelay(55.0, 22.5, 1.0), "c": PairedDelay(None, None, None)},
+                (), 300)  # fmt: skip
+    assert cli_compare.verdict_text(v) == (
+        "Scenario 2: b converges first after the manoeuvre, median total convergence delay 32 "
+        "samples after the onset (sample 300); others: a 55 (paired median +22, b earlier in "
+        "100 % of runs); c n.c. (paired median n/a, b earlier in n/a of runs)."
+    )
+    tied = cli_compare.verdict_text(v._replace(tied_with=("a",)))
+    assert tied.startswith("Scenario 2: b ties with a on the median convergence")
 
 
 def test_bad_arguments_return_2(capsys):

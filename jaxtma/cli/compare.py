@@ -1,12 +1,10 @@
 """``jaxtma compare``: UKF, EKF and IMM against each other and the posterior Cramér-Rao bound.
 
-A thin layer over :func:`jaxtma.compare.run`. Rows: ``ukf-full`` (sliding-window detector on
-the full innovation, the default), ``ukf-bearing`` (bearing-only detector, its own 99 %
-threshold), ``ekf`` (same detector as ``ukf-full``), ``imm`` (two constant-velocity models at
-their defaults; its ``gate`` is the high-noise mode probability), ``clairvoyant`` (the UKF with
-Q inflated exactly over each run's true turn: the bound for detectors that drive Q inflation;
-every row then reports the fraction of the default-to-bound gap it closes) and ``tuned`` (the
-settings of ``--params FILE`` or ``--preset NAME``, whatever filter they name).
+A thin layer over :func:`jaxtma.experiments.compare.run`, whose :class:`Comparison` it formats
+as text (:func:`format_text`) and JSON (:func:`to_json`); :func:`jaxtma.plots.comparison_figures`
+draws it into ``--out``. The rows (``ukf-full``, ``ukf-bearing``, ``ekf``, ``imm``,
+``clairvoyant``, ``tuned``) are those of :data:`jaxtma.experiments.compare.ROW_NAMES`; ``tuned``
+has the settings of ``--params FILE`` or ``--preset NAME``, whatever filter they name.
 """
 
 from __future__ import annotations
@@ -17,13 +15,6 @@ import sys
 
 from jaxtma.cli import options
 from jaxtma.params import _short
-
-FILTER_NAMES = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant", "tuned")
-DEFAULT_FILTERS = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant")
-#: The clairvoyant gate's settings: the best of its schedule family on the tuning study's
-#: held-out mixed runs (``jaxtma tune --study full``: f = 1000, margin 2, sigma_w 0.015).
-CLAIRVOYANT = dict(fudge=1000.0, sigma_w=0.015)
-CLAIRVOYANT_MARGIN = 2
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -52,7 +43,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--filters",
         default=None,
-        help=f"comma-separated subset of {','.join(FILTER_NAMES)} (default: all but tuned; "
+        help=f"comma-separated subset of {','.join(compare.ROW_NAMES)} (default: all but tuned; "
         "tuned is added when --params or --preset is given)",
     )
     parser.add_argument(
@@ -81,13 +72,13 @@ def _validate(args):
         )
     tuned_given = args.params is not None or args.preset is not None
     if args.filters is None:
-        filters = DEFAULT_FILTERS + (("tuned",) if tuned_given else ())
+        filters = compare.DEFAULT_ROWS + (("tuned",) if tuned_given else ())
     else:
         filters = tuple(f.strip() for f in args.filters.split(",") if f.strip())
     for f in filters:
-        if f not in FILTER_NAMES:
+        if f not in compare.ROW_NAMES:
             raise ValueError(
-                f"--filters: unknown filter {_short(f)}; allowed {', '.join(FILTER_NAMES)}"
+                f"--filters: unknown filter {_short(f)}; allowed {', '.join(compare.ROW_NAMES)}"
             )
     if "tuned" in filters and not tuned_given:
         raise ValueError("--filters tuned needs its settings: give --params FILE or --preset NAME")
@@ -106,28 +97,173 @@ def _validate(args):
     return at, filters, cases
 
 
-def _rows(names, args, dtype):
-    from jaxtma.filters import EKF, IMM, UKF
+def _fmt(v, spec=".0f"):
+    return "n.c." if v is None else format(v, spec)
 
-    rows = {}
-    for name in names:
-        if name == "ukf-full":
-            filt = UKF()
-        elif name == "ukf-bearing":
-            filt = UKF(detector="bearing")
-        elif name == "ekf":
-            filt = EKF()
-        elif name == "imm":
-            filt = IMM()
-        elif name == "clairvoyant":
-            filt = UKF(gate_source="truth", truth_margin=CLAIRVOYANT_MARGIN)
-            rows[name] = (filt, filt.make_params(dtype=dtype, **CLAIRVOYANT))
-            continue
-        else:
-            rows[name] = options.filter_from_args(args, dtype)
-            continue
-        rows[name] = (filt, filt.default_params(dtype))
-    return rows
+
+def format_case(case, runs: int, samples: int) -> str:
+    """The table of one :class:`jaxtma.experiments.compare.Case` (fits 100 columns for up to
+    two tabled samples; one more row of 28 columns per further sample)."""
+    rows = case.rows
+    first = next(iter(rows.values()))
+    lines = [
+        f"{case.label} ({runs} runs x {samples} samples; RMSE m, m/s "
+        f"(ratio to sqrt(PCRLB)); convergence "
+        f"{'delay after k0' if first.measure == 'delay' else 'sample'})"
+    ]
+    head = f"  {'filter':<12} {'conv med [p10,p90]':>20} {'conv%':>6}"
+    for a in first.rmse_at:
+        head += f" {'pos@' + str(a.sample):>13} {'vel@' + str(a.sample):>13}"
+    head += f" {'ANEES':>7} {'out%':>5} {'steps/s':>9}"
+    if case.gaps:
+        head += f" {'gap':>5}"
+    lines.append(head)
+    for name, r in rows.items():
+        c = r.convergence
+        conv = f"{_fmt(c['median'])} [{_fmt(c['p10'])},{_fmt(c['p90'])}]"
+        row = f"  {name:<12} {conv:>20} {100 * r.metrics.total.fraction_converged:>5.0f}%"
+        for a in r.rmse_at:
+            row += (
+                f" {a.position_m:>6.1f}({a.position_ratio:>4.2f})"
+                f" {a.velocity_mps:>6.2f}({a.velocity_ratio:>4.2f})"
+            )
+        row += (
+            f" {r.anees_mean:>7.2f} {100 * r.anees_fraction_outside:>4.0f}%"
+            f" {r.throughput_steps_per_s:>9.0f}"
+        )
+        if case.gaps:
+            g = r.gap_closed
+            row += f" {100 * g:>4.0f}%" if g is not None else "     -"
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def verdict_text(v) -> str:
+    """The sentence of a :class:`jaxtma.experiments.compare.Verdict`."""
+    parts = []
+    for name, o in v.others.items():
+        ps = "n/a" if o.paired_median_difference is None else f"{o.paired_median_difference:+.0f}"
+        es = "n/a" if o.fraction_best_earlier is None else f"{100 * o.fraction_best_earlier:.0f} %"
+        parts.append(
+            f"{name} {_fmt(o.median_delay)} (paired median {ps}, {v.first} earlier in {es} of runs)"
+        )
+    if v.tied_with:
+        lead = (
+            f"Scenario 2: {v.first} ties with {', '.join(v.tied_with)} on the median convergence "
+            "after the manoeuvre"
+        )
+    else:
+        lead = f"Scenario 2: {v.first} converges first after the manoeuvre"
+    return (
+        f"{lead}, median total convergence delay {_fmt(v.median_delay)} samples after the "
+        f"onset (sample {v.onset}); others: " + "; ".join(parts) + "."
+    )
+
+
+def format_text(comparison) -> str:
+    """What ``jaxtma compare`` prints: a table per case, the matched-truth check, the verdict."""
+    from jaxtma.experiments import compare
+
+    c = comparison
+    text = ["\n\n".join(format_case(case, c.runs, c.samples) for case in c.cases.values())]
+    if c.matched_check is not None:
+        text.append(
+            f"\nMatched-truth check ({c.cases['matched'].label}; targets: RMSE <= "
+            f"{compare.RATIO_TARGET} x sqrt(PCRLB) after convergence, ANEES outside its 95 % "
+            f"band in <= {100 * compare.OUTSIDE_TARGET:.0f} % of samples):"
+        )
+        for n, m in c.matched_check.items():
+            text.append(
+                f"  {n:<12} from sample {m.from_sample}: position RMSE/sqrt(bound) mean "
+                f"{m.position_ratio_mean:.3f} (max {m.position_ratio_max:.3f}), velocity "
+                f"{m.velocity_ratio_mean:.3f} (max {m.velocity_ratio_max:.3f}); ANEES "
+                f"{m.anees_mean:.2f}, band [{m.anees_band[0]:.2f}, {m.anees_band[1]:.2f}], "
+                f"outside {100 * m.anees_fraction_outside:.1f} % -> "
+                f"{'PASS' if m.passed else 'FAIL'}"
+            )
+    if c.scenario2_verdict is not None:
+        text.append("\n" + verdict_text(c.scenario2_verdict))
+    return "\n".join(text)
+
+
+def _row_json(r, gaps: bool) -> dict:
+    c = r.convergence
+    out = dict(
+        convergence_measure=r.measure,
+        convergence_median=c["median"],
+        convergence_mean=c["mean"],
+        convergence_p10=c["p10"],
+        convergence_p90=c["p90"],
+        fraction_converged=r.metrics.total.fraction_converged,
+        rmse_at={
+            str(a.sample): dict(
+                position_m=a.position_m,
+                velocity_mps=a.velocity_mps,
+                position_ratio=a.position_ratio,
+                velocity_ratio=a.velocity_ratio,
+            )
+            for a in r.rmse_at
+        },
+        anees_mean=r.anees_mean,
+        anees_band_mean=None if r.anees_band_mean is None else list(r.anees_band_mean),
+        anees_fraction_outside=r.anees_fraction_outside,
+        anis_mean=r.anis_mean,
+        anis_fraction_outside=r.anis_fraction_outside,
+        nonfinite=r.metrics.nonfinite,
+        seconds=r.seconds,
+        throughput_steps_per_s=r.throughput_steps_per_s,
+    )
+    if gaps:
+        out["gap_closed"] = r.gap_closed
+    return out
+
+
+def to_json(comparison, *, params=None, preset=None) -> dict:
+    """The JSON report of a :class:`jaxtma.experiments.compare.Comparison` (with the
+    ``--params``/``--preset`` of the tuned row), before :func:`jaxtma.io.to_jsonable`."""
+    c = comparison
+    report: dict = dict(
+        settings=dict(
+            runs=c.runs,
+            samples=c.samples,
+            family=c.family,
+            seed=c.seed,
+            rmse_at=list(c.at),
+            settle_sample=c.settle_sample,
+            filters=dict(c.filters),
+            dtype=c.dtype,
+            devices=list(c.devices),
+            params=params,
+            preset=preset,
+        ),
+        cases={
+            name: dict(
+                label=case.label,
+                bound=dict(
+                    position_m=case.bound.position,
+                    velocity_mps=case.bound.velocity,
+                    defined=case.bound.defined,
+                ),
+                filters={n: _row_json(r, case.gaps) for n, r in case.rows.items()},
+            )
+            for name, case in c.cases.items()
+        },
+    )
+    if c.matched_check is not None:
+        report["matched_check"] = {n: m._asdict() for n, m in c.matched_check.items()}
+    v = c.scenario2_verdict
+    if v is not None:
+        verdict: dict = dict(
+            first=v.first,
+            median_delay=v.median_delay,
+            others={n: o._asdict() for n, o in v.others.items()},
+        )
+        if v.tied_with:
+            verdict["tied_with"] = list(v.tied_with)
+        verdict["text"] = verdict_text(v)
+        report["scenario2_verdict"] = verdict
+    report["seconds_total"] = c.seconds_total
+    return report
 
 
 def main(args) -> int:
@@ -152,12 +288,13 @@ def main(args) -> int:
     from jaxtma.experiments import compare
 
     try:
-        rows = _rows(filter_names, args, jnp.float64)
+        tuned = options.filter_from_args(args, jnp.float64) if "tuned" in filter_names else None
+        rows = compare.make_rows(filter_names, tuned, jnp.float64)
     except (ValueError, OSError) as err:
         print(f"jaxtma compare: {err}", file=sys.stderr)
         return 2
     family = families.get_family(args.family, args.samples, jnp.float64)
-    text, report = compare.run(
+    comparison = compare.run(
         rows,
         cases=cases,
         family=family,
@@ -166,10 +303,13 @@ def main(args) -> int:
         num_samples=args.samples,
         seed=args.seed,
         at=at,
-        out_dir=args.out,
     )
-    report["settings"]["params"] = args.params
-    report["settings"]["preset"] = args.preset
+    if args.out is not None:
+        from jaxtma import plots
+
+        plots.comparison_figures(comparison, args.out)
+    text = format_text(comparison)
+    report = to_json(comparison, params=args.params, preset=args.preset)
     print(text)
     print(f"total {report['seconds_total']:.1f} s", file=sys.stderr)
     if args.json_path:

@@ -7,6 +7,18 @@ filters' own model, where consistency and the bound are targets). The rows are l
 ``gate_source="truth"`` (the clairvoyant gate) gets its gates from each run's true manoeuvre,
 and with it every row reports the fraction of the default-to-clairvoyant gap it closes.
 
+The rows by name (:data:`ROW_NAMES`, built by :func:`make_rows`): ``ukf-full`` (sliding-window
+detector on the full innovation, the paper's default and the reference of the gap),
+``ukf-bearing`` (bearing-only detector, its own 99 % threshold), ``ekf`` (same detector as
+``ukf-full``), ``imm`` (two constant-velocity models at their defaults; its ``gate`` is the
+high-noise mode probability), ``clairvoyant`` (the UKF with Q inflated exactly over each run's
+true turn: the bound for detectors that drive Q inflation) and ``tuned`` (any given setting).
+
+:func:`run` returns a :class:`Comparison` of values (a :class:`Case` per case, a
+:class:`ComparisonRow` per filter and case, the :class:`MatchedCheck` and the scenario-2
+:class:`Verdict`); ``jaxtma compare`` formats it as text and JSON and
+:func:`jaxtma.plots.comparison_figures` draws it.
+
 Every filter sees the same trajectories (trajectory ``i`` has key ``fold_in(seed_key, i)``;
 family scenarios use the engine's ``fold_in(key_i, SCENARIO_SALT)``), so the comparisons are
 paired. Per-sample histories (for RMSE, NEES and NIS) come from each filter's batched
@@ -28,17 +40,40 @@ violations of the random-walk truth).
 from __future__ import annotations
 
 import math
+import sys
 import time
-from pathlib import Path
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxtma import consistency, crlb, montecarlo, scenario, stats, summary
-from jaxtma.filters import base
+from jaxtma.filters import EKF, IMM, UKF, base
 
-__all__ = ["CASES", "SETTLE_SAMPLE", "DEFAULT_AT", "run", "format_case"]
+__all__ = [
+    "CASES",
+    "SETTLE_SAMPLE",
+    "DEFAULT_AT",
+    "ROW_NAMES",
+    "DEFAULT_ROWS",
+    "REFERENCE_ROW",
+    "BOUND_ROW",
+    "CLAIRVOYANT",
+    "CLAIRVOYANT_MARGIN",
+    "RATIO_TARGET",
+    "OUTSIDE_TARGET",
+    "make_rows",
+    "RmseAt",
+    "ComparisonRow",
+    "Case",
+    "MatchedCheck",
+    "PairedDelay",
+    "Verdict",
+    "Comparison",
+    "run",
+]
 
 SETTLE_SAMPLE = 50
 DEFAULT_AT = (50, 100, 300, 350, 600)
@@ -46,11 +81,208 @@ CASES = ("scenario1", "scenario2", "family", "matched")
 RATIO_TARGET = 1.2
 OUTSIDE_TARGET = 0.10
 
+#: Every row name :func:`make_rows` knows, and those run by default (``tuned`` needs settings).
+ROW_NAMES = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant", "tuned")
+DEFAULT_ROWS = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant")
+#: The rows between which every row's ``gap_closed`` is measured (default and bound).
+REFERENCE_ROW, BOUND_ROW = "ukf-full", "clairvoyant"
+#: The clairvoyant gate's settings: the best of its schedule family on the tuning study's
+#: held-out mixed runs (``jaxtma tune --study full``: f = 1000, margin 2, sigma_w 0.015).
+CLAIRVOYANT: dict = dict(fudge=1000.0, sigma_w=0.015)
+CLAIRVOYANT_MARGIN = 2
+
+
+def make_rows(names, tuned=None, dtype=jnp.float64) -> dict:
+    """``{name: (filter, params)}`` of the named rows, in the given order.
+
+    Args:
+        names: row names of :data:`ROW_NAMES`.
+        tuned: ``(filter, params)`` of the ``tuned`` row (needed if it is named).
+        dtype: dtype of the default and clairvoyant params.
+
+    Raises:
+        ValueError: an unknown name, or ``tuned`` named without its settings.
+    """
+    makers: dict[str, Callable[[], Any]] = {
+        "ukf-full": UKF,
+        "ukf-bearing": lambda: UKF(detector="bearing"),
+        "ekf": EKF,
+        "imm": IMM,
+    }
+    rows = {}
+    for name in names:
+        if name == "clairvoyant":
+            filt = UKF(gate_source="truth", truth_margin=CLAIRVOYANT_MARGIN)
+            rows[name] = (filt, filt.make_params(dtype=dtype, **CLAIRVOYANT))
+        elif name == "tuned":
+            if tuned is None:
+                raise ValueError("row tuned needs its settings: give (filter, params)")
+            rows[name] = tuned
+        elif name in makers:
+            filt = makers[name]()
+            rows[name] = (filt, filt.default_params(dtype))
+        else:
+            raise ValueError(f"unknown row {name!r}; allowed {', '.join(ROW_NAMES)}")
+    return rows
+
+
+class RmseAt(NamedTuple):
+    """RMSE of one row at one sample and its ratio to ``sqrt`` of the bound there."""
+
+    sample: int
+    position_m: float
+    velocity_mps: float
+    position_ratio: float
+    velocity_ratio: float
+
+
+class ComparisonRow(NamedTuple):
+    """One filter on one case.
+
+    Attributes:
+        name, kind: the row's label and its filter's kind.
+        metrics: :class:`jaxtma.stats.MemberMetrics` of its runs (convergence, counts).
+        measure: ``"sample"`` (fixed scenarios: absolute convergence sample) or ``"delay"``
+            (the family: delay after ``k0``); the ``convergence_*`` properties read it.
+        rmse_at: :class:`RmseAt` per tabled sample.
+        anees_mean, anis_mean: averaged over samples from :data:`SETTLE_SAMPLE` on.
+        anees_band_mean: 95 % band of ``anees_mean`` (``None`` if no sample is counted).
+        anees_fraction_outside, anis_fraction_outside: of samples from 3 on, outside their
+            per-sample band.
+        seconds, throughput_steps_per_s: the compiled call's wall time and its
+            trajectory-steps per second.
+        gap_closed: fraction of the default-to-bound gap in mean convergence it closes
+            (:func:`jaxtma.stats.gap_closed`; ``None`` where undefined or not measured).
+        position_rmse, velocity_rmse, mean_gate: ``(T,)`` per-sample RMSE (m, m/s) and mean gate
+            (the IMM's: high-noise mode probability).
+        consistency: :class:`jaxtma.consistency.Consistency` per sample.
+        values, converged: ``(N,)`` per-run total convergence (``measure``) and its flag.
+    """
+
+    name: str
+    kind: str
+    metrics: stats.MemberMetrics
+    measure: str
+    rmse_at: tuple
+    anees_mean: float
+    anees_band_mean: tuple | None
+    anees_fraction_outside: float
+    anis_mean: float
+    anis_fraction_outside: float
+    seconds: float
+    throughput_steps_per_s: float
+    gap_closed: float | None
+    position_rmse: np.ndarray
+    velocity_rmse: np.ndarray
+    mean_gate: np.ndarray
+    consistency: consistency.Consistency
+    values: np.ndarray
+    converged: np.ndarray
+
+    @property
+    def convergence(self) -> dict:
+        """``{median, mean, p10, p90}`` of the total convergence in ``measure``."""
+        t = self.metrics.total
+        if self.measure == "delay":
+            return dict(median=t.delay_median, mean=t.delay_mean, p10=t.delay_p10, p90=t.delay_p90)
+        return dict(median=t.sample_median, mean=t.sample_mean, p10=t.sample_p10, p90=t.sample_p90)
+
+
+class Case(NamedTuple):
+    """One case of the comparison.
+
+    Attributes:
+        case: its name in :data:`CASES`; label: as printed.
+        bound: :class:`jaxtma.crlb.Bound` (numpy arrays).
+        rows: ``{name: ComparisonRow}`` in the order run.
+        gaps: whether every row's ``gap_closed`` was measured (both the reference and the
+            bound rows ran).
+    """
+
+    case: str
+    label: str
+    bound: crlb.Bound
+    rows: dict
+    gaps: bool
+
+
+class MatchedCheck(NamedTuple):
+    """Post-convergence RMSE/sqrt(bound) and ANEES of one row on the matched truth, against
+    :data:`RATIO_TARGET` and :data:`OUTSIDE_TARGET`, counted from ``from_sample``."""
+
+    from_sample: int
+    position_ratio_mean: float
+    position_ratio_max: float
+    velocity_ratio_mean: float
+    velocity_ratio_max: float
+    position_fraction_above_target: float
+    velocity_fraction_above_target: float
+    anees_mean: float
+    anees_band: tuple
+    anees_fraction_outside: float
+    ratio_target: float
+    outside_target: float
+    passed: bool
+
+
+class PairedDelay(NamedTuple):
+    """A row against the verdict's first: its median delay after the onset, the paired median
+    difference (row - first, over runs both converged) and the share of those runs where the
+    first converged earlier (``None`` where no run converged in both)."""
+
+    median_delay: float | None
+    paired_median_difference: float | None
+    fraction_best_earlier: float | None
+
+
+class Verdict(NamedTuple):
+    """Which row converges first after scenario 2's manoeuvre, and by how much (paired).
+
+    Attributes:
+        first: the row with the lowest median total-convergence delay after the onset.
+        median_delay: its median (``None``: censored).
+        others: ``{name: PairedDelay}`` of the other rows, best first.
+        tied_with: rows with the same median as ``first``.
+        onset: the manoeuvre onset (sample).
+    """
+
+    first: str
+    median_delay: float | None
+    others: dict
+    tied_with: tuple
+    onset: int
+
+
+class Comparison(NamedTuple):
+    """Result of :func:`run`.
+
+    Attributes:
+        runs, samples, family, seed, at, settle_sample: the settings (``at``: tabled samples).
+        filters: ``{row name: filter kind}``.
+        dtype, devices: the dtype's name and the devices that ran.
+        cases: ``{case: Case}`` in the order run.
+        matched_check: ``{row name: MatchedCheck}`` (``None`` without the matched case).
+        scenario2_verdict: :class:`Verdict` (``None`` without scenario 2 or with one row).
+        seconds_total: wall time of :func:`run`.
+    """
+
+    runs: int
+    samples: int
+    family: str
+    seed: int
+    at: tuple
+    settle_sample: int
+    filters: dict
+    dtype: str
+    devices: tuple
+    cases: dict
+    matched_check: dict | None
+    scenario2_verdict: Verdict | None
+    seconds_total: float
+
 
 def _log(progress, msg):
     if progress:
-        import sys
-
         print(msg, file=sys.stderr, flush=True)
 
 
@@ -85,13 +317,10 @@ def _batch_fn(filt, num_samples):
             est, info = filt.histories(params, meas)
 
         def metrics_one(truth, est, info, scen):
-            summ = summary.summarise(truth, est, info, scen)
             e = est.x - truth.state
             return dict(
-                converged=summ.converged[3],
-                sample=summ.convergence_sample[3],
-                k0=summ.k0,
-                nonfinite=summ.nonfinite,
+                summary=summary.summarise(truth, est, info, scen),
+                maneuvering=scenario.has_maneuver(scen),
                 nees=consistency.nees_history(truth.state, est, info.initialised),
                 nis=consistency.nis_history(info),
                 initialised=info.initialised,
@@ -114,16 +343,11 @@ def _truth_fn(num_samples):
     return jax.jit(fn)
 
 
-def _pct(values, converged, q):
-    v = stats.censored_percentile(values, converged, q)
-    return None if v is None else float(v)
-
-
-def _metrics(out, bound, at, elapsed, num_runs, num_samples, use_delay):
-    conv = np.asarray(out["converged"])
-    sample = np.asarray(out["sample"]).astype(float)
-    k0 = np.asarray(out["k0"]).astype(float)
-    values = sample - k0 if use_delay else sample
+def _row(name, kind, out, bound, at, elapsed, num_runs, num_samples, use_delay):
+    m = stats.summary_metrics(out["summary"], out["maneuvering"])
+    s = out["summary"]
+    sample = np.asarray(s.convergence_sample[:, 3]).astype(float)
+    values = sample - np.asarray(s.k0).astype(float) if use_delay else sample
     init = np.asarray(out["initialised"])
     count = np.maximum(init.sum(axis=0), 1)
     pos = np.sqrt(np.asarray(out["sq_pos"]).sum(axis=0) / count)
@@ -131,43 +355,41 @@ def _metrics(out, bound, at, elapsed, num_runs, num_samples, use_delay):
     bpos, bvel = np.asarray(bound.position), np.asarray(bound.velocity)
     cons = consistency.summarise(out["nees"], init, out["nis"], out["fused"], first_sample=3)
     settle = np.arange(1, num_samples + 1) >= min(SETTLE_SAMPLE, num_samples)
-    return dict(
-        convergence_measure="delay" if use_delay else "sample",
-        convergence_median=_pct(values, conv, 50),
-        convergence_mean=float(np.mean(values)),
-        convergence_p10=_pct(values, conv, 10),
-        convergence_p90=_pct(values, conv, 90),
-        fraction_converged=float(conv.mean()),
-        rmse_at={
-            str(k): dict(
+    band = consistency.chi2_band(num_runs * int(settle.sum()), 6) if settle.any() else None
+    return ComparisonRow(
+        name=name,
+        kind=kind,
+        metrics=m,
+        measure="delay" if use_delay else "sample",
+        rmse_at=tuple(
+            RmseAt(
+                sample=k,
                 position_m=float(pos[k - 1]),
                 velocity_mps=float(vel[k - 1]),
                 position_ratio=float(pos[k - 1] / bpos[k - 1]),
                 velocity_ratio=float(vel[k - 1] / bvel[k - 1]),
             )
             for k in at
-        },
+        ),
         anees_mean=float(np.mean(cons.anees[settle])),
-        anees_band_mean=[float(b) for b in consistency.chi2_band(num_runs * int(settle.sum()), 6)]
-        if settle.any()
-        else None,
+        anees_band_mean=None if band is None else tuple(float(b) for b in band),
         anees_fraction_outside=cons.nees_outside,
         anis_mean=float(np.mean(cons.anis[settle])),
         anis_fraction_outside=cons.nis_outside,
-        nonfinite=int(np.sum(out["nonfinite"])),
         seconds=elapsed,
         throughput_steps_per_s=num_runs * num_samples / elapsed,
-        _pos=pos,
-        _vel=vel,
-        _cons=cons,
-        _values=values,
-        _conv=conv,
-        _gate=np.asarray(out["gate"]).mean(axis=0),
+        gap_closed=None,
+        position_rmse=pos,
+        velocity_rmse=vel,
+        mean_gate=np.asarray(out["gate"]).mean(axis=0),
+        consistency=cons,
+        values=values,
+        converged=np.asarray(s.converged[:, 3]),
     )
 
 
-def _matched_check(res, bound, num_samples, settled_from):
-    """Post-convergence RMSE/sqrt(bound) and ANEES of one filter on the matched truth.
+def _matched_check(row: ComparisonRow, bound, num_samples, settled_from) -> MatchedCheck:
+    """Post-convergence RMSE/sqrt(bound) and ANEES of one row on the matched truth.
 
     ``settled_from``: first sample counted as "after convergence". The acceptance-based
     convergence sample is no use here: the random-walk truth makes late, isolated violations
@@ -175,11 +397,11 @@ def _matched_check(res, bound, num_samples, settled_from):
     """
     start = min(settled_from, num_samples)
     sl = slice(start - 1, None)
-    pr = res["_pos"][sl] / np.asarray(bound.position)[sl]
-    vr = res["_vel"][sl] / np.asarray(bound.velocity)[sl]
-    cons = res["_cons"]
+    pr = row.position_rmse[sl] / np.asarray(bound.position)[sl]
+    vr = row.velocity_rmse[sl] / np.asarray(bound.velocity)[sl]
+    cons = row.consistency
     outside = consistency.fraction_outside(cons.anees, cons.nees_band, cons.nees_count, start)
-    return dict(
+    return MatchedCheck(
         from_sample=start,
         position_ratio_mean=float(pr.mean()),
         position_ratio_max=float(pr.max()),
@@ -188,7 +410,7 @@ def _matched_check(res, bound, num_samples, settled_from):
         position_fraction_above_target=float(np.mean(pr > RATIO_TARGET)),
         velocity_fraction_above_target=float(np.mean(vr > RATIO_TARGET)),
         anees_mean=float(cons.anees[sl].mean()),
-        anees_band=[float(v) for v in cons.nees_band[start - 1]],
+        anees_band=tuple(float(v) for v in cons.nees_band[start - 1]),
         anees_fraction_outside=outside,
         ratio_target=RATIO_TARGET,
         outside_target=OUTSIDE_TARGET,
@@ -198,84 +420,34 @@ def _matched_check(res, bound, num_samples, settled_from):
     )
 
 
-def _scenario2_verdict(results, onset):
-    """Which filter converges first after the manoeuvre, and by how much (paired)."""
-    rows = {}
-    for name, r in results.items():
-        d = r["_values"] - (onset if r["convergence_measure"] == "sample" else 0)
-        rows[name] = (d, r["_conv"], _pct(d, r["_conv"], 50))
+def _verdict(delays: dict, onset: int) -> Verdict:
+    """Which row converges first after the manoeuvre, and by how much (paired).
+
+    Args:
+        delays: ``{name: (delay (N,), converged (N,))}``, total-convergence delays after the
+            onset of the same runs.
+        onset: the manoeuvre onset (sample), for the record.
+    """
+    rows = {name: (d, c, stats.censored_percentile(d, c, 50)) for name, (d, c) in delays.items()}
     ranked = sorted(rows, key=lambda n: (rows[n][2] is None, rows[n][2] or 0.0))
     best = ranked[0]
     d0, c0, m0 = rows[best]
-    out = dict(first=best, median_delay=m0, others={})
-    parts = []
+    others = {}
     for name in ranked[1:]:
         d, c, m = rows[name]
         both = c0 & c
         diff = d[both] - d0[both]
-        paired = float(np.median(diff)) if both.any() else None
-        earlier = float(np.mean(diff > 0)) if both.any() else None
-        out["others"][name] = dict(
-            median_delay=m, paired_median_difference=paired, fraction_best_earlier=earlier
+        others[name] = PairedDelay(
+            median_delay=m,
+            paired_median_difference=float(np.median(diff)) if both.any() else None,
+            fraction_best_earlier=float(np.mean(diff > 0)) if both.any() else None,
         )
-        ms = "n.c." if m is None else f"{m:.0f}"
-        ps = "n/a" if paired is None else f"{paired:+.0f}"
-        es = "n/a" if earlier is None else f"{100 * earlier:.0f} %"
-        parts.append(f"{name} {ms} (paired median {ps}, {best} earlier in {es} of runs)")
-    m0s = "n.c." if m0 is None else f"{m0:.0f}"
-    ties = [n for n in ranked[1:] if rows[n][2] == m0]
-    if ties:
-        out["tied_with"] = ties
-        lead = (
-            f"Scenario 2: {best} ties with {', '.join(ties)} on the median convergence "
-            "after the manoeuvre"
-        )
-    else:
-        lead = f"Scenario 2: {best} converges first after the manoeuvre"
-    out["text"] = (
-        f"{lead}, median total "
-        f"convergence delay {m0s} samples after the onset (sample {onset}); others: "
-        + "; ".join(parts)
-        + "."
-    )
-    return out
+    ties = tuple(n for n in ranked[1:] if rows[n][2] == m0)
+    return Verdict(first=best, median_delay=m0, others=others, tied_with=ties, onset=onset)
 
 
-def _fmt(v, spec=".0f"):
-    return "n.c." if v is None else format(v, spec)
-
-
-def _table(label, results, at):
-    lines = [label]
-    head = f"  {'filter':<12} {'conv med [p10,p90]':>20} {'conv%':>6}"
-    for k in at:
-        head += f" {'pos@' + str(k):>13} {'vel@' + str(k):>13}"
-    head += f" {'ANEES':>7} {'out%':>5} {'steps/s':>9}"
-    gaps = "gap_closed" in next(iter(results.values()))
-    if gaps:
-        head += f" {'gap':>5}"
-    lines.append(head)
-    for name, r in results.items():
-        conv = (
-            f"{_fmt(r['convergence_median'])} [{_fmt(r['convergence_p10'])},"
-            f"{_fmt(r['convergence_p90'])}]"
-        )
-        row = f"  {name:<12} {conv:>20} {100 * r['fraction_converged']:>5.0f}%"
-        for k in at:
-            a = r["rmse_at"][str(k)]
-            row += (
-                f" {a['position_m']:>6.1f}({a['position_ratio']:>4.2f})"
-                f" {a['velocity_mps']:>6.2f}({a['velocity_ratio']:>4.2f})"
-            )
-        row += (
-            f" {r['anees_mean']:>7.2f} {100 * r['anees_fraction_outside']:>4.0f}%"
-            f" {r['throughput_steps_per_s']:>9.0f}"
-        )
-        if gaps:
-            g = r["gap_closed"]
-            row += f" {100 * g:>4.0f}%" if g is not None else "     -"
-        lines.append(row)
-    return "\n".join(lines)
+def _fmt(v):
+    return "n.c." if v is None else f"{v:.0f}"
 
 
 def run(
@@ -288,61 +460,43 @@ def run(
     num_samples: int = 600,
     seed: int = 0,
     at=DEFAULT_AT,
-    out_dir=None,
-    reference: str = "ukf-full",
-    bound_row: str = "clairvoyant",
+    reference: str = REFERENCE_ROW,
+    bound_row: str = BOUND_ROW,
     progress: bool = True,
-) -> tuple[str, dict]:
+) -> Comparison:
     """Run the comparison.
 
     Args:
-        rows: ``{label: (filter, params)}`` (float64 params); every row sees the same runs.
+        rows: ``{label: (filter, params)}`` (float64 params; :func:`make_rows`); every row sees
+            the same runs.
         cases: subset of :data:`CASES`.
         family: the scenario family of the ``"family"`` case (needed if it is in ``cases``).
         family_name: its name, for the labels.
         runs, num_samples, seed: Monte Carlo size and seed.
-        at: samples at which RMSE is tabled.
-        out_dir: folder for figures (None: no figures).
+        at: samples at which RMSE is tabled (those outside ``[3, num_samples]`` are dropped).
         reference, bound_row: labels of the paper-default row and of the clairvoyant row; when
             both are present every row gets ``gap_closed``, the fraction of the gap in mean
             convergence (sample or delay, censored runs at their bound) that it closes
             (:func:`jaxtma.stats.gap_closed`: ``None``, printed ``-``, where the bound is less
             than 5 % better than the default, as on scenario 1).
+        progress: compile and timing lines on stderr.
 
     Returns:
-        ``(text, report)``: the printed tables and verdicts, and the JSON-ready report.
+        :class:`Comparison`.
     """
     dtype = jnp.float64
     N, T = runs, num_samples
-    at = [k for k in sorted(set(int(a) for a in at)) if 3 <= k <= T]
+    at = tuple(k for k in sorted(set(int(a) for a in at)) if 3 <= k <= T)
     names = list(rows)
     first = rows[names[0]][1]
     sigma_w = float(first.sigma_w)
     base_scen = scenario.scenario1(dtype=dtype)
     keys = montecarlo.trajectory_keys(jax.random.PRNGKey(seed), 0, N)
-    out_dir = Path(out_dir) if out_dir else None
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
 
     truth_fn = _truth_fn(T)
     bound_fn = jax.jit(crlb.posterior_crlb)
     compiled = {}
-    report: dict = dict(
-        settings=dict(
-            runs=N,
-            samples=T,
-            family=family_name,
-            seed=seed,
-            rmse_at=at,
-            settle_sample=SETTLE_SAMPLE,
-            filters={n: rows[n][0].kind for n in names},
-            dtype="float64",
-            devices=[str(d) for d in jax.devices()],
-        ),
-        cases={},
-    )
-    tables = []
-    all_results = {}
+    done: dict = {}
     t_start = time.perf_counter()
     for case in cases:
         scens, label = _case_scenarios(case, keys, family, sigma_w, dtype)
@@ -366,89 +520,56 @@ def run(
             out = jax.block_until_ready(compiled[name](keys, scens, params))
             elapsed = time.perf_counter() - t0
             out = jax.tree_util.tree_map(np.asarray, out)
-            results[name] = _metrics(out, bound, at, elapsed, N, T, use_delay=(case == "family"))
+            results[name] = _row(
+                name, filt.kind, out, bound, at, elapsed, N, T, use_delay=(case == "family")
+            )
             _log(
                 progress,
                 f"{case:>9} {name:<12} {elapsed:6.2f} s  median convergence "
-                f"{_fmt(results[name]['convergence_median'])}",
+                f"{_fmt(results[name].convergence['median'])}",
             )
-        if reference in results and bound_row in results:
-            d0 = results[reference]["convergence_mean"]
-            b0 = results[bound_row]["convergence_mean"]
-            for r in results.values():
-                r["gap_closed"] = stats.gap_closed(d0, b0, r["convergence_mean"])
-        all_results[case] = (results, bound, label)
-        tables.append(
-            _table(
-                f"{label} ({N} runs x {T} samples; RMSE m, m/s "
-                f"(ratio to sqrt(PCRLB)); convergence "
-                f"{'delay after k0' if case == 'family' else 'sample'})",
-                results,
-                at,
-            )
-        )
-        report["cases"][case] = dict(
-            label=label,
-            bound=dict(
-                position_m=bound.position, velocity_mps=bound.velocity, defined=bound.defined
-            ),
-            filters={
-                n: {k: v for k, v in r.items() if not k.startswith("_")} for n, r in results.items()
-            },
-        )
-        if out_dir is not None:
-            from jaxtma import plots
+        gaps = reference in results and bound_row in results
+        if gaps:
+            d0 = results[reference].convergence["mean"]
+            b0 = results[bound_row].convergence["mean"]
+            results = {
+                n: r._replace(gap_closed=stats.gap_closed(d0, b0, r.convergence["mean"]))
+                for n, r in results.items()
+            }
+        done[case] = Case(case=case, label=label, bound=bound, rows=results, gaps=gaps)
 
-            plots.rmse_bound_figure(
-                {n: (r["_pos"], r["_vel"]) for n, r in results.items()},
-                bound,
-                f"{label}: RMSE vs sqrt(PCRLB)",
-                out_dir / f"rmse_bound_{case}.png",
-            )
-            if case == "matched":
-                for n, r in results.items():
-                    plots.consistency_figure(
-                        r["_cons"], f"{label}: {n}", out_dir / f"consistency_{case}_{n}.png"
-                    )
-            if case == "scenario2":
-                plots.gate_figure(
-                    {n: r["_gate"] for n, r in results.items()},
-                    "scenario 2: mean gate (UKF/EKF) and high-noise mode probability (IMM)",
-                    out_dir / "gate_scenario2.png",
-                )
-
-    text = ["\n\n".join(tables)]
-    if "matched" in all_results:
-        results, bound, label = all_results["matched"]
+    checks = None
+    if "matched" in done:
+        matched = done["matched"]
         checks = {}
-        for n, r in results.items():
+        for n, r in matched.rows.items():
             settled = SETTLE_SAMPLE
-            if "scenario1" in all_results and n in all_results["scenario1"][0]:
-                p90 = all_results["scenario1"][0][n]["convergence_p90"]
+            if "scenario1" in done and n in done["scenario1"].rows:
+                p90 = done["scenario1"].rows[n].convergence["p90"]
                 settled = max(SETTLE_SAMPLE, T if p90 is None else int(math.ceil(p90)))
-            checks[n] = _matched_check(r, bound, T, settled)
-        report["matched_check"] = checks
-        text.append(
-            f"\nMatched-truth check ({label}; targets: RMSE <= {RATIO_TARGET} x sqrt(PCRLB) "
-            f"after convergence, ANEES outside its 95 % band in <= {100 * OUTSIDE_TARGET:.0f} % "
-            "of samples):"
-        )
-        for n, c in checks.items():
-            text.append(
-                f"  {n:<12} from sample {c['from_sample']}: position RMSE/sqrt(bound) mean "
-                f"{c['position_ratio_mean']:.3f} (max {c['position_ratio_max']:.3f}), velocity "
-                f"{c['velocity_ratio_mean']:.3f} (max {c['velocity_ratio_max']:.3f}); ANEES "
-                f"{c['anees_mean']:.2f}, band [{c['anees_band'][0]:.2f}, "
-                f"{c['anees_band'][1]:.2f}], outside {100 * c['anees_fraction_outside']:.1f} %"
-                f" -> {'PASS' if c['passed'] else 'FAIL'}"
-            )
-    if "scenario2" in all_results and len(names) > 1:
+            checks[n] = _matched_check(r, matched.bound, T, settled)
+    verdict = None
+    if "scenario2" in done and len(names) > 1:
         onset = int(scenario.scenario2().maneuver_onset)
-        verdict = _scenario2_verdict(all_results["scenario2"][0], onset)
-        report["scenario2_verdict"] = verdict
-        text.append("\n" + verdict["text"])
-    report["seconds_total"] = time.perf_counter() - t_start
-    return "\n".join(text), report
-
-
-format_case = _table
+        verdict = _verdict(
+            {
+                n: (r.values - (onset if r.measure == "sample" else 0), r.converged)
+                for n, r in done["scenario2"].rows.items()
+            },
+            onset,
+        )
+    return Comparison(
+        runs=N,
+        samples=T,
+        family=family_name,
+        seed=seed,
+        at=at,
+        settle_sample=SETTLE_SAMPLE,
+        filters={n: rows[n][0].kind for n in names},
+        dtype="float64",
+        devices=tuple(str(d) for d in jax.devices()),
+        cases=done,
+        matched_check=checks,
+        scenario2_verdict=verdict,
+        seconds_total=time.perf_counter() - t_start,
+    )

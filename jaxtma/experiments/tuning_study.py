@@ -105,6 +105,7 @@ def clairvoyant_bound(
         res = montecarlo.run(key, family, filt, bank, num_samples, num_runs, progress=progress)
         for f in range(params_lib.bank_size(bank)):
             mean = stats.member_metrics(res, f).delays.mean
+            assert mean is not None  # num_runs >= 1
             user = params_lib.to_user(filt.schema, bank, f)
             table.append((int(m), user["fudge"], user["sigma_w"], mean))
             if best is None or mean < best[0]:
