@@ -41,6 +41,7 @@ __all__ = [
     "ScenarioResult",
     "sample_percentile",
     "reproduce_scenario",
+    "table_row",
     "reproduce",
 ]
 
@@ -49,7 +50,6 @@ PAPER_TABLES = {
     1: {"course": 28, "speed": 25, "elevation": 3, "total": 28},
     2: {"course": 348, "speed": 313, "elevation": 313, "total": 348},
 }
-KEYS = ("course", "speed", "elevation", "total")
 
 
 class ScenarioResult(NamedTuple):
@@ -195,7 +195,7 @@ def table_row(result: ScenarioResult) -> dict:
     """The JSON record of one scenario (shape fixed by the issue)."""
 
     def by_key(values):
-        return {k: values[i] for i, k in enumerate(KEYS)}
+        return {k: values[i] for i, k in enumerate(stats.QUANTITIES)}
 
     single = [
         int(s) if c else None
