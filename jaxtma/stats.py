@@ -130,9 +130,9 @@ class MemberMetrics(NamedTuple):
     summary, the tuning objective, the study's evaluation and the comparison all read.
 
     Every field defaults to ``None`` (unknown; the groups to groups of unknowns), so a field
-    added here is optional for every consumer until it reads it. Empty counts give ``None``, never ``0``: a false-alarm rate
-    without counted samples, a detected fraction without manoeuvring runs, a delay statistic
-    of an empty subset.
+    added here is optional for every consumer until it reads it. Empty counts give ``None``,
+    never ``0``: a false-alarm rate without counted samples, a detected fraction without
+    manoeuvring runs, a delay statistic of an empty subset.
 
     Attributes:
         course, speed, elevation, total: :class:`Convergence` per quantity of :data:`QUANTITIES`.
