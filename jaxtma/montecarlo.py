@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from typing import Any, NamedTuple
 
 import jax
@@ -59,6 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxtma import _limits
 from jaxtma import families as families_lib
 from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
@@ -78,6 +80,9 @@ __all__ = [
     "draw",
     "run",
     "trace_count",
+    "MemoryNote",
+    "memory_estimate",
+    "manifest_fields",
 ]
 
 #: ``fold_in`` constant that derives a trajectory's scenario key from its key.
@@ -205,6 +210,8 @@ class BankResult(NamedTuple):
         dtype: the dtype's name.
         wall_time_s: total time of :func:`run`. compile_time_s: lowering and compilation
             (0 when the compiled function was cached from an earlier call).
+        resumed_blocks: blocks read from the checkpoint instead of computed.
+        corrupt_blocks: checkpoint block files found corrupt (deleted and recomputed).
     """
 
     summary: summary.TrajectorySummary
@@ -222,6 +229,8 @@ class BankResult(NamedTuple):
     dtype: str
     wall_time_s: float
     compile_time_s: float
+    resumed_blocks: int = 0
+    corrupt_blocks: int = 0
 
     @property
     def config(self):
@@ -348,6 +357,90 @@ def _check_temperatures(temperatures) -> tuple:
     return temps
 
 
+class MemoryNote(UserWarning):
+    """:func:`run` chose a smaller block than asked for, to fit the available memory."""
+
+
+def memory_estimate(num_runs, num_samples, bank_size, block, num_devices, dtype,
+                    num_histories=0) -> dict:  # fmt: skip
+    """Peak memory of a :func:`run`, by part, in bytes (:func:`jaxtma._limits.mc_memory`)."""
+    itemsize = np.dtype(jnp.dtype(dtype).name).itemsize
+    return _limits.mc_memory(
+        num_runs, num_samples, bank_size, block, num_devices, itemsize, num_histories
+    )
+
+
+def _memory_message(est: dict, available: int) -> str:
+    f = _limits.format_bytes
+    return (
+        f"needs about {f(est['total'])} of memory (summaries {f(est['summaries'])}, blocks "
+        f"{f(est['block'])}, histories {f(est['histories'])}) but {f(available)} is available"
+    )
+
+
+def _fit_memory(num_runs, num_samples, F, block, n_dev, dtype, n_hist, limit, auto):
+    """The block to run with, after checking the estimate against ``limit`` bytes.
+
+    An automatic block is halved until it fits (with a :class:`MemoryNote`); anything else
+    that does not fit is refused, before any allocation, naming the estimate and the
+    arguments (flags) that reduce it.
+    """
+    if limit is None:
+        return block
+    est = memory_estimate(num_runs, num_samples, F, block, n_dev, dtype, n_hist)
+    if est["total"] <= limit:
+        return block
+    if auto:
+        b = block
+        while b > 1 and est["total"] > limit:
+            b = max(b // 2, 1)
+            est = memory_estimate(num_runs, num_samples, F, b, n_dev, dtype, n_hist)
+        if est["total"] <= limit:
+            warnings.warn(
+                MemoryNote(
+                    f"block of {block} trajectories per device would not fit the available "
+                    f"memory ({_limits.format_bytes(limit)}); running blocks of {b}"
+                ),
+                stacklevel=3,
+            )
+            return b
+    raise ValueError(
+        _memory_message(est, limit)
+        + ": reduce num_runs (--runs; or split the run with first_index), num_samples "
+        "(--samples), the bank size (--bank), the history count or block_size (--block-size)"
+    )
+
+
+def manifest_fields(base_key, family, filt, bank, num_samples, block, n_dev, temperatures,
+                    horizon, dtype) -> dict:  # fmt: skip
+    """What a run's results depend on, as JSON values (the checkpoint manifest).
+
+    ``num_runs`` and ``first_index`` are not part of it: block files are named by the global
+    index of their first trajectory, so a resumed run may be longer or another share.
+    """
+    import jaxtma
+
+    key = base_key
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return {
+        "engine": "montecarlo.run",
+        "filter": repr(filt),
+        "params": {k: np.asarray(v, np.float64).tolist() for k, v in bank._asdict().items()},
+        "family": repr(family),
+        "seed": np.asarray(key).tolist(),
+        "num_samples": int(num_samples),
+        "block_size": int(block),
+        "num_devices": int(n_dev),
+        "num_processes": int(jax.process_count()),
+        "temperatures": list(temperatures),
+        "horizon": horizon,
+        "dtype": jnp.dtype(dtype).name,
+        "version": jaxtma.__version__,
+        "jax": jax.__version__,
+    }
+
+
 def run(
     base_key,
     family,
@@ -364,6 +457,9 @@ def run(
     dtype=None,
     devices=None,
     first_index: int = 0,
+    checkpoint=None,
+    resume: bool = False,
+    memory_limit: int | None | str = "auto",
 ) -> BankResult:
     """Run ``num_runs`` trajectories of ``family`` through every member of ``bank``.
 
@@ -390,6 +486,19 @@ def run(
         first_index: global index of the first trajectory: the run covers indices
             ``first_index .. first_index + num_runs - 1`` (one host's share of a multi-host
             run; the results equal the same indices of a single larger run).
+        checkpoint: a folder: every finished block's summaries are written there atomically,
+            with a checksum, under a manifest of everything the results depend on
+            (:func:`manifest_fields`, :mod:`jaxtma.checkpoint`). With several processes each
+            writes its own ``process-<i>`` sub-folder.
+        resume: continue the checkpoint in ``checkpoint``: its complete blocks are read, not
+            computed (the results are the same bits); a corrupt block file is recomputed. A
+            checkpoint of another job is refused naming what differs. Without ``resume`` a
+            folder that holds a checkpoint is refused.
+        memory_limit: bytes the run may use; ``"auto"`` (default): the cgroup limit or free
+            memory (:func:`jaxtma._limits.available_memory`); ``None``: no check. The
+            estimate (:func:`memory_estimate`) is checked before anything is allocated: an
+            automatic block is made smaller to fit (:class:`MemoryNote`), anything else is
+            refused with a ``ValueError`` giving the estimate.
 
     Returns:
         :class:`BankResult` with summaries ``(F, N, ...)``.
@@ -400,7 +509,7 @@ def run(
     t_start = time.perf_counter()
     num_runs = check_int("num_runs", num_runs, 1, 2**32 - 1)
     first_index = check_int("first_index", first_index, 0, 2**32 - 1 - num_runs)
-    num_samples = check_int("num_samples", num_samples, 3)
+    num_samples = check_int("num_samples", num_samples, 3, _limits.MAX_SAMPLES)
     if block_size is not None:
         block_size = check_int("block_size", block_size, 1)
     if not callable(family):
@@ -441,6 +550,12 @@ def run(
     dtype = _resolve_dtype(dtype, family, base_key)
     if bank is None:
         bank = filter.default_params(dtype)
+    container = filter.schema.container
+    if not isinstance(bank, container):
+        raise ValueError(
+            f"bank must be {container.__name__} for {type(filter).__name__}() "
+            f"(make_bank(filter, ...)), got {type(bank).__name__}"
+        )
     F = params_lib.check(filter.schema, bank)
     bank = params_lib.stack_broadcast(bank, F, dtype)
 
@@ -452,9 +567,27 @@ def run(
     else:
         block = min(block_size, num_runs)
     n_dev = len(devices)
+    if memory_limit == "auto":
+        memory_limit = _limits.available_memory()
+    block = _fit_memory(
+        num_runs, num_samples, F, block, n_dev, dtype, int(history_indices.size),
+        memory_limit, block_size is None,
+    )  # fmt: skip
     step = block * n_dev
     num_blocks = -(-num_runs // step)
     padding = (num_blocks * step - num_runs) / (num_blocks * step)
+    ckpt = None
+    if checkpoint is not None:
+        from jaxtma.checkpoint import Checkpoint
+
+        folder = checkpoint
+        if jax.process_count() > 1:
+            import os
+
+            folder = os.path.join(os.fspath(checkpoint), f"process-{jax.process_index()}")
+        fields = manifest_fields(base_key, family, filter, bank, num_samples, block, n_dev,
+                                 temperatures, horizon, dtype)  # fmt: skip
+        ckpt = Checkpoint(folder, "mc", fields, resume=resume)
     compiled, replicated, compile_s = _compiled_block(
         base_key, family, filter, bank, num_samples, block, temperatures, horizon, dtype, devices
     )
@@ -467,9 +600,14 @@ def run(
         total=num_runs, desc=f"mc {filter.kind}", unit="traj", disable=not progress,
         dynamic_ncols=True,
     )  # fmt: skip
-    parts, man_parts = [], []
+    parts: list = [None] * num_blocks
+    man_parts: list = [None] * num_blocks
+    fields = summary.TrajectorySummary._fields
 
-    def collect(out, start):
+    def block_name(start):
+        return f"block-{first_index + start:010d}"
+
+    def collect(out, b, start):
         summ, man, broken = jax.tree_util.tree_map(_fetch, out)
         count = min(step, num_runs - start)
         if np.any(broken[:count]):
@@ -478,13 +616,42 @@ def run(
                 f"family {family!r} states random_acceleration = False but trajectory {i} "
                 "has sigma_accel != 0: set random_acceleration = True on the family"
             )
-        parts.append(jax.tree_util.tree_map(lambda a: a[:, :count], summ))
-        man_parts.append(man[:count])
+        parts[b] = jax.tree_util.tree_map(lambda a: a[:, :count], summ)
+        man_parts[b] = man[:count]
+        if ckpt is not None:
+            arrays = {f: getattr(parts[b], f) for f in fields}
+            arrays.update(maneuvering=man_parts[b], start=first_index + start, count=count)
+            ckpt.save(block_name(start), arrays)
         bar.update(count)
+
+    def restore(b, start):
+        data = ckpt.load(block_name(start)) if ckpt is not None else None
+        count = min(step, num_runs - start)
+        if data is None or int(data["start"]) != first_index + start or int(data["count"]) != count:
+            return False  # missing, corrupt, or another cut of the indices: computed again
+        parts[b] = summary.TrajectorySummary(*(data[f] for f in fields))
+        man_parts[b] = data["maneuvering"]
+        bar.update(count)
+        return True
+
+    done = np.zeros(num_blocks, bool)
+    if ckpt is not None and resume:
+        done = np.array([restore(b, b * step) for b in range(num_blocks)], bool)
+        if not all(getattr(d, "process_index", 0) == jax.process_index() for d in devices):
+            # One global mesh: every process must skip the same blocks (they run together).
+            from jax.experimental import multihost_utils
+
+            agreed = np.all(multihost_utils.process_allgather(done), axis=0)
+            for b in np.flatnonzero(done & ~agreed):
+                parts[b] = man_parts[b] = None
+            done = agreed
+    resumed = int(done.sum())
 
     pending = None
     try:
         for b in range(num_blocks):
+            if done[b]:
+                continue
             start = b * step
             out = compiled(
                 key_d,
@@ -493,7 +660,7 @@ def run(
             )
             if pending is not None:
                 collect(*pending)
-            pending = (out, start)
+            pending = (out, b, start)
         if pending is not None:
             collect(*pending)
     finally:
@@ -520,6 +687,8 @@ def run(
         dtype=jnp.dtype(dtype).name,
         wall_time_s=time.perf_counter() - t_start,
         compile_time_s=compile_s,
+        resumed_blocks=resumed,
+        corrupt_blocks=len(ckpt.corrupt) if ckpt is not None else 0,
     )
 
 

@@ -19,6 +19,14 @@ give the filter and the base values for the fields a setting does not set. ``--r
 runs the vmapped readable filter instead of the UKF's batch-last kernel (what the removed
 ``--backend reference`` did). Convergence samples, delays and detection delays are in
 samples; the JSON's ``null`` marks a percentile that falls among non-converged runs.
+
+Long runs: ``--checkpoint DIR`` writes every finished block to ``DIR`` (atomically, with a
+checksum, under a manifest of the run's settings); ``--resume`` continues from the complete
+blocks, and the results are the same bits as an uninterrupted run. SIGINT (Ctrl-C) and SIGTERM
+(what SLURM sends before a kill) stop the run cleanly between blocks: exit 130 or 143, no
+traceback, nothing partial written, and a line saying how to resume. The memory a run needs is
+estimated from its sizes before anything is allocated; a run that does not fit is refused (exit
+2) with the estimate, and an automatic block is made smaller to fit (with a note).
 """
 
 from __future__ import annotations
@@ -26,9 +34,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
+import warnings
 from pathlib import Path
 
+from jaxtma import _limits
 from jaxtma.cli import options
 from jaxtma.cli.families import add_family_argument, family_from_args
 from jaxtma.params import _short
@@ -41,7 +52,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--samples",
         type=int,
         default=None,
-        help="samples per trajectory T (default: the family file's, 600 for the shipped ones)",
+        help="samples per trajectory T (default: the family file's, 600 for the shipped ones; "
+        f"at most {_limits.MAX_SAMPLES}, the bound of every command)",
     )
     parser.add_argument(
         "--maneuver-fraction",
@@ -77,6 +89,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="write the summary as JSON to this path (its folder must exist; an existing "
         "file is replaced atomically)",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        metavar="DIR",
+        help="write every finished block to this folder (created if missing), so that an "
+        "interrupted run can be continued with --resume",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --checkpoint DIR from its complete blocks (the manifest must "
+        "match this command; corrupt blocks are recomputed)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -178,11 +203,53 @@ def format_table(stats: list, varied) -> str:
     return "\n".join(lines)
 
 
+#: Largest --runs: trajectory indices are uint32.
+MAX_RUNS = 2**32 - 1
+
+
+def _estimate_text(args, bank_size: int) -> tuple[int, str]:
+    """Estimated peak bytes of the run from the flags alone, and a sentence giving it."""
+    samples = args.samples if args.samples is not None else 600
+    block = min(args.block_size or 4096, max(args.runs, 1))
+    itemsize = 8 if args.dtype == "float64" else 4
+    est = _limits.mc_memory(max(args.runs, 1), samples, bank_size, block, 1, itemsize)
+    f = _limits.format_bytes
+    text = (
+        f"--runs {args.runs} x --samples {samples} x {bank_size} setting(s) needs about "
+        f"{f(est['total'])} of memory (summaries {f(est['summaries'])}, blocks "
+        f"{f(est['block'])})"
+    )
+    return est["total"], text
+
+
+def _grid_size(args) -> int:
+    if args.bank is None:
+        return 1
+    return math.prod(len(v) for v in _parse_grid(args.bank).values())
+
+
+def _check_memory(args, bank_size: int) -> None:
+    """Refuse, before anything is allocated, a run that cannot fit the available memory."""
+    total, text = _estimate_text(args, bank_size)
+    available = _limits.available_memory()
+    if available is not None and total > available:
+        raise ValueError(
+            f"{text} but {_limits.format_bytes(available)} is available: lower --runs (or "
+            "split the run over processes), --samples, the --bank size or --block-size"
+        )
+
+
 def _validate(args) -> None:
-    if args.runs < 1:
-        raise ValueError(f"--runs = {args.runs}: allowed integer >= 1")
-    if args.samples is not None and args.samples < 3:
-        raise ValueError(f"--samples = {args.samples}: allowed integer >= 3")
+    if not 1 <= args.runs <= MAX_RUNS:
+        more = f" ({_estimate_text(args, 1)[1]})" if args.runs > MAX_RUNS else ""
+        raise ValueError(f"--runs = {args.runs}: allowed integer in [1, {MAX_RUNS}]{more}")
+    if args.samples is not None and not 3 <= args.samples <= _limits.MAX_SAMPLES:
+        more = f" ({_estimate_text(args, 1)[1]})" if args.samples > _limits.MAX_SAMPLES else ""
+        raise ValueError(
+            f"--samples = {args.samples}: allowed integer in [3, {_limits.MAX_SAMPLES}]{more}"
+        )
+    if args.resume and args.checkpoint is None:
+        raise ValueError("--resume needs --checkpoint DIR (the folder of the run to continue)")
     if args.block_size is not None and args.block_size < 1:
         raise ValueError(f"--block-size = {args.block_size}: allowed integer >= 1")
     if args.maneuver_fraction is not None and not 0.0 <= args.maneuver_fraction <= 1.0:
@@ -191,15 +258,59 @@ def _validate(args) -> None:
         raise ValueError("--bank and --bank-file are exclusive: give one")
 
 
+class _Stopped(BaseException):
+    """Raised in the main thread by SIGINT/SIGTERM (a BaseException: nothing catches it)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _on_signal(signum, frame):
+    for s in (signal.SIGINT, signal.SIGTERM):  # the first signal wins; the rest are ignored
+        signal.signal(s, signal.SIG_IGN)
+    raise _Stopped(signum)
+
+
 def main(args) -> int:
     try:
         _validate(args)
+        _check_memory(args, _grid_size(args))
         if args.json is not None:
             options.check_output_file(args.json, "--json", inputs=[args.params, args.bank_file])
+        if args.checkpoint is not None:
+            options.check_output_folder(args.checkpoint, "--checkpoint")
     except (ValueError, OSError) as err:
         print(f"jaxtma mc: error: {err}", file=sys.stderr)
         return 2
+    try:
+        previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread: no handlers, the default behaviour
+        previous = {}
+    try:
+        return _main(args)
+    except _Stopped as stop:
+        name = signal.Signals(stop.signum).name
+        if args.checkpoint is not None:
+            kept = len(list(Path(args.checkpoint).glob("*.blk")))
+            print(
+                f"jaxtma mc: stopped by {name}; {kept} finished block(s) are kept in "
+                f"{args.checkpoint}; continue with the same command and --resume",
+                file=sys.stderr,
+            )
+        else:
+            print(
+                f"jaxtma mc: stopped by {name}; nothing was written (with --checkpoint DIR the "
+                "finished blocks would have been kept for --resume)",
+                file=sys.stderr,
+            )
+        return 128 + stop.signum
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
+
+def _main(args) -> int:
     import jax
 
     if args.dtype == "float64":
@@ -228,17 +339,26 @@ def main(args) -> int:
         family = family_from_args(args, args.samples, dtype,
                                   maneuver_fraction=args.maneuver_fraction)  # fmt: skip
         num_samples = args.samples if args.samples is not None else getattr(family, "samples", 600)
-        result = montecarlo.run(
-            jax.random.PRNGKey(args.seed),
-            family,
-            filt,
-            bank,
-            num_samples,
-            args.runs,
-            block_size=args.block_size,
-            progress=not args.no_progress,
-            dtype=dtype,
-        )
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", montecarlo.MemoryNote)
+            result = montecarlo.run(
+                jax.random.PRNGKey(args.seed),
+                family,
+                filt,
+                bank,
+                num_samples,
+                args.runs,
+                block_size=args.block_size,
+                progress=not args.no_progress,
+                dtype=dtype,
+                checkpoint=args.checkpoint,
+                resume=args.resume,
+            )
+        for w in caught:
+            if issubclass(w.category, montecarlo.MemoryNote):
+                print(f"jaxtma mc: note: {w.message}", file=sys.stderr)
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     except (ValueError, OSError) as err:
         print(f"jaxtma mc: error: {err}", file=sys.stderr)
         return 2
@@ -260,6 +380,12 @@ def main(args) -> int:
         f"{100 * result.padding_fraction:.1f} %; "
         f"sample numbers and delays in samples, conv = fraction converged (total)"
     )
+    if args.checkpoint is not None:
+        print(
+            f"checkpoint {args.checkpoint}: {result.resumed_blocks} block(s) resumed, "
+            f"{result.num_blocks - result.resumed_blocks} computed, {result.corrupt_blocks} "
+            "corrupt block file(s) recomputed"
+        )
     if args.json is not None:
         payload = {
             "command": "mc",

@@ -72,6 +72,10 @@ def check_output_path(path, *, inputs=(), flag: str = "output") -> Path:
         st = os.stat(target)
     except FileNotFoundError:
         st = None
+    except NotADirectoryError:
+        raise NotADirectoryError(
+            f"{label}: folder {_file_above(target)} is a file, not a folder"
+        ) from None
     if st is not None:
         if stat.S_ISDIR(st.st_mode):
             raise ValueError(f"{label}: is a folder; give a file name")
@@ -95,10 +99,34 @@ def check_output_path(path, *, inputs=(), flag: str = "output") -> Path:
             )
     folder = target.parent
     if not folder.is_dir():
+        if folder.exists():
+            raise NotADirectoryError(f"{label}: folder {folder} is a file, not a folder")
         raise FileNotFoundError(f"{label}: folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise PermissionError(f"{label}: folder {folder} is not writable")
+    _probe(folder, label)
     return target
+
+
+def _file_above(path: Path) -> Path:
+    """The nearest path above ``path`` that exists (the file a ``NotADirectoryError`` met)."""
+    above = path.parent
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    return above
+
+
+def _probe(folder: Path, label: str) -> None:
+    """Create and delete a file in ``folder``: ``os.access`` says yes to root everywhere, also
+    where the file system refuses new files (``/proc``), so this is the only honest check."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".jaxtma-probe.", suffix=".tmp", dir=folder)
+    except OSError as err:
+        raise PermissionError(
+            f"{label}: cannot create a file in folder {folder} ({err.strerror or err})"
+        ) from None
+    os.close(fd)
+    os.unlink(tmp)
 
 
 def check_output_folder(path, flag: str) -> Path:
@@ -127,6 +155,7 @@ def check_output_folder(path, flag: str) -> Path:
         raise ValueError(f"{flag} {path}: {existing} is a file, not a folder")
     if not os.access(existing, os.W_OK | os.X_OK):
         raise PermissionError(f"{flag} {path}: folder {existing} is not writable")
+    _probe(existing, f"{flag} {path}")
     return folder
 
 
@@ -190,7 +219,13 @@ def atomic_writer(path, *, inputs=(), flag: str = "output", binary: bool = False
         mode = stat.S_IMODE(os.stat(target).st_mode)
     except FileNotFoundError:
         mode = 0o666 & ~_umask()
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as err:  # the folder refuses new files: name the user's path, not the temp
+        label = f"{flag} {os.fspath(path)}" if flag else os.fspath(path)
+        raise PermissionError(
+            f"{label}: cannot create a file in folder {target.parent} ({err.strerror or err})"
+        ) from None
     try:
         opened = os.fdopen(fd, "wb") if binary else os.fdopen(fd, "w", newline="", encoding="utf-8")
         with opened as fh:

@@ -209,7 +209,25 @@ def params_from_dict(
 def save_params(path, filter, params, extra: dict | None = None, *, inputs=()):
     """Write a parameter JSON (atomic, :func:`atomic_write_text`; ``inputs``: files it must not
     replace); ``extra`` top-level keys are added via :func:`to_jsonable` and ignored by
-    :func:`load_params`."""
+    :func:`load_params`.
+
+    Raises:
+        ValueError: before anything is written: ``filter`` is not a filter value, ``params``
+            is not its container, or a value is out of range or not finite (naming the field,
+            ``params.fudge = nan``, and its allowed range).
+    """
+    schema = getattr(filter, "schema", None)
+    if schema is None:
+        raise ValueError(
+            f"filter must be a filter value (jaxtma.filters.UKF(), EKF(), IMM()), got "
+            f"{type(filter).__name__}"
+        )
+    if not isinstance(params, schema.container):
+        raise ValueError(
+            f"params must be {schema.container.__name__} for {type(filter).__name__}() "
+            f"({type(filter).__name__}().make_params(...)), got {type(params).__name__}"
+        )
+    params_lib.check(schema, params, prefix="params.")
     data = params_to_dict(filter, params)
     for key, value in (extra or {}).items():
         if key in data:
