@@ -538,3 +538,106 @@ def test_geometry_stress_long_overhead_passes():
 )  # fmt: skip
 def test_geometry_stress_long_overhead_passes_all_filters(filt, dtype):
     _stress(filt, dtype, 1024)
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoints, the memory check and the bank's type (issue 18)
+
+
+def _run_base(n=N, **kwargs):
+    return mc.run(
+        jax.random.PRNGKey(SEED),
+        FAMILY,
+        FILTER,
+        make_bank(FILTER, GRID),
+        num_samples=T,
+        num_runs=n,
+        block_size=BLOCK,
+        progress=False,
+        devices=jax.local_devices()[:1],
+        **kwargs,
+    )
+
+
+def _assert_same_bits(r, ref, n=N):
+    for name in summary.TrajectorySummary._fields:
+        np.testing.assert_array_equal(
+            getattr(r.summary, name), getattr(ref.summary, name)[:, :n], err_msg=name
+        )
+    np.testing.assert_array_equal(r.maneuvering, ref.maneuvering[:n])
+
+
+def test_checkpoint_resume_and_corrupt_block_recomputed_bitwise(base, tmp_path):
+    ck = tmp_path / "ck"
+    first = _run_base(checkpoint=ck)
+    _assert_same_bits(first, base)
+    blocks = sorted(p.name for p in ck.glob("*.blk"))
+    assert blocks == ["block-0000000000.blk", "block-0000000004.blk", "block-0000000008.blk"]
+    assert first.resumed_blocks == 0
+    # Resume: every block is read back, nothing computed, the same bits.
+    again = _run_base(checkpoint=ck, resume=True)
+    assert again.resumed_blocks == 3 and again.corrupt_blocks == 0
+    _assert_same_bits(again, base)
+    # A truncated block and a block with one flipped byte are detected, deleted, recomputed.
+    p0, p1 = ck / blocks[0], ck / blocks[1]
+    p0.write_bytes(p0.read_bytes()[:-50])
+    raw = bytearray(p1.read_bytes())
+    raw[-100] ^= 0xFF
+    p1.write_bytes(bytes(raw))
+    fixed = _run_base(checkpoint=ck, resume=True)
+    assert fixed.resumed_blocks == 1 and fixed.corrupt_blocks == 2
+    _assert_same_bits(fixed, base)
+    assert sorted(p.name for p in ck.glob("*.blk")) == blocks  # rewritten, whole
+    # A longer run reuses the blocks of the same global indices (the last one is cut anew).
+    longer = _run_base(n=N, checkpoint=ck, resume=True)
+    assert longer.resumed_blocks == 3
+
+
+def test_checkpoint_manifest_mismatch_is_refused_naming_the_field(base, tmp_path):
+    ck = tmp_path / "ck"
+    _run_base(n=4, checkpoint=ck)
+    with pytest.raises(ValueError, match="holds a checkpoint already; add --resume"):
+        _run_base(n=4, checkpoint=ck)
+    traces = mc.trace_count()
+    with pytest.raises(ValueError, match=r"differs in params: .*fudge"):
+        mc.run(jax.random.PRNGKey(SEED), FAMILY, FILTER, make_bank(FILTER, {"fudge": [1.0, 5.0]}),
+               num_samples=T, num_runs=4, block_size=BLOCK, progress=False,
+               devices=jax.local_devices()[:1], checkpoint=ck, resume=True)  # fmt: skip
+    with pytest.raises(ValueError, match=r"differs in seed: checkpoint \[0, 3\], now \[0, 4\]"):
+        mc.run(jax.random.PRNGKey(SEED + 1), FAMILY, FILTER, make_bank(FILTER, GRID),
+               num_samples=T, num_runs=4, block_size=BLOCK, progress=False,
+               devices=jax.local_devices()[:1], checkpoint=ck, resume=True)  # fmt: skip
+    assert mc.trace_count() == traces
+
+
+def test_memory_is_checked_before_anything_is_allocated():
+    bank = make_bank(FILTER)
+    key = jax.random.PRNGKey(0)
+    traces = mc.trace_count()
+    # Independent arithmetic: 2 copies of N x F x (10 float64 + 12 int32 + 5 bool) + N bytes.
+    est = mc.memory_estimate(1000, T, 2, 4, 1, jnp.float64)
+    assert est["summaries"] == 2 * 1000 * (2 * (80 + 48 + 5) + 1)
+    with pytest.raises(ValueError, match=r"needs about .* of memory .* but 1\.0 MiB is available"):
+        mc.run(key, FAMILY, FILTER, bank, num_samples=T, num_runs=100_000, block_size=4,
+               progress=False, memory_limit=2**20)  # fmt: skip
+    with pytest.raises(ValueError, match="num_samples = 100001"):
+        mc.run(key, FAMILY, FILTER, bank, num_samples=100_001, num_runs=2, progress=False)
+    assert mc.trace_count() == traces
+    # An automatic block that would not fit is made smaller, with a note; an explicit one is
+    # refused.
+    need = mc.memory_estimate(10, 600, 1, 2, 1, jnp.float64)["total"]
+    with pytest.warns(mc.MemoryNote, match="block of 8 .* running blocks of 2"):
+        assert mc._fit_memory(10, 600, 1, 8, 1, jnp.float64, 0, need, True) == 2
+    with pytest.raises(ValueError, match="block_size"):
+        mc._fit_memory(10, 600, 1, 8, 1, jnp.float64, 0, need, False)
+
+
+def test_bank_of_the_wrong_type_names_the_argument():
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError) as err:
+        mc.run(key, FAMILY, FILTER, {"fudge": 1.0}, num_samples=T, num_runs=2)
+    assert str(err.value) == (
+        "bank must be FilterParams for UKF() (make_bank(filter, ...)), got dict"
+    )
+    with pytest.raises(ValueError, match="bank must be IMMParams for IMM()"):
+        mc.run(key, FAMILY, IMM(), make_bank(FILTER), num_samples=T, num_runs=2)
