@@ -168,3 +168,38 @@ def test_the_package_reexports_the_public_names():
     ):
         assert name in io.__all__
     assert io.check_output_path is files.check_output_path
+
+
+# Issue 18: output-path errors name the flag and the folder.
+
+
+def test_parent_that_is_a_file_names_the_flag_and_the_file(tmp_path):
+    f = tmp_path / "f.txt"
+    f.write_text("keep")
+    for path in (f / "out.csv", f / "deeper" / "x.json"):
+        with pytest.raises(NotADirectoryError) as err:
+            files.check_output_path(path, flag="--json")
+        msg = str(err.value)
+        assert msg.startswith(f"--json {path}: folder {f} is a file") and "Errno" not in msg
+        with pytest.raises(NotADirectoryError, match="--json"):
+            files.atomic_write_text(path, "x", flag="--json")
+    assert f.read_text() == "keep"
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")
+def test_folder_that_refuses_new_files_names_the_users_path():
+    # /proc takes no new files, yet os.access says yes to root: only creating one tells.
+    with pytest.raises(PermissionError) as err:
+        files.check_output_path("/proc/x.csv", flag="-o")
+    assert str(err.value).startswith("-o /proc/x.csv: cannot create a file in folder /proc")
+    with pytest.raises(PermissionError) as err:
+        files.atomic_write_text("/proc/x.csv", "x", flag="-o")
+    assert "-o /proc/x.csv" in str(err.value) and ".tmp" not in str(err.value)
+    with pytest.raises(PermissionError, match="--out /proc/figs: cannot create a file"):
+        files.check_output_folder("/proc/figs", "--out")
+
+
+def test_creatability_probe_leaves_nothing_behind(tmp_path):
+    files.check_output_path(tmp_path / "a.json", flag="--json")
+    files.check_output_folder(tmp_path / "new" / "figs", "--out")
+    assert list(tmp_path.iterdir()) == []

@@ -193,3 +193,28 @@ def test_read_preset_is_the_one_lookup():
         settings.read_preset("nope", label="--preset")
     with pytest.raises(ValueError, match=r"^f.json: filter = 'kf': allowed 'ukf', 'ekf', 'imm'"):
         settings.filter_kind({"filter": "kf"}, "f.json")
+
+
+# Issue 18: save_params refuses what it cannot write, naming the field, before writing.
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_save_params_names_the_non_finite_field_and_its_range(tmp_path, bad):
+    path = tmp_path / "p.json"
+    params = UKF().make_params()._replace(sigma_w=jnp.asarray(bad))
+    with pytest.raises(ValueError) as err:
+        settings.save_params(path, UKF(), params)
+    msg = str(err.value)
+    assert msg.startswith("params.sigma_w = ") and "allowed" in msg and "JSON" not in msg
+    assert not path.exists()
+
+
+def test_save_params_refuses_params_of_another_filter(tmp_path):
+    path = tmp_path / "p.json"
+    with pytest.raises(ValueError, match="params must be IMMParams for IMM()"):
+        settings.save_params(path, IMM(), UKF().make_params())
+    with pytest.raises(ValueError, match="params must be FilterParams for UKF()"):
+        settings.save_params(path, UKF(), IMM().make_params())
+    with pytest.raises(ValueError, match="filter must be a filter value"):
+        settings.save_params(path, "ukf", UKF().make_params())
+    assert not path.exists()
