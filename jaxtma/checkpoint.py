@@ -104,6 +104,8 @@ class Checkpoint:
         if self.folder.exists() and not self.folder.is_dir():
             raise ValueError(f"{label}: is a file, not a folder")
         self.folder.mkdir(parents=True, exist_ok=True)
+        for stale in self.folder.glob(".*.tmp"):  # left by a write that was killed mid-way
+            stale.unlink(missing_ok=True)
         manifest = self.folder / "manifest.json"
         if manifest.exists():
             try:
