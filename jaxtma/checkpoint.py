@@ -121,7 +121,8 @@ class Checkpoint:
             if stored_fields != self.fields:
                 keys = sorted(set(stored_fields) | set(self.fields))
                 diff = [
-                    f"{k}: checkpoint {_short(stored_fields.get(k))}, now {_short(self.fields.get(k))}"
+                    f"{k}: checkpoint {_short(stored_fields.get(k))}, "
+                    f"now {_short(self.fields.get(k))}"
                     for k in keys
                     if stored_fields.get(k) != self.fields.get(k)
                 ]
@@ -143,7 +144,7 @@ class Checkpoint:
     def save(self, name: str, arrays: dict) -> None:
         """Write block ``name`` (``{key: array}``) atomically, with its checksum."""
         buf = io.BytesIO()
-        np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+        np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]
         payload = buf.getvalue()
         digest = hashlib.sha256(payload).hexdigest()
         header = b"%s %s %d %s\n" % (_MAGIC, digest.encode(), len(payload), self.hash.encode())

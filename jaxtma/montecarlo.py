@@ -60,11 +60,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxtma import _limits
+from jaxtma import _limits, summary
 from jaxtma import families as families_lib
 from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
-from jaxtma import summary
 from jaxtma.params import check_int
 
 __all__ = [
@@ -602,7 +601,7 @@ def run(
     )  # fmt: skip
     parts: list = [None] * num_blocks
     man_parts: list = [None] * num_blocks
-    fields = summary.TrajectorySummary._fields
+    leaf_names = summary.TrajectorySummary._fields
 
     def block_name(start):
         return f"block-{first_index + start:010d}"
@@ -619,7 +618,7 @@ def run(
         parts[b] = jax.tree_util.tree_map(lambda a: a[:, :count], summ)
         man_parts[b] = man[:count]
         if ckpt is not None:
-            arrays = {f: getattr(parts[b], f) for f in fields}
+            arrays = {f: getattr(parts[b], f) for f in leaf_names}
             arrays.update(maneuvering=man_parts[b], start=first_index + start, count=count)
             ckpt.save(block_name(start), arrays)
         bar.update(count)
@@ -629,7 +628,7 @@ def run(
         count = min(step, num_runs - start)
         if data is None or int(data["start"]) != first_index + start or int(data["count"]) != count:
             return False  # missing, corrupt, or another cut of the indices: computed again
-        parts[b] = summary.TrajectorySummary(*(data[f] for f in fields))
+        parts[b] = summary.TrajectorySummary(*(data[f] for f in leaf_names))
         man_parts[b] = data["maneuvering"]
         bar.update(count)
         return True
@@ -642,8 +641,8 @@ def run(
             from jax.experimental import multihost_utils
 
             agreed = np.all(multihost_utils.process_allgather(done), axis=0)
-            for b in np.flatnonzero(done & ~agreed):
-                parts[b] = man_parts[b] = None
+            for i in np.flatnonzero(done & ~agreed):
+                parts[i] = man_parts[i] = None
             done = agreed
     resumed = int(done.sum())
 

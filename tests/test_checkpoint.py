@@ -69,7 +69,9 @@ def test_manifest_mismatch_names_every_field_that_differs(tmp_path):
     with pytest.raises(ck.ManifestMismatch) as err:
         ck.Checkpoint(tmp_path, "mc", {**FIELDS, "num_samples": 60, "seed": [0, 4]}, resume=True)
     msg = str(err.value)
-    assert "num_samples: checkpoint 40, now 60" in msg and "seed: checkpoint [0, 3], now [0, 4]" in msg
+    assert (
+        "num_samples: checkpoint 40, now 60" in msg and "seed: checkpoint [0, 3], now [0, 4]" in msg
+    )
     assert "params" not in msg
     with pytest.raises(ValueError, match="add --resume"):
         ck.Checkpoint(tmp_path, "mc", FIELDS, resume=False)
