@@ -31,12 +31,13 @@ from jaxtma import (
     tuning_study,
 )
 from jaxtma.crlb import Bound, posterior_crlb
+from jaxtma.detect import FilterConfig
 from jaxtma.filters import EKF, IMM, UKF, Estimates, StepInfo, Vmapped
 from jaxtma.filters.ukf import run_filter
 from jaxtma.io import LogError, load_params, load_preset, read_log, save_params, write_track
 from jaxtma.metrics import BOUNDS, Convergence, Errors, convergence, errors, soft_convergence
 from jaxtma.montecarlo import BankResult, run
-from jaxtma.params import FilterConfig, FilterParams, IMMParams, make_bank, make_params
+from jaxtma.params import FilterParams, IMMParams, make_bank, make_params
 from jaxtma.scenario import (
     Measurements,
     Scenario,

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtma import consistency, crlb, montecarlo, scenario, stats, summary
-from jaxtma.filters import base
+from jaxtma.filters import drivers
 
 __all__ = ["CASES", "SETTLE_SAMPLE", "DEFAULT_AT", "run", "format_case"]
 
@@ -78,8 +78,10 @@ def _case_scenarios(case, keys, family, sigma_w, dtype):
 def _batch_fn(filt, num_samples):
     def fn(keys, scens, params):
         truth, meas = montecarlo.simulate_batch(keys, scens, num_samples)
-        if getattr(filt, "gate_source", "detector") == "truth":
-            gates = jax.vmap(lambda s: base.truth_gates(filt, s, num_samples, meas.z.dtype))(scens)
+        if filt.gate_source == "truth":
+            gates = jax.vmap(lambda s: drivers.truth_gates(filt, s, num_samples, meas.z.dtype))(
+                scens
+            )
             est, info = filt.histories(params, meas, gates)
         else:
             est, info = filt.histories(params, meas)

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxtma import geometry, models
-from jaxtma.filters import base
+from jaxtma.filters import scaffold
 
 __all__ = ["Bound", "expected_information", "initial_information", "recursion", "posterior_crlb"]
 
@@ -106,7 +106,7 @@ def initial_information(true_states, dt, R):
     zero = jnp.zeros(3, R.dtype)
 
     def one(state):
-        _, P = base.two_point(
+        _, P = scaffold.two_point(
             zero, _polar_cov(state[0, 3:], R), zero, _polar_cov(state[1, 3:], R), zero, dt
         )
         return _chol_inverse(P)
@@ -117,7 +117,7 @@ def initial_information(true_states, dt, R):
 def _polar_cov(r, R):
     """Cartesian covariance of a polar fix at relative position ``r`` (as the filter's)."""
     rng, b, e = geometry.cartesian_to_polar(r)
-    return base.polar_to_cartesian_with_cov(jnp.stack([rng, b, e]), R)[1]
+    return scaffold.polar_to_cartesian_with_cov(jnp.stack([rng, b, e]), R)[1]
 
 
 def recursion(initial_cov, dts, sigma_w, measurement_info):

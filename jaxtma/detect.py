@@ -45,23 +45,25 @@ calls it on ``(B,)`` vectors with the window as a tuple of ``W`` vectors.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
 from scipy.stats import chi2
 
-from jaxtma.params import DETECTORS, GATES, STATISTICS, FilterConfig, check_int
+from jaxtma._checks import Option, Options, check_int
 
 if TYPE_CHECKING:
     from jaxtyping import Array, ArrayLike, Bool, Float
-
-    from jaxtma.params import FilterParams
 
 __all__ = [
     "DETECTORS",
     "GATES",
     "STATISTICS",
+    "GATE_SOURCES",
+    "CONFIG_OPTIONS",
+    "FilterConfig",
+    "DetectorParams",
     "SPEC_QUANTILES",
     "DetectorState",
     "chi2_quantile",
@@ -76,6 +78,94 @@ __all__ = [
     "initial_detector",
     "detector_step",
 ]
+
+#: Detector forms, gate forms, detector statistics and gate sources of :class:`FilterConfig`.
+DETECTORS = ("full", "bearing", "off")
+GATES = ("hard", "soft", "straight_through")
+STATISTICS = ("window", "ewma")
+GATE_SOURCES = ("detector", "truth")
+
+#: The static fields of :class:`FilterConfig`: defaults, allowed values and help (the CLI's
+#: ``--detector``, ``--gate``, ... flags are generated from these rows).
+CONFIG_OPTIONS = Options(
+    (
+        Option("detector", "full", DETECTORS, help="NIS form of the detector"),
+        Option("gate", "hard", GATES, help="gate form"),
+        Option("window", 5, low=1, high=1000, help="detector window, fused samples"),
+        Option("min_on", 0, low=0, high=10000,
+               help="minimum on-time of the hard gate, samples"),
+        Option("statistic", "window", STATISTICS,
+               help="detector statistic: NIS window sum or EWMA of normalised innovations"),
+        Option("gate_source", "detector", GATE_SOURCES,
+               help="who opens the gate: the detector or the true manoeuvre (clairvoyant)"),
+        Option("truth_margin", 0, low=0, high=10000,
+               help="samples the clairvoyant gate stays on after the turn"),
+    )
+)  # fmt: skip
+
+
+class DetectorParams(Protocol):
+    """The leaves a detector step reads (:class:`jaxtma.params.FilterParams` has them)."""
+
+    @property
+    def threshold(self) -> jax.Array: ...
+    @property
+    def gate_temperature(self) -> jax.Array: ...
+    @property
+    def forgetting(self) -> jax.Array: ...
+    @property
+    def weight_range(self) -> jax.Array: ...
+    @property
+    def weight_bearing(self) -> jax.Array: ...
+    @property
+    def weight_elevation(self) -> jax.Array: ...
+
+
+def _default(name: str):
+    return CONFIG_OPTIONS.option(name).default
+
+
+class FilterConfig(NamedTuple):
+    """Static detector configuration of the UKF and the EKF (hashable; never traced).
+
+    :class:`jaxtma.filters.UKF` and :class:`jaxtma.filters.EKF` are filter values with these
+    fields (through :class:`jaxtma.filters.scaffold.DetectorFilter`); ``FilterConfig`` itself is
+    what the per-trajectory ``run_filter`` functions take. Defaults, allowed values and help of
+    every field are the rows of :data:`CONFIG_OPTIONS`.
+
+    Attributes:
+        detector: NIS form: ``"full"`` (3-component NIS, default), ``"bearing"`` (paper eq. 20)
+            or ``"off"`` (no inflation; NIS still reported).
+        gate: ``"hard"`` (paper), ``"soft"`` (sigmoid) or ``"straight_through"``.
+        window: sliding-window length in fused samples (paper: 5); also the warm-up of every
+            statistic (the gate stays off until ``window`` samples have been fused).
+        min_on: minimum number of samples the gate stays open once opened (0 = paper).
+        statistic: ``"window"`` (the paper: the sum of the last ``window`` NIS) or ``"ewma"``
+            (a multivariate exponentially weighted mean of the signed, normalised innovations,
+            a quickest-change statistic for the bias a turn puts into them).
+        gate_source: ``"detector"`` (the statistic decides) or ``"truth"``: the clairvoyant
+            schedule of the true manoeuvre (on for the predictions into samples onset + 1 ..
+            end + ``truth_margin``), a bound for detectors that drive Q inflation; it needs the
+            scenario, so it exists only in ``summaries`` (``run`` takes explicit ``gates``).
+        truth_margin: samples the clairvoyant gate stays on after the end of the turn.
+    """
+
+    detector: str = _default("detector")
+    gate: str = _default("gate")
+    window: int = _default("window")
+    min_on: int = _default("min_on")
+    statistic: str = _default("statistic")
+    gate_source: str = _default("gate_source")
+    truth_margin: int = _default("truth_margin")
+
+    def validate(self):
+        """Check every field (:data:`CONFIG_OPTIONS`); returns ``self``.
+
+        Raises:
+            ValueError: naming the field and what is allowed.
+        """
+        CONFIG_OPTIONS.check(self)
+        return self
 
 
 def chi2_quantile(probability: float, dof: int) -> float:
@@ -235,7 +325,7 @@ def initial_detector(config: FilterConfig, dtype, batch_shape: tuple = ()) -> De
 
 def detector_step(
     config: FilterConfig,
-    params: FilterParams,
+    params: DetectorParams,
     state: DetectorState,
     nis_value,
     fused,

@@ -99,9 +99,9 @@ import numpy as np
 
 from jaxtma import geometry
 from jaxtma import params as params_lib
+from jaxtma._checks import short as _short
 from jaxtma.filters import FILTER_CLASSES
 from jaxtma.filters.base import Estimates, StepInfo
-from jaxtma.params import _short
 from jaxtma.scenario import Measurements
 
 __all__ = [
@@ -383,7 +383,7 @@ def _where(row: int, line: int, column: str) -> str:
 
 def _quote(text: str) -> str:
     """``repr`` of a cell, capped (a runaway cell must not flood the message)."""
-    return params_lib._short(text, _MESSAGE_TEXT)
+    return _short(text, _MESSAGE_TEXT)
 
 
 def _parse_cell(text: str, row: int, line: int, column: str, *, optional: bool) -> float:

@@ -63,7 +63,7 @@ from jaxtma import families as families_lib
 from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
 from jaxtma import summary
-from jaxtma.params import check_int
+from jaxtma._checks import check_int, float_dtype
 
 __all__ = [
     "SCENARIO_SALT",
@@ -326,7 +326,7 @@ def _resolve_dtype(dtype, family, base_key):
     if dtype is None:
         out = jax.eval_shape(lambda k: family(k), jax.random.fold_in(base_key, 0))
         return jnp.dtype(out.dt.dtype)
-    dtype = params_lib.float_dtype(dtype)
+    dtype = float_dtype(dtype)
     if dtype == jnp.dtype(jnp.float64) and not jax.config.jax_enable_x64:
         raise ValueError(
             "dtype = 'float64' needs jax_enable_x64 (jax.config.update('jax_enable_x64', True))"

@@ -34,7 +34,7 @@ import numpy as np
 
 from jaxtma import metrics, montecarlo, stats
 from jaxtma import scenario as scenario_lib
-from jaxtma.filters import base
+from jaxtma.filters import drivers
 
 __all__ = [
     "PAPER_TABLES",
@@ -92,14 +92,16 @@ def _errors_user_units(err: metrics.Errors):
 
 @partial(jax.jit, static_argnums=(0, 4))
 def _single_run(filter, key, scen, params, num_samples):
-    return base.simulate_and_summarise(filter, key, scen, params, num_samples, return_history=True)
+    return drivers.simulate_and_summarise(
+        filter, key, scen, params, num_samples, return_history=True
+    )
 
 
 @partial(jax.jit, static_argnums=(0, 4))
 def _mc_block(filter, keys, scen, params, num_samples):
     # Scenario and params are traced: both scenarios share one compiled block.
     def one(key):
-        res, (truth, _, est, info) = base.simulate_and_summarise(
+        res, (truth, _, est, info) = drivers.simulate_and_summarise(
             filter, key, scen, params, num_samples, return_history=True
         )
         return res, metrics.errors(truth.state, est.x), info.initialised

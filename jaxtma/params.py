@@ -7,7 +7,8 @@ Two kinds of settings:
   be differentiated and stacked into a filter bank (leaves with a leading axis ``F``).
 * **Static configuration** (detector form, gate form, window, minimum on-time) fixes the
   structure of the computation. It lives in the filter value (:mod:`jaxtma.filters`), never in
-  a traced leaf.
+  a traced leaf; its fields are described by the :class:`jaxtma._checks.Option` rows of each
+  filter class's ``config_options`` (the detector's: :data:`jaxtma.detect.CONFIG_OPTIONS`).
 
 Every tunable field is described once, by a :class:`Field` of a :class:`Schema`: its leaf name,
 its user-unit key (JSON files, CLI flags, ``--bank`` grids), its default, its allowed range,
@@ -45,16 +46,17 @@ Defaults and why:
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-if TYPE_CHECKING:
-    from jaxtma.filters.base import Filter
+from jaxtma import detect
+from jaxtma._checks import float_dtype, short
 
 __all__ = [
     "DEFAULT_SIGMA_W",
@@ -62,7 +64,6 @@ __all__ = [
     "Schema",
     "FilterParams",
     "IMMParams",
-    "FilterConfig",
     "UKF_SCHEMA",
     "IMM_SCHEMA",
     "make_params",
@@ -72,21 +73,13 @@ __all__ = [
     "bank_size",
     "member",
     "stack",
+    "stack_broadcast",
+    "Parametrised",
     "make_bank",
-    "float_dtype",
-    "DETECTORS",
-    "GATES",
-    "STATISTICS",
-    "GATE_SOURCES",
+    "two_state_rates",
 ]
 
 DEFAULT_SIGMA_W = 0.04
-#: Detector forms and gate forms of :class:`FilterConfig`.
-DETECTORS = ("full", "bearing", "off")
-GATES = ("hard", "soft", "straight_through")
-#: Detector statistics and gate sources of :class:`FilterConfig`.
-STATISTICS = ("window", "ewma")
-GATE_SOURCES = ("detector", "truth")
 
 # --------------------------------------------------------------------------------------------
 # Containers
@@ -155,63 +148,6 @@ class IMMParams(NamedTuple):
     sigma_elevation: jax.Array
 
 
-class FilterConfig(NamedTuple):
-    """Static detector configuration of the UKF and the EKF (hashable; never traced).
-
-    :class:`jaxtma.filters.UKF` and :class:`jaxtma.filters.EKF` are filter values with these
-    fields; ``FilterConfig`` itself is what the per-trajectory ``run_filter`` functions take.
-
-    Attributes:
-        detector: NIS form: ``"full"`` (3-component NIS, default), ``"bearing"`` (paper eq. 20)
-            or ``"off"`` (no inflation; NIS still reported).
-        gate: ``"hard"`` (paper), ``"soft"`` (sigmoid) or ``"straight_through"``.
-        window: sliding-window length in fused samples (paper: 5); also the warm-up of every
-            statistic (the gate stays off until ``window`` samples have been fused).
-        min_on: minimum number of samples the gate stays open once opened (0 = paper).
-        statistic: ``"window"`` (the paper: the sum of the last ``window`` NIS) or ``"ewma"``
-            (a multivariate exponentially weighted mean of the signed, normalised innovations,
-            a quickest-change statistic for the bias a turn puts into them; see
-            :mod:`jaxtma.detect`).
-        gate_source: ``"detector"`` (the statistic decides) or ``"truth"``: the clairvoyant
-            schedule of the true manoeuvre (on for the predictions into samples onset + 1 ..
-            end + ``truth_margin``), a bound for detectors that drive Q inflation; it needs the
-            scenario, so it exists only in ``summaries`` (``run`` takes explicit ``gates``).
-        truth_margin: samples the clairvoyant gate stays on after the end of the turn.
-    """
-
-    detector: str = "full"
-    gate: str = "hard"
-    window: int = 5
-    min_on: int = 0
-    statistic: str = "window"
-    gate_source: str = "detector"
-    truth_margin: int = 0
-
-    def validate(self):
-        """Check every field; returns ``self``. Raises ``ValueError`` naming the field."""
-        if self.detector not in DETECTORS:
-            raise ValueError(f"detector = {_short(self.detector)}: allowed {DETECTORS}")
-        if self.gate not in GATES:
-            raise ValueError(f"gate = {_short(self.gate)}: allowed {GATES}")
-        check_int("window", self.window, 1, 1000)
-        check_int("min_on", self.min_on, 0, 10000)
-        if self.statistic not in STATISTICS:
-            raise ValueError(f"statistic = {self.statistic!r}: allowed {STATISTICS}")
-        if self.gate_source not in GATE_SOURCES:
-            raise ValueError(f"gate_source = {self.gate_source!r}: allowed {GATE_SOURCES}")
-        check_int("truth_margin", self.truth_margin, 0, 10000)
-        return self
-
-
-def check_int(name: str, value, low: int, high: int | None = None) -> int:
-    """``value`` as an int if it is an integer (not a bool) in ``[low, high]``; else raise."""
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-    if not ok or value < low or (high is not None and value > high):
-        allowed = f"integer >= {low}" if high is None else f"integer [{low}, {high}]"
-        raise ValueError(f"{name} = {_short(value)} is out of range: allowed {allowed}")
-    return int(value)
-
-
 # --------------------------------------------------------------------------------------------
 # Schema
 
@@ -263,7 +199,7 @@ class Field(NamedTuple):
             value, (int, float, np.integer, np.floating)
         ):
             raise ValueError(
-                f"{prefix}{self.key} = {_short(value)}: must be a number, allowed {self.allowed()}"
+                f"{prefix}{self.key} = {short(value)}: must be a number, allowed {self.allowed()}"
             )
         try:
             v = float(value)
@@ -273,7 +209,7 @@ class Field(NamedTuple):
         high_bad = v >= self.high if self.high_open else v > self.high
         if not math.isfinite(v) or low_bad or high_bad:
             raise ValueError(
-                f"{prefix}{self.key} = {_short(value)} is out of range: allowed {self.allowed()}"
+                f"{prefix}{self.key} = {short(value)} is out of range: allowed {self.allowed()}"
             )
         return v
 
@@ -282,12 +218,6 @@ class Field(NamedTuple):
 
     def to_user(self, internal: float) -> float:
         return math.degrees(internal) if self.degrees else internal
-
-
-def _short(value, limit: int = 40) -> str:
-    """``repr`` capped at ``limit`` characters (a 400-digit integer stays readable)."""
-    text = repr(value)
-    return text if len(text) <= limit else f"{text[: limit - 12]}...({len(text)} chars)"
 
 
 class Schema(NamedTuple):
@@ -305,7 +235,7 @@ class Schema(NamedTuple):
         for f in self.fields:
             if key in (f.key, f.name):
                 return f
-        raise ValueError(f"unknown parameter {_short(key)}; allowed: {', '.join(self.keys())}")
+        raise ValueError(f"unknown parameter {short(key)}; allowed: {', '.join(self.keys())}")
 
 
 def _measurement_fields() -> tuple[Field, ...]:
@@ -400,21 +330,6 @@ IMM_SCHEMA = Schema(
 # Construction and validation
 
 
-def float_dtype(dtype=None):
-    """``dtype`` as a floating numpy dtype (default: the JAX default float).
-
-    Raises:
-        ValueError: for a non-floating dtype (an integer dtype would truncate every value).
-    """
-    try:
-        dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
-    except TypeError:
-        raise ValueError(f"dtype = {_short(dtype)}: allowed float32, float64") from None
-    if dt not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
-        raise ValueError(f"dtype = {dt.name!r}: allowed float32, float64")
-    return dt
-
-
 def from_user(
     schema: Schema,
     values: Mapping[str, Any] | None = None,
@@ -441,7 +356,7 @@ def from_user(
     unknown = [k for k in values if k not in schema.keys()]
     if unknown:
         raise ValueError(
-            f"{prefix}unknown parameter {_short(unknown[0])}; allowed: {', '.join(schema.keys())}"
+            f"{prefix}unknown parameter {short(unknown[0])}; allowed: {', '.join(schema.keys())}"
         )
     defaults = dict(defaults or {})
     leaves = {}
@@ -535,138 +450,156 @@ def stack(members: Sequence):
     return jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *members)
 
 
-def make_bank(filter: Filter, settings=None, *, base=None, dtype=None):
+class Parametrised(Protocol):
+    """What :func:`make_bank` needs of a filter: its schema and its validated constructor."""
+
+    schema: Schema
+
+    def validate(self) -> Any: ...
+
+    def make_params(self, *, dtype=None, prefix: str = "", **values) -> Any: ...
+
+
+def make_bank(filter: Parametrised, settings=None, *, base=None, dtype=None):
     """Validated filter bank for ``filter``: its params container with ``(F,)`` leaves.
 
     Args:
         filter: the filter value (its schema and its derived defaults, e.g. the threshold).
         settings: ``None`` (one default member); a grid ``{key: [values...]}`` (Cartesian
             product, last key varying fastest); or a list of dicts ``[{key: value}, ...]``.
-            Keys are the filter schema's user-unit keys (degrees for angle noise).
-        base: values for the keys a member does not give: a user-unit dict or a params
-            container with scalar leaves (e.g. a tuned setting).
+            Keys are the filter schema's user-unit keys (degrees for angle noise); ``None``
+            for a value means the base's value.
+        base: values for the keys a member does not give: a user-unit dict (built with the
+            filter's own defaults, as ``filter.make_params``) or a params container with
+            scalar leaves (e.g. a tuned setting), whose leaves a member replaces as they are:
+            no round trip through user units, so a member that gives nothing is ``base``
+            bit for bit.
         dtype: leaf dtype (default: ``base``'s, else the default float).
 
     Raises:
         ValueError: naming the member and the key, for unknown keys or bad values.
     """
-    import itertools
-
     schema = filter.schema
+    leaves = None
     if base is None:
         base = {}
     elif isinstance(base, schema.container):
         if dtype is None:
             dtype = jnp.asarray(getattr(base, schema.fields[0].name)).dtype
-        base = to_user(schema, base)
+        given: Any = base
+        if bank_size(given) != 1 or any(np.ndim(v) for v in given):
+            raise ValueError("base must have scalar leaves (one setting), not a bank")
+        filter.validate()
+        check(schema, base, "base: ")
+        dt = float_dtype(dtype)
+        leaves = {name: jnp.asarray(v, dt) for name, v in given._asdict().items()}
     elif not isinstance(base, Mapping):
         raise ValueError(
             f"base must be a dict or {schema.container.__name__}, got {type(base).__name__}"
         )
+    members = _members(settings)
+    out = []
+    for i, m in enumerate(members):
+        if not isinstance(m, Mapping):
+            raise ValueError(f"bank member {i} must be a dict, got {type(m).__name__}")
+        prefix = f"bank member {i}: "
+        if leaves is None:
+            out.append(filter.make_params(dtype=dtype, prefix=prefix, **{**base, **m}))
+        else:
+            out.append(_replace_leaves(schema, leaves, m, float_dtype(dtype), prefix))
+    return stack(out)
+
+
+def _members(settings) -> list:
+    """The member dicts of bank ``settings`` (see :func:`make_bank`)."""
     if settings is None:
-        members: list = [{}]
-    elif isinstance(settings, Mapping):
+        return [{}]
+    if isinstance(settings, Mapping):
         grid = {}
         for name, values in settings.items():
             if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
                 values = [values]
             grid[name] = list(values)
             if not grid[name]:
-                raise ValueError(f"bank field {_short(name)} has no values")
+                raise ValueError(f"bank field {short(name)} has no values")
         names = list(grid)
-        members = [
+        return [
             dict(zip(names, combo, strict=True))
             for combo in itertools.product(*(grid[n] for n in names))
         ]
-    elif isinstance(settings, (list, tuple)):
-        members = list(settings)
-        if not members:
+    if isinstance(settings, (list, tuple)):
+        if not settings:
             raise ValueError("bank is empty: need at least one filter setting")
-    else:
+        return list(settings)
+    raise ValueError(
+        f"bank settings must be a dict (grid) or a list of dicts, got {type(settings).__name__}"
+    )
+
+
+def _replace_leaves(schema: Schema, leaves: dict, values: Mapping, dtype, prefix: str):
+    """``leaves`` (internal units) with the user-unit ``values`` given replacing theirs."""
+    unknown = [k for k in values if k not in schema.keys()]
+    if unknown:
         raise ValueError(
-            f"bank settings must be a dict (grid) or a list of dicts, got {type(settings).__name__}"
+            f"{prefix}unknown parameter {short(unknown[0])}; allowed: {', '.join(schema.keys())}"
         )
-    out = []
-    for i, m in enumerate(members):
-        if not isinstance(m, Mapping):
-            raise ValueError(f"bank member {i} must be a dict, got {type(m).__name__}")
-        out.append(filter.make_params(dtype=dtype, prefix=f"bank member {i}: ", **{**base, **m}))
-    return stack(out)
+    out = dict(leaves)
+    for key, value in values.items():
+        if value is not None:
+            f = schema.field(key)
+            out[f.name] = jnp.asarray(f.to_internal(f.check(value, prefix)), dtype=dtype)
+    return schema.container(**out)
 
 
 def make_params(
     *,
-    fudge: float | None = 10.0,
-    threshold: float | None = None,
     threshold_probability: float = 0.99,
-    detector: str = "full",
-    window: int = 5,
-    sigma_w: float | None = DEFAULT_SIGMA_W,
-    gate_temperature: float | None = 1.0,
-    alpha: float | None = 0.5,
-    beta: float | None = 2.0,
-    kappa: float | None = 0.0,
-    sigma_range_m: float | None = 10.0,
-    sigma_bearing_deg: float | None = 0.33,
-    sigma_elevation_deg: float | None = 0.33,
-    forgetting: float | None = 0.8,
-    weight_range: float | None = 1.0,
-    weight_bearing: float | None = 1.0,
-    weight_elevation: float | None = 1.0,
+    detector: str | None = None,
+    window: int | None = None,
     dtype=None,
     filter=None,
+    **values,
 ) -> FilterParams:
     """Validated :class:`FilterParams` from user units (degrees for angle noise).
 
+    Keyword values are the keys of :data:`UKF_SCHEMA` (``fudge``, ``threshold``, ``sigma_w``,
+    ..., ``sigma_bearing_deg``, ...); a key not given, or ``None``, takes the schema's default.
     ``threshold`` defaults to the ``threshold_probability`` chi-square quantile of
     ``window * m`` dof for the detector (m = 3 full, 1 bearing-only): that of ``filter`` (a
-    UKF or EKF value, or a :class:`FilterConfig`) if given, else of ``detector`` and
-    ``window``. The threshold is a number in the result: params built for one detector and run
-    with another keep it, so build them for the filter that runs them
-    (``make_params(filter=f)``, or ``f.make_params(...)``, whose threshold follows ``f``).
+    UKF or EKF value, or a :class:`jaxtma.detect.FilterConfig`) if given, else of ``detector``
+    and ``window`` (defaults: those of ``FilterConfig``). The threshold is a number in the
+    result: params built for one detector and run with another keep it, so build them for the
+    filter that runs them (``make_params(filter=f)``, or ``f.make_params(...)``, whose
+    threshold follows ``f``).
 
     Raises:
-        ValueError: naming the field and its allowed range; or if ``detector`` or ``window``
-            is given with a ``filter`` whose own differs.
+        ValueError: naming the field and its allowed range (unknown keys too); or if
+            ``detector`` or ``window`` is given with a ``filter`` whose own differs.
     """
-    from jaxtma import detect
-
     if filter is not None:
-        if not isinstance(filter, FilterConfig):
+        if not isinstance(filter, detect.FilterConfig):
             raise ValueError(
                 f"filter = {type(filter).__name__}: allowed a UKF or EKF value or a FilterConfig "
                 "(the IMM has no threshold: IMM().make_params)"
             )
-        for name, given, default in (("detector", detector, "full"), ("window", window, 5)):
+        for name, given in (("detector", detector), ("window", window)):
             own = getattr(filter, name)
-            if given != default and given != own:
+            if given is not None and given != own:
                 raise ValueError(
-                    f"{name} = {_short(given)} contradicts filter.{name} = {own!r}: give one "
-                    "of them"
+                    f"{name} = {short(given)} contradicts filter.{name} = {own!r}: give one of them"
                 )
         detector, window = filter.detector, filter.window
-    config = FilterConfig(detector=detector, window=window).validate()
-    if threshold is None:
+    defaults = detect.FilterConfig()
+    config = detect.FilterConfig(
+        detector=defaults.detector if detector is None else detector,
+        window=defaults.window if window is None else window,
+    ).validate()
+    derived = {}
+    if values.get("threshold") is None:
         try:
-            threshold = detect.default_threshold(
+            derived["threshold"] = detect.default_threshold(
                 config.detector, threshold_probability, config.window
             )
         except ValueError as err:
             raise ValueError(f"threshold_{err}") from None
-    values = dict(
-        fudge=fudge,
-        threshold=threshold,
-        sigma_w=sigma_w,
-        gate_temperature=gate_temperature,
-        alpha=alpha,
-        beta=beta,
-        kappa=kappa,
-        sigma_range_m=sigma_range_m,
-        sigma_bearing_deg=sigma_bearing_deg,
-        sigma_elevation_deg=sigma_elevation_deg,
-        forgetting=forgetting,
-        weight_range=weight_range,
-        weight_bearing=weight_bearing,
-        weight_elevation=weight_elevation,
-    )
-    return from_user(UKF_SCHEMA, values, dtype=dtype)
+    return from_user(UKF_SCHEMA, values, defaults=derived, dtype=dtype)

@@ -36,7 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtma import geometry
-from jaxtma.params import _short, check_int, float_dtype
+from jaxtma._checks import check_int, float_dtype
+from jaxtma._checks import short as _short
 
 __all__ = [
     "Scenario",

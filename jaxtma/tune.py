@@ -73,6 +73,7 @@ import optax
 from jaxtma import metrics, montecarlo
 from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
+from jaxtma._checks import check_int
 from jaxtma.params import Field, Schema
 
 __all__ = [
@@ -493,7 +494,7 @@ def multistart(
     fields = check_names(filter.schema, names)
     settings = settings.validate()
     for nm, v, lo in (("runs", runs, 1), ("steps", steps, 1), ("num_samples", num_samples, 10)):
-        params_lib.check_int(nm, v, lo)
+        check_int(nm, v, lo)
     if mode not in MODES:
         raise ValueError(f"mode = {mode!r}: allowed {MODES}")
     if not starts:
@@ -858,8 +859,8 @@ def search(
         if not (budget > 0 and math.isfinite(budget)):
             raise ValueError(f"budget = {budget!r}: allowed a positive number of trajectory-steps")
         points = max(8, int(0.6 * budget / (len(structures) * global_runs * num_samples)))
-    params_lib.check_int("points", points, 2)
-    params_lib.check_int("top", top, 1)
+    check_int("points", points, 2)
+    check_int("top", top, 1)
     t_all = time.perf_counter()
     cost = {"global": 0.0, "refine": 0.0, "selection": 0.0}
     seconds = {}

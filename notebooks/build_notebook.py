@@ -34,7 +34,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from jaxtma import families, metrics, scenario, tune, tuning_study
-from jaxtma.filters import IMM, UKF, base
+from jaxtma.filters import IMM, UKF, drivers
 
 SIZE = os.environ.get("JAXTMA_NB_SIZE", "medium")
 SIZES = {
@@ -150,7 +150,7 @@ names = ("course (deg)", "speed (m/s)", "elevation (deg)")
 bounds = (3.0, 1.0, 1.0)
 for label in ("default", "search winner"):
     filt, params = labelled[label]
-    out, (truth, meas, est, info) = base.simulate_and_summarise(
+    out, (truth, meas, est, info) = drivers.simulate_and_summarise(
         filt.with_gate("hard"), key, scen, params, T, return_history=True)
     err = metrics.errors(truth.state, est.x)
     series = (np.degrees(err.course), np.asarray(err.speed), np.degrees(err.elevation))

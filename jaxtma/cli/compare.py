@@ -15,8 +15,8 @@ import argparse
 import json
 import sys
 
+from jaxtma._checks import short as _short
 from jaxtma.cli import options
-from jaxtma.params import _short
 
 FILTER_NAMES = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant", "tuned")
 DEFAULT_FILTERS = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant")
@@ -143,9 +143,7 @@ def main(args) -> int:
         print(f"jaxtma compare: {err}", file=sys.stderr)
         return 2
 
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+    options.select_dtype("float64")
     import jax.numpy as jnp
 
     from jaxtma import compare, families, io

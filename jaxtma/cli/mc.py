@@ -25,8 +25,8 @@ import math
 import sys
 from pathlib import Path
 
+from jaxtma._checks import short as _short
 from jaxtma.cli import options
-from jaxtma.params import _short
 
 FAMILY_NAMES = ("paper", "broad", "scenario1", "scenario2")
 
@@ -67,7 +67,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="run the vmapped readable filter, not the UKF's batch-last kernel",
     )
-    parser.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    options.add_dtype_argument(parser)
     parser.add_argument(
         "--json",
         default=None,
@@ -196,17 +196,13 @@ def main(args) -> int:
         print(f"jaxtma mc: error: {err}", file=sys.stderr)
         return 2
 
+    dtype = options.dtype_from_args(args)
     import jax
-
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)  # the CLI chooses; the library never does
-    import jax.numpy as jnp
 
     from jaxtma import families, io, montecarlo
     from jaxtma import params as params_lib
     from jaxtma.filters import Vmapped
 
-    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     try:
         filt, base = options.filter_from_args(args, dtype)
         if args.reference:

@@ -3,7 +3,11 @@
 This is the one place where a name becomes a filter value (``--filter imm``, ``--preset
 tuned-mixed``, the ``"filter"`` key of ``--params FILE``); the library below receives the value.
 The parameter flags are derived from the filters' schemas (:mod:`jaxtma.params`): one
-``--key-with-dashes`` per user-unit key, validated by the schema with the allowed range named.
+``--key-with-dashes`` per user-unit key, validated by the schema with the allowed range named;
+the configuration flags (``--detector``, ``--window``, ...) from their ``config_options``. The
+filters are those of :data:`jaxtma.filters.FILTER_CLASSES` when the parser is built, so a class
+added with :func:`jaxtma.filters.register` has its ``--filter`` name and its flags. ``--dtype``
+and the x64 switch are here too (:func:`add_dtype_argument`, :func:`dtype_from_args`).
 Precedence: the filter's defaults, then ``--params FILE`` or ``--preset NAME``, then the flags.
 """
 
@@ -18,8 +22,12 @@ from typing import Any
 from jaxtma.filters import FILTER_CLASSES
 
 __all__ = [
-    "FILTER_KINDS",
+    "filter_kinds",
     "add_filter_arguments",
+    "DTYPES",
+    "add_dtype_argument",
+    "dtype_from_args",
+    "select_dtype",
     "filter_from_args",
     "EXIT_BAD_INPUT",
     "ensure_output_folder",
@@ -32,34 +40,41 @@ __all__ = [
 ]
 
 EXIT_BAD_INPUT = 2
-FILTER_KINDS = tuple(cls.kind for cls in FILTER_CLASSES)
-_CONFIG_FLAGS: dict[str, dict[str, Any]] = {
-    "detector": dict(choices=("full", "bearing", "off"), help="NIS form of the detector (full)"),
-    "gate": dict(choices=("hard", "soft", "straight_through"), help="gate form (hard)"),
-    "window": dict(type=int, help="detector window, fused samples (5)"),
-    "min_on": dict(type=int, help="minimum on-time of the hard gate, samples (0)"),
-    "update": dict(choices=("ukf", "ekf"), help="IMM: model-conditioned update (ukf)"),
-}
+
+
+def filter_kinds() -> tuple[str, ...]:
+    """The ``--filter`` names: the kinds of :data:`jaxtma.filters.FILTER_CLASSES`, in order."""
+    return tuple(cls.kind for cls in FILTER_CLASSES)
 
 
 def _param_fields():
     """Every schema field by user key (a key shared by two filters appears once)."""
-    fields = {}
+    fields: dict[str, tuple[Any, list[str]]] = {}
     for cls in FILTER_CLASSES:
         for f in cls.schema.fields:
             fields.setdefault(f.key, (f, []))[1].append(cls.kind)
     return fields
 
 
+def _config_options() -> dict[str, tuple[Any, list[str]]]:
+    """Every static option (``config_options``) by name, as :func:`_param_fields`."""
+    options: dict[str, tuple[Any, list[str]]] = {}
+    for cls in FILTER_CLASSES:
+        for o in cls.config_options.options:
+            options.setdefault(o.name, (o, []))[1].append(cls.kind)
+    return options
+
+
 def add_filter_arguments(parser: argparse.ArgumentParser, *, flags: bool = True) -> None:
     """``--filter``, ``--params``, ``--preset`` and (with ``flags``) one flag per parameter."""
     from jaxtma import io
 
+    names = filter_kinds()
     parser.add_argument(
         "--filter",
-        choices=FILTER_KINDS,
+        choices=names,
         default=None,
-        help="filter: ukf (default), ekf, imm; a --params file or --preset names its own",
+        help=f"filter: {', '.join(names)} (default ukf); a --params file or --preset names its own",
     )
     parser.add_argument(
         "--params", metavar="FILE.json", default=None, help="filter settings (jaxtma tune JSON)"
@@ -75,7 +90,7 @@ def add_filter_arguments(parser: argparse.ArgumentParser, *, flags: bool = True)
     g = parser.add_argument_group("filter parameters (override --params/--preset)")
     for key, (f, kinds) in _param_fields().items():
         default = "derived" if f.default is None else f"{f.default:g}"
-        only = "" if len(kinds) == len(FILTER_KINDS) else f" [{'/'.join(kinds)}]"
+        only = "" if len(kinds) == len(FILTER_CLASSES) else f" [{'/'.join(kinds)}]"
         g.add_argument(
             f"--{key.replace('_', '-')}",
             dest=f"p_{key}",
@@ -83,8 +98,22 @@ def add_filter_arguments(parser: argparse.ArgumentParser, *, flags: bool = True)
             default=None,
             help=f"{f.help}, {f.allowed()} (default {default}){only}".replace("%", "%%"),
         )
-    for key, spec in _CONFIG_FLAGS.items():
-        g.add_argument(f"--{key.replace('_', '-')}", dest=f"c_{key}", default=None, **spec)
+    for key, (o, owners) in _config_options().items():
+        only = "" if len(owners) == len(FILTER_CLASSES) else f" [{'/'.join(owners)}]"
+        if o.choices is None:
+            high = "" if o.high is None else f", {o.high}"
+            spec: dict[str, Any] = dict(type=int, metavar="N")
+            allowed = f"integer [{o.low}{high}]" if o.high is not None else f"integer >= {o.low}"
+        else:
+            spec, allowed = dict(choices=o.choices), ""
+        text = f"{o.help}{', ' + allowed if allowed else ''} (default {o.default}){only}"
+        g.add_argument(
+            f"--{key.replace('_', '-')}",
+            dest=f"c_{key}",
+            default=None,
+            help=text.replace("%", "%%"),
+            **spec,
+        )
 
 
 def _read_settings_file(path: str) -> dict:
@@ -136,7 +165,7 @@ def filter_from_args(args, dtype):
         value = getattr(args, f"p_{key}", None)
         if value is not None:
             overrides[key] = value
-    for key in _CONFIG_FLAGS:
+    for key in _config_options():
         value = getattr(args, f"c_{key}", None)
         if value is not None:
             overrides[key] = value
@@ -159,6 +188,41 @@ def filter_from_args(args, dtype):
     return io.params_from_dict(data, overrides=overrides, dtype=dtype, source=source)
 
 
+#: The ``--dtype`` choices.
+DTYPES = ("float64", "float32")
+
+
+def add_dtype_argument(
+    parser: argparse.ArgumentParser, help: str = "computation dtype (default float64)"
+) -> None:
+    """``--dtype`` of every command that has one: ``float64`` (default) or ``float32``."""
+    parser.add_argument("--dtype", choices=DTYPES, default="float64", help=help)
+
+
+def select_dtype(name: str):
+    """The JAX dtype ``name`` of :data:`DTYPES`; ``float64`` switches JAX's x64 mode on for
+    the process. The CLI chooses the dtype; the library never enables x64 (it follows its
+    inputs), so this is the one place that does.
+
+    Raises:
+        ValueError: for a name outside :data:`DTYPES`.
+    """
+    if name not in DTYPES:
+        raise ValueError(f"--dtype {name!r}: allowed {', '.join(DTYPES)}")
+    import jax
+
+    if name == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    return jnp.float64 if name == "float64" else jnp.float32
+
+
+def dtype_from_args(args):
+    """:func:`select_dtype` of the parsed ``--dtype`` (:func:`add_dtype_argument`)."""
+    return select_dtype(args.dtype)
+
+
 def ensure_output_folder(path: str, flag: str) -> None:
     """Raise ``ValueError`` unless the folder that will hold ``path`` exists."""
     folder = Path(path).expanduser().resolve().parent
@@ -172,7 +236,7 @@ SEED_RANGE = (0, 2**32 - 1)
 
 def seed_value(text: str) -> int:
     """``argparse`` type of ``--seed``: an integer in :data:`SEED_RANGE`."""
-    from jaxtma.params import _short
+    from jaxtma._checks import short as _short
 
     low, high = SEED_RANGE
     try:

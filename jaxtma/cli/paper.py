@@ -35,7 +35,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="output folder for figures (created if missing; existing figures are replaced)",
     )
     options.add_results_json_argument(parser)
-    parser.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    options.add_dtype_argument(parser)
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     options.add_filter_arguments(parser)
 
@@ -150,15 +150,10 @@ def main(args) -> int:
             file=sys.stderr,
         )
         return 2
-    import jax
-
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
+    dtype = options.dtype_from_args(args)
 
     from jaxtma import io, paper
 
-    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     try:
         figures = not args.no_figures
         if figures:

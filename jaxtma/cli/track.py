@@ -1,6 +1,6 @@
 """``jaxtma track LOG.csv -o OUT.csv``: run a filter over a recorded sonar log.
 
-Thin layer: parse, validate (``jaxtma.io``), run the filter (``filters.base.stream_filter``),
+Thin layer: parse, validate (``jaxtma.io``), run the filter (``filters.drivers.stream_filter``),
 write, print.
 
 * Filter settings: the filter's defaults (``--filter``, default ukf), then ``--params FILE`` or
@@ -61,11 +61,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "vertical in [0, 180]",
     )
     options.add_filter_arguments(parser)
-    parser.add_argument(
-        "--dtype",
-        choices=("float64", "float32"),
-        default="float64",
-        help="computation dtype (float64; float32 accepts a narrower range of logs)",
+    options.add_dtype_argument(
+        parser, help="computation dtype (float64; float32 accepts a narrower range of logs)"
     )
 
 
@@ -123,17 +120,14 @@ class _Totals:
 
 
 def main(args) -> int:
+    dtype = options.dtype_from_args(args)
     import jax
-
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
     from jaxtma import geometry, io
-    from jaxtma.filters import base
+    from jaxtma.filters import drivers
     from jaxtma.scenario import Measurements
 
-    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     try:
         io.check_output_path(args.output, inputs=[args.log], flag="--output")
         filt, params = options.filter_from_args(args, dtype)
@@ -170,7 +164,7 @@ def main(args) -> int:
             )
             held: list[io.LogChunk] = []
             chunks = measurements(reader, held)
-            for est, info in base.stream_filter(filt, params, chunks, chunk_length=CHUNK_ROWS):
+            for est, info in drivers.stream_filter(filt, params, chunks, chunk_length=CHUNK_ROWS):
                 chunk = held.pop(0)
                 # The file's numpy values: track_table only reads them (np.asarray).
                 meas = Measurements(

@@ -27,7 +27,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--filter",
         default="all",
-        choices=("all", *options.FILTER_KINDS),
+        choices=("all", *options.filter_kinds()),
         help="filter kind to search (default all)",
     )
     parser.add_argument(
@@ -58,7 +58,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args) -> int:
-    from jaxtma.params import check_int
+    from jaxtma._checks import check_int
 
     try:
         check_int("--samples", args.samples, 320, 100_000)
@@ -80,9 +80,7 @@ def main(args) -> int:
         print(f"jaxtma tune: error: {err}", file=sys.stderr)
         return 2
 
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+    options.select_dtype("float64")
     from jaxtma import io, tuning_study
 
     kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)

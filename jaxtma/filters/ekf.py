@@ -6,7 +6,7 @@ come from the Jacobian of ``h`` (paper eq. 7, :func:`jaxtma.models.measurement_j
 the prediction instead of from sigma points. Initialisation, closed-form prediction, NaN
 handling, uneven intervals and the sliding-window detector (full / bearing / off; hard / soft /
 straight-through gates; ``min_on``) are the shared scaffold
-(:func:`jaxtma.filters.base.detector_filter_step`), so the two filters differ in nothing else.
+(:class:`jaxtma.filters.scaffold.DetectorFilter`), so the two filters differ in nothing else.
 
 Update (glossary as in :mod:`jaxtma.filters.ukf`; ``H`` the ``(3, 6)`` Jacobian at the
 prediction):
@@ -14,7 +14,7 @@ prediction):
 * ``y_hat = h(x)``, ``nu = z - y_hat`` (bearing wrapped), ``S = H P H^T + R`` symmetrised.
 * ``K = P H^T S^-1`` by Cholesky solve, ``x += K nu``.
 * ``P -= K S K^T``, symmetrised, with the counted Joseph repair of
-  :func:`jaxtma.filters.base.covariance_update`.
+  :func:`jaxtma.filters.scaffold.covariance_update`.
 * A ``jacobian`` other than eq. 7 may be passed to :func:`update` (tests use a linear
   measurement to compare with an exact Kalman filter); ``None`` means ``jax.jacfwd(measure)``
   for a custom ``measure`` and eq. 7 for the default one.
@@ -30,10 +30,10 @@ from typing import TYPE_CHECKING
 import jax
 
 from jaxtma import geometry, models
-from jaxtma.filters import base
-from jaxtma.filters.base import Estimates, StepInfo
-from jaxtma.filters.ukf import _DetectorFilter, _run
-from jaxtma.params import FilterConfig, FilterParams
+from jaxtma.detect import FilterConfig
+from jaxtma.filters import scaffold
+from jaxtma.filters.base import Estimates, StepInfo, value_semantics
+from jaxtma.params import FilterParams
 
 if TYPE_CHECKING:
     from jaxtma.scenario import Measurements
@@ -57,17 +57,17 @@ def update(x, P, z, params: FilterParams, measure=models.measure, jacobian=None)
     """
     if jacobian is None:
         jacobian = models.measurement_jacobian if measure is models.measure else jax.jacfwd(measure)
-    R = base.measurement_noise(params)
+    R = scaffold.measurement_noise(params)
     H = jacobian(x)
     y_hat = measure(x)
     nu = z - y_hat
     nu = nu.at[1].set(geometry.wrap_angle(nu[1]))
     PHt = P @ H.T
-    S = base.symmetrise(H @ PHt + R)
+    S = scaffold.symmetrise(H @ PHt + R)
     chol = jax.scipy.linalg.cho_factor(S, lower=True)
     K = jax.scipy.linalg.cho_solve(chol, PHt.T).T
     x_new = x + K @ nu
-    P_new, repaired = base.covariance_update(P, K, S, H, R)
+    P_new, repaired = scaffold.covariance_update(P, K, S, H, R)
     return x_new, P_new, nu, S, repaired
 
 
@@ -90,11 +90,11 @@ def run_filter(
         ``(Estimates, StepInfo)``, every leaf with leading axis ``T``; dtype follows
         ``measurements.z``.
     """
-    return _run(update, params, measurements, config)
+    return scaffold.run_detector_filter(update, params, measurements, config)
 
 
-@base.value_semantics
-class EKF(base.ReferenceBatch, _DetectorFilter):
+@value_semantics
+class EKF(scaffold.DetectorFilter):
     """The EKF baseline with the sliding-window detector, as a filter value.
 
     Fields and parameters as :class:`jaxtma.filters.UKF`; batched methods ``vmap``
@@ -103,4 +103,4 @@ class EKF(base.ReferenceBatch, _DetectorFilter):
 
     __slots__ = ()
     kind = "ekf"
-    _update = staticmethod(update)
+    update = staticmethod(update)

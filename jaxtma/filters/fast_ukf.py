@@ -72,10 +72,11 @@ import jax
 import jax.numpy as jnp
 
 from jaxtma import batch_sim, detect, geometry, summary
-from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
-from jaxtma.filters import base
-from jaxtma.params import FilterConfig, FilterParams
+from jaxtma._checks import check_int
+from jaxtma.detect import FilterConfig
+from jaxtma.filters import base, scaffold
+from jaxtma.params import FilterParams
 from jaxtma.scenario import Measurements
 
 __all__ = ["atan2", "run_summaries", "filter_batch"]
@@ -264,7 +265,7 @@ def _initial_state(B: int, dtype, config: FilterConfig) -> _State:
     eye = tuple(one if i == j else zero for i in range(N) for j in range(i + 1))
     eye3 = tuple(one if i == j else zero for i in range(3) for j in range(i + 1))
     return _State(
-        x=tuple(jnp.full((B,), v, dtype) for v in base.PLACEHOLDER_STATE),
+        x=tuple(jnp.full((B,), v, dtype) for v in scaffold.PLACEHOLDER_STATE),
         P=eye,
         detector=detect.initial_detector(config, dtype, (B,)),
         stage=izero,
@@ -299,7 +300,7 @@ def _polar_with_cov(z, sr2, sb2, se2):
         return s
 
     P = [jrj(i, j) for i in range(3) for j in range(i + 1)]
-    # base.vertical_floor: the variance across the bearing raised to (r sE - rho)^2 near the
+    # scaffold.vertical_floor: the variance across the bearing raised to (r sE - rho)^2 near the
     # vertical, where the bearing is undefined (a select elsewhere: bit for bit unchanged).
     rho = jnp.abs(rng * se)
     floor = jnp.maximum(jnp.abs(rng) * jnp.sqrt(se2) - rho, 0.0) ** 2
@@ -370,8 +371,8 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
     valid = jnp.isfinite(z[0]) & jnp.isfinite(z[1]) & jnp.isfinite(z[2])
     running = state.stage == 2
     fused = valid & running
-    safe_z = tuple(jnp.where(valid, z[i], base.PLACEHOLDER_MEASUREMENT[i]) for i in range(3))
-    x_run = tuple(jnp.where(running, state.x[i], base.PLACEHOLDER_STATE[i]) for i in range(N))
+    safe_z = tuple(jnp.where(valid, z[i], scaffold.PLACEHOLDER_MEASUREMENT[i]) for i in range(3))
+    x_run = tuple(jnp.where(running, state.x[i], scaffold.PLACEHOLDER_STATE[i]) for i in range(N))
     P_run = tuple(
         jnp.where(running, state.P[_k(i, j)], 1.0 if i == j else 0.0)
         for i in range(N)
@@ -712,7 +713,7 @@ def run_summaries(
     config = FilterConfig(*config).validate()
     if horizon is not None and (not isinstance(horizon, int) or horizon < 1):
         raise ValueError(f"horizon = {horizon!r} is out of range: allowed integer >= 1 or None")
-    T = params_lib.check_int("num_samples", num_samples, 1)
+    T = check_int("num_samples", num_samples, 1)
     # Batch-last truth and measurements, bit for bit those of vmap(scenario.simulate).
     truth, meas = batch_sim.simulate_batch(
         keys, scenarios, T, random_acceleration=random_acceleration

@@ -51,9 +51,10 @@ import jax.numpy as jnp
 
 from jaxtma import detect, models
 from jaxtma import params as params_lib
-from jaxtma.filters import base, ekf, ukf
-from jaxtma.filters.base import Estimates, StepInfo
-from jaxtma.params import DETECTORS, IMMParams, check_int
+from jaxtma._checks import Option, Options
+from jaxtma.filters import drivers, ekf, scaffold, ukf
+from jaxtma.filters.base import Estimates, StepInfo, validate_measurements, value_semantics
+from jaxtma.params import IMMParams
 
 if TYPE_CHECKING:
     from jaxtma.scenario import Measurements
@@ -61,6 +62,7 @@ if TYPE_CHECKING:
 __all__ = [
     "IMM",
     "IMMConfig",
+    "CONFIG_OPTIONS",
     "Modes",
     "ModeInfo",
     "Estimates",
@@ -108,7 +110,7 @@ class _IMMState(NamedTuple):
     mu: jax.Array  # (M,)
     window: jax.Array
     num_fused: jax.Array
-    track: base.TrackState
+    track: scaffold.TrackState
 
 
 def modes_of(params: IMMParams) -> Modes:
@@ -148,9 +150,9 @@ def _imm_step(params, modes: Modes, config, update_fn, state: _IMMState, inputs)
     time, z, observer = inputs
     dtype = state.x.dtype
     M = state.mu.shape[0]
-    R = base.measurement_noise(params)
-    tr = base.begin_track(state.track, time, z, observer, R)
-    placeholder = jnp.broadcast_to(jnp.array(base.PLACEHOLDER_STATE, dtype), (M, N))
+    R = scaffold.measurement_noise(params)
+    tr = scaffold.begin_track(state.track, time, z, observer, R)
+    placeholder = jnp.broadcast_to(jnp.array(scaffold.PLACEHOLDER_STATE, dtype), (M, N))
     x_run = jnp.where(tr.running, state.x, placeholder)
     P_run = jnp.where(tr.running, state.P, jnp.broadcast_to(jnp.eye(N, dtype=dtype), (M, N, N)))
 
@@ -164,9 +166,9 @@ def _imm_step(params, modes: Modes, config, update_fn, state: _IMMState, inputs)
     P0 = jnp.einsum("ij,iab->jab", w, P_run) + jnp.einsum("ij,ija,ijb->jab", w, dx, dx)
 
     one = jnp.ones((), dtype)
-    x_pred, P_pred = jax.vmap(lambda x, P, sw: base.predict(x, P, tr.dt, tr.displacement, sw, one))(
-        x0, P0, modes.sigma_w
-    )
+    x_pred, P_pred = jax.vmap(
+        lambda x, P, sw: scaffold.predict(x, P, tr.dt, tr.displacement, sw, one)
+    )(x0, P0, modes.sigma_w)
     x_upd, P_upd, nu, S, repaired = jax.vmap(lambda x, P: update_fn(x, P, tr.safe_z, params))(
         x_pred, P_pred
     )
@@ -192,22 +194,22 @@ def _imm_step(params, modes: Modes, config, update_fn, state: _IMMState, inputs)
 
     x_comb = mu @ xs
     dxc = xs - x_comb
-    P_comb = base.symmetrise(
+    P_comb = scaffold.symmetrise(
         jnp.einsum("j,jab->ab", mu, Ps) + jnp.einsum("j,ja,jb->ab", mu, dxc, dxc)
     )
     # Mixture of the model-conditioned innovations, weighted by the predicted probabilities.
     cn = c / jnp.sum(c)
     nu_mix = cn @ nu
     dnu = nu - nu_mix
-    S_mix = base.symmetrise(
+    S_mix = scaffold.symmetrise(
         jnp.einsum("j,jab->ab", cn, S) + jnp.einsum("j,ja,jb->ab", cn, dnu, dnu)
     )
     sample_nis = jnp.where(
         tr.fused, detect.nis(nu_mix, S_mix, config.detector), jnp.zeros((), dtype)
     )
     window = detect.push_window(state.window, sample_nis, tr.fused)
-    track = base.advance_track(state.track, tr, time, observer)
-    out = base.step_outputs(
+    track = scaffold.advance_track(state.track, tr, time, observer)
+    out = scaffold.step_outputs(
         track.stage == 2, tr.fused, x_comb, P_comb, nu_mix, S_mix, sample_nis,
         detect.window_sum(window), 1.0 - mu[0], tr.fused & jnp.any(repaired),
     )  # fmt: skip
@@ -226,12 +228,12 @@ def _imm_step(params, modes: Modes, config, update_fn, state: _IMMState, inputs)
 def _initial_state(modes: Modes, window: int, dtype) -> _IMMState:
     M = modes.sigma_w.shape[0]
     return _IMMState(
-        x=jnp.broadcast_to(jnp.array(base.PLACEHOLDER_STATE, dtype), (M, N)),
+        x=jnp.broadcast_to(jnp.array(scaffold.PLACEHOLDER_STATE, dtype), (M, N)),
         P=jnp.broadcast_to(jnp.eye(N, dtype=dtype), (M, N, N)),
         mu=modes.initial_probabilities,
         window=jnp.zeros((window,), dtype),
         num_fused=jnp.zeros((), jnp.int32),
-        track=base.initial_track(dtype),
+        track=scaffold.initial_track(dtype),
     )
 
 
@@ -251,20 +253,37 @@ def run_modes(params, modes: Modes, measurements: Measurements, config=None):
         probability of not being in the first model.
     """
     config = (IMM() if config is None else config).validate()
-    base.validate_measurements(measurements)
+    validate_measurements(measurements)
     dtype = measurements.z.dtype
-    params = base.cast_params(params, dtype)
-    modes = base.cast_params(modes, dtype)
+    params = drivers.cast_params(params, dtype)
+    modes = drivers.cast_params(modes, dtype)
     update_fn = UPDATES[config.update]
 
     def step(state, inputs):
         return _imm_step(params, modes, config, update_fn, state, inputs)
 
-    return base.scan_filter(step, _initial_state(modes, config.window, dtype), measurements)
+    return drivers.scan_filter(step, _initial_state(modes, config.window, dtype), measurements)
+
+
+#: The static fields of :class:`IMMConfig`: the detector rows are the UKF's
+#: (:data:`jaxtma.detect.CONFIG_OPTIONS`), with what they mean here.
+CONFIG_OPTIONS = Options(
+    (
+        detect.CONFIG_OPTIONS.option("detector")._replace(
+            help="NIS form of the detector (the IMM: reported only)"
+        ),
+        detect.CONFIG_OPTIONS.option("window"),
+        Option("update", "ukf", tuple(UPDATES), help="IMM: model-conditioned update"),
+    )
+)
+
+
+def _default(name: str):
+    return CONFIG_OPTIONS.option(name).default
 
 
 class IMMConfig(NamedTuple):
-    """Static configuration of the IMM.
+    """Static configuration of the IMM (rows: :data:`CONFIG_OPTIONS`).
 
     Attributes:
         detector: the NIS form reported in ``StepInfo.nis`` (``"full"``, ``"bearing"``,
@@ -273,40 +292,23 @@ class IMMConfig(NamedTuple):
         update: model-conditioned update, ``"ukf"`` or ``"ekf"``.
     """
 
-    detector: str = "full"
-    window: int = 5
-    update: str = "ukf"
+    detector: str = _default("detector")
+    window: int = _default("window")
+    update: str = _default("update")
 
 
-@base.value_semantics
-class IMM(base.ReferenceBatch, IMMConfig):
+@value_semantics
+class IMM(IMMConfig, drivers.ReferenceFilter):
     """Two-model IMM (quiet and high-noise constant velocity) as a filter value.
 
-    Parameters: :class:`jaxtma.params.IMMParams`; batched methods ``vmap`` ``run``.
+    Parameters: :class:`jaxtma.params.IMMParams`; batched methods ``vmap`` ``run``; no gate
+    form to relax (mode probabilities are smooth) and no clairvoyant gate.
     """
 
     __slots__ = ()
     kind = "imm"
     schema = params_lib.IMM_SCHEMA
-
-    def validate(self):
-        if self.detector not in DETECTORS:
-            raise ValueError(f"detector = {self.detector!r}: allowed {DETECTORS}")
-        check_int("window", self.window, 1, 1000)
-        if self.update not in UPDATES:
-            raise ValueError(f"update = {self.update!r}: allowed {tuple(UPDATES)}")
-        return self
-
-    def with_gate(self, gate: str):
-        # Mode probabilities are smooth already: every gate form is this filter, but a name
-        # outside the gate forms is an error here as everywhere.
-        if gate not in params_lib.GATES:
-            raise ValueError(f"gate = {gate!r}: allowed {params_lib.GATES}")
-        return self
-
-    @property
-    def differentiable(self):
-        return self
+    config_options = CONFIG_OPTIONS
 
     #: Keys :func:`jaxtma.tune.optimise` tunes by default.
     tuned_names = ("sigma_w_high", "rate_up")
@@ -314,18 +316,12 @@ class IMM(base.ReferenceBatch, IMMConfig):
     #: the initial probability of the high-noise model.
     search_names = ("sigma_w", "sigma_w_high", "rate_up", "rate_down", "initial_high_probability")
 
-    def make_params(self, *, dtype=None, prefix: str = "", **values) -> IMMParams:
-        """Validated :class:`IMMParams` from user-unit keywords (``jaxtma.params.IMM_SCHEMA``)."""
-        self.validate()
-        return params_lib.from_user(self.schema, values, dtype=dtype, prefix=prefix)
-
-    def default_params(self, dtype=None) -> IMMParams:
-        return self.make_params(dtype=dtype)
-
     def init(self, params: IMMParams, dtype):
-        return _initial_state(base.cast_params(modes_of(params), dtype), self.window, dtype)
+        """The scan carry before the first sample."""
+        return _initial_state(drivers.cast_params(modes_of(params), dtype), self.window, dtype)
 
     def step(self, params: IMMParams, state, inputs):
+        """One sample: ``(state, (Estimates, StepInfo))``."""
         state, out, _ = self._step(params, state, inputs)
         return state, out
 
@@ -335,12 +331,22 @@ class IMM(base.ReferenceBatch, IMMConfig):
         )
         return state, (est, info), modes
 
-    def run(self, params: IMMParams, measurements: Measurements):
+    def run(self, params: IMMParams, measurements: Measurements, gates=None):
+        """One trajectory: ``(Estimates, StepInfo)``.
+
+        Raises:
+            ValueError: for ``gates`` other than ``None``: the IMM has no gate to replace.
+        """
+        if gates is not None:
+            raise ValueError(
+                "gates: the IMM has no gate to replace (its mode probabilities decide); "
+                "allowed None"
+            )
         est, info, _ = self.run_with_modes(params, measurements)
         return est, info
 
     def run_with_modes(self, params: IMMParams, measurements: Measurements):
         """``run`` with the :class:`ModeInfo` diagnostics."""
         dtype = measurements.z.dtype
-        params = base.cast_params(params, dtype)
+        params = drivers.cast_params(params, dtype)
         return run_modes(params, modes_of(params), measurements, self)

@@ -28,7 +28,7 @@ Algorithm and choices:
   Joseph form with the statistically linearised ``H = (P^-1 Pxy)^T``, and if that also fails
   the update of ``P`` is skipped; every repair is counted in ``StepInfo.repaired``.
 * Initialisation, missing samples, uneven intervals and the detector are the shared scaffold
-  of :mod:`jaxtma.filters.base` and :mod:`jaxtma.detect` (two-point start from the first two
+  of :mod:`jaxtma.filters.scaffold` and :mod:`jaxtma.detect` (two-point start from the first two
   valid samples, first update at the third; NaN samples predicted through, not fused).
 * :class:`UKF` is the filter value: its per-trajectory ``run`` is :func:`run_filter`, its
   batched ``summaries`` and ``histories`` the batch-last kernel of
@@ -42,11 +42,11 @@ from typing import TYPE_CHECKING
 import jax
 import jax.numpy as jnp
 
-from jaxtma import detect, geometry, models, summary
-from jaxtma import params as params_lib
-from jaxtma.filters import base
-from jaxtma.filters.base import Estimates, StepInfo
-from jaxtma.params import FilterConfig, FilterParams
+from jaxtma import geometry, models, summary
+from jaxtma.detect import FilterConfig
+from jaxtma.filters import drivers, scaffold
+from jaxtma.filters.base import Estimates, StepInfo, value_semantics
+from jaxtma.params import FilterParams
 
 if TYPE_CHECKING:
     from jaxtma.scenario import Measurements
@@ -67,8 +67,8 @@ __all__ = [
 
 N = models.STATE_DIM
 #: Scan carry of the UKF (and the EKF): estimate, detector and track bookkeeping.
-FilterState = base.DetectorFilterState
-predict = base.predict
+FilterState = scaffold.DetectorFilterState
+predict = scaffold.predict
 
 
 def sigma_weights(params: FilterParams, n: int = N):
@@ -130,25 +130,25 @@ def update(x, P, z, params: FilterParams, measure=models.measure):
         ``(x_new, P_new, innovation, Pyy, repaired)``. The Joseph repair uses the
         statistically linearised ``H = (P^-1 Pxy)^T``.
     """
-    R = base.measurement_noise(params)
+    R = scaffold.measurement_noise(params)
     y_hat, Pyy, Pxy = unscented_measurement(x, P, params, measure)
-    Pyy = base.symmetrise(Pyy + R)
+    Pyy = scaffold.symmetrise(Pyy + R)
     nu = z - y_hat
     nu = nu.at[1].set(geometry.wrap_angle(nu[1]))
     chol_yy = jax.scipy.linalg.cho_factor(Pyy, lower=True)
     G = jax.scipy.linalg.cho_solve(chol_yy, Pxy.T).T
     x_new = x + G @ nu
     H = jnp.linalg.solve(P, Pxy).T
-    P_new, repaired = base.covariance_update(P, G, Pyy, H, R)
+    P_new, repaired = scaffold.covariance_update(P, G, Pyy, H, R)
     return x_new, P_new, nu, Pyy, repaired
 
 
 def initial_state(z1, z2, observer1, observer2, dt, params: FilterParams):
     """Two-point initialisation. Returns ``(x, P)`` at the second sample."""
-    R = base.measurement_noise(params)
-    r1, P1 = base.polar_to_cartesian_with_cov(z1, R)
-    r2, P2 = base.polar_to_cartesian_with_cov(z2, R)
-    return base.two_point(r1, P1, r2, P2, observer2 - observer1, dt)
+    R = scaffold.measurement_noise(params)
+    r1, P1 = scaffold.polar_to_cartesian_with_cov(z1, R)
+    r2, P2 = scaffold.polar_to_cartesian_with_cov(z2, R)
+    return scaffold.two_point(r1, P1, r2, P2, observer2 - observer1, dt)
 
 
 def run_filter(
@@ -173,92 +173,11 @@ def run_filter(
         ``(Estimates, StepInfo)``, every leaf with leading axis ``T``. The dtype follows
         ``measurements.z``.
     """
-    return _run(update, params, measurements, config, gates)
+    return scaffold.run_detector_filter(update, params, measurements, config, gates)
 
 
-def _run(update_fn, params, measurements, config, gates=None):
-    config = FilterConfig(*config).validate()  # an unknown detector/gate must raise
-    if config.gate_source == "truth" and gates is None:
-        raise ValueError(
-            "gate_source = 'truth' needs the gate sequence: pass gates= (see "
-            "jaxtma.detect.clairvoyant_gates); summaries() builds it from the scenario"
-        )
-    base.validate_measurements(measurements)
-    dtype = measurements.z.dtype
-    params = base.cast_params(params, dtype)
-
-    def step(state, inputs):
-        return base.detector_filter_step(update_fn, config, params, state, inputs)
-
-    carry = base.initial_detector_state(config, dtype)
-    return base.scan_filter(step, carry, measurements, gates)
-
-
-class _DetectorFilter(FilterConfig):
-    """Methods shared by the single-model filters with the sliding-window detector."""
-
-    __slots__ = ()
-    schema = params_lib.UKF_SCHEMA
-
-    def validate(self):
-        FilterConfig(*self).validate()
-        return self
-
-    def with_gate(self, gate: str):
-        return self._replace(gate=gate)
-
-    @property
-    def differentiable(self):
-        """The filter value tuning differentiates: this one (its own kernel)."""
-        return self
-
-    #: Keys :func:`jaxtma.tune.optimise` tunes by default.
-    tuned_names = ("fudge", "threshold")
-
-    @property
-    def search_names(self) -> tuple[str, ...]:
-        """Keys :func:`jaxtma.tune.search` searches: the inflation and the detector's own
-        leaves (the EWMA statistic adds its forgetting factor and two component weights)."""
-        if self.statistic == "ewma":
-            return ("fudge", "threshold", "sigma_w", "forgetting", "weight_range",
-                    "weight_elevation")  # fmt: skip
-        return ("fudge", "threshold", "sigma_w")
-
-    def user_defaults(self) -> dict:
-        """Defaults that follow the configuration: the threshold of this detector, window and
-        statistic (chi-square 99 % of the window's ``window * m`` dof; chi-square(3) 99 % for
-        the EWMA statistic)."""
-        if self.statistic == "ewma":
-            return {"threshold": detect.chi2_quantile(0.99, 3)}
-        return {"threshold": detect.default_threshold(self.detector, 0.99, self.window)}
-
-    def make_params(self, *, dtype=None, prefix: str = "", **values) -> FilterParams:
-        """Validated :class:`FilterParams` from user keywords (``jaxtma.params.UKF_SCHEMA``)."""
-        self.validate()
-        return params_lib.from_user(
-            self.schema, values, defaults=self.user_defaults(), dtype=dtype, prefix=prefix
-        )
-
-    def default_params(self, dtype=None) -> FilterParams:
-        return self.make_params(dtype=dtype)
-
-    def init(self, params, dtype) -> FilterState:
-        del params
-        return base.initial_detector_state(self, dtype)
-
-    def step(self, params, state, inputs):
-        return base.detector_filter_step(self._update, self, params, state, inputs)
-
-    def run(self, params, measurements, gates=None):
-        return _run(self._update, params, measurements, self, gates)
-
-    @staticmethod
-    def _update(x, P, z, params):
-        raise NotImplementedError
-
-
-@base.value_semantics
-class UKF(_DetectorFilter):
+@value_semantics
+class UKF(scaffold.DetectorFilter):
     """The paper's UKF with the sliding-window NIS detector, as a filter value.
 
     Fields (static): ``detector`` (``"full"``, ``"bearing"``, ``"off"``), ``gate`` (``"hard"``,
@@ -269,7 +188,7 @@ class UKF(_DetectorFilter):
 
     __slots__ = ()
     kind = "ukf"
-    _update = staticmethod(update)
+    update = staticmethod(update)
 
     @property
     def differentiable(self):
@@ -279,16 +198,14 @@ class UKF(_DetectorFilter):
         (16-32 trajectories) the compile dominates: ``jaxtma tune --study quick --filter ukf``
         took 86 s to refine on the kernel against 31 s on the reference (same run conditions).
         """
-        return base.Vmapped(self)
-
-    def run(self, params, measurements, gates=None):
-        return run_filter(params, measurements, self, gates)
+        return drivers.Vmapped(self)
 
     def summaries(
         self, keys, scenarios, params, num_samples: int,
         temperatures=summary.DEFAULT_TEMPERATURES, horizon=None, *,
         random_acceleration: bool = True,
     ) -> summary.TrajectorySummary:  # fmt: skip
+        """Simulate and summarise a batch with the batch-last kernel (one compiled scan)."""
         from jaxtma.filters import fast_ukf
 
         return fast_ukf.run_summaries(
@@ -297,6 +214,7 @@ class UKF(_DetectorFilter):
         )  # fmt: skip
 
     def histories(self, params, measurements, gates=None):
+        """``(Estimates, StepInfo)`` ``(B, T, ...)`` of a batch, by the batch-last kernel."""
         from jaxtma.filters import fast_ukf
 
         return fast_ukf.filter_batch(params, measurements, self, gates)
