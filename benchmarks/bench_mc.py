@@ -56,8 +56,9 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 from jaxtma import batch_sim, families, montecarlo, scenario  # noqa: E402
-from jaxtma.filters import UKF, Vmapped, base, ukf  # noqa: E402
-from jaxtma.params import FilterConfig, make_params  # noqa: E402
+from jaxtma.detect import FilterConfig  # noqa: E402
+from jaxtma.filters import UKF, Vmapped, drivers, ukf  # noqa: E402
+from jaxtma.params import make_params  # noqa: E402
 
 T = 600
 #: Where the single-device rows run (set by --device).
@@ -157,7 +158,7 @@ def bench_reference(n, dtype, repeats, config):
     filt = UKF(*config)
     fn = jax.jit(
         jax.vmap(
-            lambda k, s, p: base.simulate_and_summarise(filt, k, s, p, T), in_axes=(0, 0, None)
+            lambda k, s, p: drivers.simulate_and_summarise(filt, k, s, p, T), in_axes=(0, 0, None)
         )
     )
     t0 = time.perf_counter()

@@ -17,8 +17,8 @@ import pytest
 from jaxtma import cli, geometry, io, scenario
 from jaxtma import params as params_lib
 from jaxtma.cli import track as cli_track
-from jaxtma.filters import UKF, base, ukf
-from jaxtma.params import FilterConfig
+from jaxtma.detect import FilterConfig
+from jaxtma.filters import UKF, drivers, ukf
 from jaxtma.scenario import Measurements
 
 T = 600
@@ -190,7 +190,7 @@ def test_params_file_and_flags(tmp_path, sim, monkeypatch):
         raise Stop
         yield  # a generator, as stream_filter
 
-    monkeypatch.setattr(base, "stream_filter", spy)
+    monkeypatch.setattr(drivers, "stream_filter", spy)
     out2 = tmp_path / "never.csv"
     with pytest.raises(Stop):
         cli.main(
@@ -402,7 +402,7 @@ def test_a_nonfinite_track_exits_3_names_the_row_and_writes_nothing(
     # Whatever the cause (the log limits are there to prevent it), a NaN estimate is never
     # written as blank cells that look like "not measured" rows.
     monkeypatch.setattr(cli_track, "CHUNK_ROWS", 32)
-    real = base.stream_filter
+    real = drivers.stream_filter
 
     def poisoned(*args, **kwargs):
         for i, (est, info) in enumerate(real(*args, **kwargs)):
@@ -412,7 +412,7 @@ def test_a_nonfinite_track_exits_3_names_the_row_and_writes_nothing(
                 est = est._replace(x=x)
             yield est, info
 
-    monkeypatch.setattr(base, "stream_filter", poisoned)
+    monkeypatch.setattr(drivers, "stream_filter", poisoned)
     log = tmp_path / "log.csv"
     io.write_log(log, _head(sim[1], 120))
     out = tmp_path / "out.csv"
@@ -548,7 +548,7 @@ def test_detector_flag_and_the_files_threshold(tmp_path, sim, monkeypatch, capsy
         raise Stop
         yield
 
-    monkeypatch.setattr(base, "stream_filter", spy)
+    monkeypatch.setattr(drivers, "stream_filter", spy)
     with pytest.raises(Stop):
         cli.main(["track", str(log), "-o", str(tmp_path / "o.csv"), "--params", str(derived),
                   "--detector", "bearing"])  # fmt: skip

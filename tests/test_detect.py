@@ -250,7 +250,8 @@ def _run_detector(config, params, y, fused, nis):
 
 
 def test_ewma_statistic_matches_numpy_reference():
-    from jaxtma.params import FilterConfig, make_params
+    from jaxtma.detect import FilterConfig
+    from jaxtma.params import make_params
 
     rng = np.random.default_rng(5)
     y = rng.standard_normal((60, 3))
@@ -273,7 +274,8 @@ def test_ewma_statistic_matches_numpy_reference():
 
 
 def test_ewma_soft_gate_tends_to_hard():
-    from jaxtma.params import FilterConfig, make_params
+    from jaxtma.detect import FilterConfig
+    from jaxtma.params import make_params
 
     rng = np.random.default_rng(6)
     y = rng.standard_normal((40, 3)) + np.array([0.0, 0.8, 0.0])
@@ -310,7 +312,8 @@ def test_clairvoyant_gates_scenario2():
 
 
 def test_external_gate_replaces_the_decision():
-    from jaxtma.params import FilterConfig, make_params
+    from jaxtma.detect import FilterConfig
+    from jaxtma.params import make_params
 
     config, params = FilterConfig(), make_params()
     state = detect.initial_detector(config, jnp.float64)

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from jaxtma import metrics, models, montecarlo, scenario
+from jaxtma.detect import FilterConfig
 from jaxtma.filters import ekf, ukf
-from jaxtma.params import FilterConfig, make_params
+from jaxtma.params import make_params
 
 C = np.array(
     [

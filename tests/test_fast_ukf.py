@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from jaxtma import montecarlo, scenario, summary
+from jaxtma.detect import FilterConfig
 from jaxtma.filters import UKF, Vmapped, ukf
 from jaxtma.filters import fast_ukf as fast
-from jaxtma.params import FilterConfig, FilterParams, make_params
+from jaxtma.params import FilterParams, make_params
 from jaxtma.scenario import Measurements
 
 T = 320  # covers scenario 2's turn (onset 300, end 312)

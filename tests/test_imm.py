@@ -8,8 +8,9 @@ import pytest
 import scipy.linalg
 
 from jaxtma import families, montecarlo, scenario
+from jaxtma.detect import FilterConfig
 from jaxtma.filters import IMM, imm, ukf
-from jaxtma.params import FilterConfig, make_params
+from jaxtma.params import make_params
 
 T = 340
 

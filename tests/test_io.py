@@ -14,9 +14,9 @@ import pytest
 
 from jaxtma import geometry, io, scenario
 from jaxtma import params as params_lib
+from jaxtma.detect import FilterConfig
 from jaxtma.filters import IMM, UKF
 from jaxtma.filters.base import Estimates, StepInfo
-from jaxtma.params import FilterConfig
 from jaxtma.scenario import Measurements
 
 HEADER = "time_s,range_m,bearing_deg,elevation_deg,observer_x_m,observer_y_m,observer_z_m"

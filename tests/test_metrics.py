@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from jaxtma import metrics, scenario
+from jaxtma.detect import FilterConfig
 from jaxtma.filters import ukf
-from jaxtma.params import FilterConfig, make_params
+from jaxtma.params import make_params
 
 DEG = math.pi / 180.0
 BIG = 1e6  # logit magnitude that makes a soft violation exactly 0 or 1 in float64

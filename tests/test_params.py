@@ -10,8 +10,9 @@ import pytest
 
 from jaxtma import detect, params
 from jaxtma import params as params_lib
+from jaxtma.detect import FilterConfig
 from jaxtma.filters import IMM, UKF
-from jaxtma.params import FilterConfig, FilterParams, make_params
+from jaxtma.params import FilterParams, make_params
 
 
 def test_defaults():

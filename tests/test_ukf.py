@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from jaxtma import detect, geometry, metrics, models, scenario
+from jaxtma.detect import FilterConfig
 from jaxtma.filters import ukf
-from jaxtma.params import FilterConfig, make_params
+from jaxtma.params import make_params
 
 DEG = math.pi / 180.0
 T = 600
