@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jaxtma import detect
+from jaxtma.detect import FilterConfig
 
 SPEC_TABLE = [
     (15, 0.90, 22.307),
@@ -322,3 +323,30 @@ def test_external_gate_replaces_the_decision():
         external_gate=jnp.asarray(0.25),
     )  # fmt: skip
     assert float(gate) == 0.25 and float(stat) == 100.0 and float(state.gate) == 0.25
+
+
+def test_filter_config_defaults_and_validation():
+    # The NamedTuple's defaults are the option rows'.
+    assert tuple(FilterConfig()) == tuple(o.default for o in detect.CONFIG_OPTIONS.options)
+    assert FilterConfig._fields == detect.CONFIG_OPTIONS.names()
+    c = FilterConfig()
+    assert (c.detector, c.gate, c.window, c.min_on) == ("full", "hard", 5, 0)
+    assert c.validate() is c
+    hash(c)  # static argument: must be hashable
+    assert FilterConfig(detector="bearing", gate="soft") == FilterConfig("bearing", "soft")
+    for kwargs, field in (
+        (dict(detector="both"), "detector"),
+        (dict(gate="sigmoid"), "gate"),
+        (dict(window=0), "window"),
+        (dict(window=2.5), "window"),
+        (dict(min_on=-1), "min_on"),
+    ):
+        with pytest.raises(ValueError, match=field):
+            FilterConfig(**kwargs).validate()
+    for ok in (
+        dict(detector="off"),
+        dict(gate="straight_through"),
+        dict(window=1),
+        dict(min_on=10),
+    ):
+        FilterConfig(**ok).validate()

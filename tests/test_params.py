@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import detect, params
+from jaxtma import _checks, detect, params
 from jaxtma import params as params_lib
 from jaxtma.detect import FilterConfig
 from jaxtma.filters import IMM, UKF
@@ -105,30 +105,6 @@ def test_make_params_bad_probability_and_detector():
         make_params(detector="nope")
 
 
-def test_filter_config_defaults_and_validation():
-    c = FilterConfig()
-    assert (c.detector, c.gate, c.window, c.min_on) == ("full", "hard", 5, 0)
-    assert c.validate() is c
-    hash(c)  # static argument: must be hashable
-    assert FilterConfig(detector="bearing", gate="soft") == FilterConfig("bearing", "soft")
-    for kwargs, field in (
-        (dict(detector="both"), "detector"),
-        (dict(gate="sigmoid"), "gate"),
-        (dict(window=0), "window"),
-        (dict(window=2.5), "window"),
-        (dict(min_on=-1), "min_on"),
-    ):
-        with pytest.raises(ValueError, match=field):
-            FilterConfig(**kwargs).validate()
-    for ok in (
-        dict(detector="off"),
-        dict(gate="straight_through"),
-        dict(window=1),
-        dict(min_on=10),
-    ):
-        FilterConfig(**ok).validate()
-
-
 def test_params_are_a_pytree_for_vmap_and_grad():
     p = make_params()
     batch = jax.tree.map(lambda a: jnp.stack([a, 2 * a]), p)
@@ -199,9 +175,37 @@ def test_threshold_follows_the_filter_value():
     assert float(UKF().make_params(threshold=20.0).threshold) == 20.0
 
 
+def test_make_params_defaults_are_the_schemas():
+    # Every default is the schema row's (degrees converted independently here), the threshold
+    # the detector's chi-square quantile.
+    p = make_params()
+    for f in params_lib.UKF_SCHEMA.fields:
+        want = detect.default_threshold() if f.default is None else f.default
+        want = math.radians(want) if f.degrees else want
+        assert float(getattr(p, f.name)) == want, f.key
+    with pytest.raises(ValueError, match="unknown parameter 'fudg'"):
+        make_params(fudg=1.0)
+
+
+def test_make_bank_replaces_leaves_of_a_container_base_without_a_unit_round_trip():
+    # A leaf whose degrees round trip is not exact: the old make_bank changed its last bit.
+    rad = next(v for v in np.linspace(0.001, 0.5, 997) if math.radians(math.degrees(v)) != v)
+    base = UKF().make_params()._replace(sigma_bearing=jnp.asarray(rad))
+    bank = params_lib.make_bank(UKF(), [{}, {"fudge": 3.0}, {"sigma_bearing_deg": 1.0}], base=base)
+    assert float(bank.sigma_bearing[0]) == rad and float(bank.sigma_bearing[1]) == rad
+    assert float(bank.sigma_bearing[2]) == math.radians(1.0)
+    np.testing.assert_array_equal(bank.fudge, [10.0, 3.0, 10.0])
+    with pytest.raises(ValueError, match="bank member 1: unknown parameter 'fudg'"):
+        params_lib.make_bank(UKF(), [{}, {"fudg": 1.0}], base=base)
+    with pytest.raises(ValueError, match="bank member 0: fudge = 0.5 is out of range"):
+        params_lib.make_bank(UKF(), [{"fudge": 0.5}], base=base)
+    with pytest.raises(ValueError, match="base: sigma_w"):
+        params_lib.make_bank(UKF(), None, base=base._replace(sigma_w=jnp.asarray(-1.0)))
+
+
 def test_float_dtype_refuses_integers():
     with pytest.raises(ValueError, match="dtype"):
-        params_lib.float_dtype(jnp.int32)
+        _checks.float_dtype(jnp.int32)
     with pytest.raises(ValueError, match="dtype"):
         UKF().make_params(dtype=jnp.int32)
 
