@@ -32,7 +32,8 @@ def test_float_dtype_and_short():
     assert float_dtype(jnp.float32) == jnp.dtype("float32")
     with pytest.raises(ValueError, match="dtype = 'int32': allowed float32, float64"):
         float_dtype(jnp.int32)
-    assert short("ab") == "'ab'" and len(short(10**400)) == 40 and "chars" in short(10**400)
+    assert short("ab") == "'ab'" and short("x" * 38) == repr("x" * 38)
+    assert short(10**400) == "1" + "0" * 27 + "...(401 chars)"
 
 
 @given(st.one_of(st.text(max_size=8), st.integers(), st.none()))
