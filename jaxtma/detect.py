@@ -38,6 +38,9 @@ Definitions:
   run's own hard gates back reproduces it bitwise; the clairvoyant schedule built from the
   truth (:func:`clairvoyant_gates`) bounds what any detector driving Q inflation can reach.
 
+The detector's static configuration is :class:`FilterConfig` (the fields of the UKF and EKF
+values), its rows (defaults, allowed values, help) :data:`CONFIG_OPTIONS`.
+
 :func:`detector_step` is the one implementation of a detector step: the readable reference
 filters call it on scalars with the window as a ``(W,)`` array, and the batch-last fast kernel
 calls it on ``(B,)`` vectors with the window as a tuple of ``W`` vectors.

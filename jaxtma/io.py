@@ -38,7 +38,7 @@ Recorded log (input of ``jaxtma track``), CSV with a header line:
   must always be present. ``inf`` is an error everywhere.
 * At least 3 data rows, and at least 2 complete rows (the filter initialises from the first two
   complete rows). A target straight below or above the observer (elevation 0 or 180, or 90
-  from the horizontal) is fine, at the start too (:func:`jaxtma.filters.base.vertical_floor`).
+  from the horizontal) is fine, at the start too (:func:`jaxtma.filters.scaffold.vertical_floor`).
 * Cells do not span lines: a quote left open is reported as "unterminated quote from line N";
   a cell quoted in a message is cut to 40 characters.
 * The reader streams (:func:`iter_log`: validated chunks of rows, memory independent of the
