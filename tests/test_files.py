@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxtma.detect import FilterConfig
 from jaxtma.io import files
-from jaxtma.params import FilterConfig
 
 HEADER = "time_s,range_m,bearing_deg,elevation_deg,observer_x_m,observer_y_m,observer_z_m"
 GOOD_ROWS = ["0,3000,45,45,0,0,10", "1,2990,45.5,45.2,5,0,10", "2,2980,46,45.4,10,0,10"]

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from jaxtma import params as params_lib
+from jaxtma.detect import FilterConfig
 from jaxtma.filters import IMM, UKF
 from jaxtma.io import settings
-from jaxtma.params import FilterConfig
 
 # --------------------------------------------------------------------------------------------
 # Parameter JSON

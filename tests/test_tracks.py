@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxtma import geometry, scenario
-from jaxtma.filters import UKF, base
+from jaxtma.filters import UKF, drivers
 from jaxtma.filters.base import Estimates, StepInfo
 from jaxtma.io import files, logs, tracks
 from jaxtma.scenario import Measurements
@@ -222,7 +222,7 @@ def test_track_log_bad_log_and_nonfinite_estimates_write_nothing(tmp_path, sim_r
     with pytest.raises(ValueError, match="--output .*is the input"):
         tracks.track_log(log, log, filt, params, dtype=jnp.float64, flag="--output")
     # Non-finite estimates in the second chunk: returned, named, nothing written.
-    real = base.stream_filter
+    real = drivers.stream_filter
 
     def poisoned(*args, **kwargs):
         for i, (est, info) in enumerate(real(*args, **kwargs)):
@@ -232,7 +232,7 @@ def test_track_log_bad_log_and_nonfinite_estimates_write_nothing(tmp_path, sim_r
                 est = est._replace(x=x)
             yield est, info
 
-    monkeypatch.setattr(base, "stream_filter", poisoned)
+    monkeypatch.setattr(drivers, "stream_filter", poisoned)
     result = tracks.track_log(log, out, filt, params, dtype=jnp.float64, chunk_rows=16)
     assert not result.written and (result.nonfinite_row, result.nonfinite_line) == (20, 21)
     assert out.read_text() == "keep me\n"

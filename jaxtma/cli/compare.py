@@ -13,9 +13,9 @@ import argparse
 import json
 import sys
 
+from jaxtma._checks import short as _short
 from jaxtma.cli import options
 from jaxtma.cli.families import add_family_argument
-from jaxtma.params import _short
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -275,9 +275,7 @@ def main(args) -> int:
         print(f"jaxtma compare: {err}", file=sys.stderr)
         return 2
 
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+    options.select_dtype("float64")
     import jax.numpy as jnp
 
     from jaxtma import families, io

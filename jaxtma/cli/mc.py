@@ -40,9 +40,9 @@ import warnings
 from pathlib import Path
 
 from jaxtma import _limits
+from jaxtma._checks import short as _short
 from jaxtma.cli import options
 from jaxtma.cli.families import add_family_argument, family_from_args
-from jaxtma.params import _short
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -83,7 +83,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="run the vmapped readable filter, not the UKF's batch-last kernel",
     )
-    parser.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    options.add_dtype_argument(parser)
     parser.add_argument(
         "--json",
         default=None,
@@ -311,17 +311,13 @@ def main(args) -> int:
 
 
 def _main(args) -> int:
+    dtype = options.dtype_from_args(args)
     import jax
-
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)  # the CLI chooses; the library never does
-    import jax.numpy as jnp
 
     from jaxtma import io, montecarlo
     from jaxtma import params as params_lib
     from jaxtma.filters import Vmapped
 
-    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     try:
         filt, base = options.filter_from_args(args, dtype)
         if args.reference:

@@ -59,11 +59,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "vertical in [0, 180]",
     )
     options.add_filter_arguments(parser)
-    parser.add_argument(
-        "--dtype",
-        choices=("float64", "float32"),
-        default="float64",
-        help="computation dtype (float64; float32 accepts a narrower range of logs)",
+    options.add_dtype_argument(
+        parser, help="computation dtype (float64; float32 accepts a narrower range of logs)"
     )
 
 
@@ -73,15 +70,10 @@ def _fail(message: str, code: int = EXIT_BAD_INPUT) -> int:
 
 
 def main(args) -> int:
-    import jax
-
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
+    dtype = options.dtype_from_args(args)
 
     from jaxtma import io
 
-    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     try:
         io.check_output_path(args.output, inputs=[args.log], flag="--output")
         filt, params = options.filter_from_args(args, dtype)

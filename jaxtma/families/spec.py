@@ -41,7 +41,7 @@ from scipy.special import ndtr
 
 from jaxtma import geometry
 from jaxtma import scenario as scenario_lib
-from jaxtma.params import _short
+from jaxtma._checks import short as _short
 from jaxtma.scenario import MAX_LEGS, NO_MANEUVER, Scenario
 
 if sys.version_info >= (3, 11):

@@ -31,9 +31,9 @@ from importlib import resources
 from pathlib import Path
 
 from jaxtma import params as params_lib
+from jaxtma._checks import short as _short
 from jaxtma.filters import FILTER_CLASSES
 from jaxtma.io.files import atomic_write_text, read_json, to_jsonable
-from jaxtma.params import _short
 
 __all__ = [
     "filter_classes",

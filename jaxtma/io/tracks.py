@@ -18,7 +18,7 @@ for bit: libm's ``hypot`` and XLA's compiled one round differently (XLA may cont
 :func:`track_log` is the whole ``jaxtma track`` pipeline as a library call: read and validate
 the log in chunks (:func:`jaxtma.io.logs.iter_log`), recentre them on the first row
 (:func:`jaxtma.io.logs.shift_origin`), filter them with the scan carry carried across
-(:func:`jaxtma.filters.base.stream_filter`), and write the table as it goes to a temporary
+(:func:`jaxtma.filters.drivers.stream_filter`), and write the table as it goes to a temporary
 file that replaces the output only once the whole log has been read
 (:func:`jaxtma.io.files.atomic_writer`). It returns a :class:`TrackResult`.
 """
@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtma.filters import base
+from jaxtma.filters import drivers
 from jaxtma.filters.base import Estimates, StepInfo
 from jaxtma.io import logs
 from jaxtma.io.files import atomic_write_text, atomic_writer
@@ -307,7 +307,7 @@ def track_log(
 
     The log streams: it is read and validated (:func:`jaxtma.io.logs.iter_log`, the limits of
     ``dtype``) and filtered in chunks of ``chunk_rows`` rows (one compiled chunk function, the
-    scan carry carried across: :func:`jaxtma.filters.base.stream_filter`, equal bit for bit to
+    scan carry carried across: :func:`jaxtma.filters.drivers.stream_filter`, equal bit for bit to
     one pass over the whole log), each chunk recentred on the log's first row in float64
     before the cast to ``dtype`` (:func:`jaxtma.io.logs.shift_origin`: the filter only sees
     differences, so float32 keeps its precision on epoch times and large navigation
@@ -367,7 +367,7 @@ def track_log(
                 chunk_rows=chunk_rows,
             )
             chunks = measurements(reader)
-            for est, info in base.stream_filter(filter, params, chunks, chunk_length=chunk_rows):
+            for est, info in drivers.stream_filter(filter, params, chunks, chunk_length=chunk_rows):
                 chunk = held.popleft()
                 # The file's numpy values: track_table only reads them (np.asarray).
                 meas = Measurements(
