@@ -549,12 +549,7 @@ def run(
     dtype = _resolve_dtype(dtype, family, base_key)
     if bank is None:
         bank = filter.default_params(dtype)
-    container = filter.schema.container
-    if not isinstance(bank, container):
-        raise ValueError(
-            f"bank must be {container.__name__} for {type(filter).__name__}() "
-            f"(make_bank(filter, ...)), got {type(bank).__name__}"
-        )
+    params_lib.check_pairing(filter, bank, name="bank", hint="make_bank(filter, ...)")
     F = params_lib.check(filter.schema, bank)
     bank = params_lib.stack_broadcast(bank, F, dtype)
 

@@ -76,6 +76,7 @@ __all__ = [
     "stack_broadcast",
     "Parametrised",
     "make_bank",
+    "check_pairing",
     "two_state_rates",
 ]
 
@@ -460,6 +461,42 @@ class Parametrised(Protocol):
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> Any: ...
 
 
+def check_pairing(filter, params, *, name: str = "params", hint: str | None = None) -> None:
+    """Check that ``filter`` is a filter value and ``params`` is its params container.
+
+    Called first by every public entry point that takes both (``filter.run``, ``make_bank``,
+    ``montecarlo.run``, ``io.save_params``), so a mix-up is a message, not an
+    ``AttributeError`` deep inside, nor fields read positionally as another filter's.
+
+    Args:
+        filter: the filter value (anything with a ``schema``).
+        params: the value that must be ``filter.schema.container``.
+        name: the argument's name in the message.
+        hint: how to build the right value (default ``Filter().make_params(...)``).
+
+    Raises:
+        ValueError: naming the argument, the expected type and the type given.
+    """
+    check_filter(filter)
+    container = filter.schema.container
+    if not isinstance(params, container):
+        owner = type(filter).__name__
+        hint = hint or f"{owner}().make_params(...)"
+        raise ValueError(
+            f"{name} must be {container.__name__} for {owner}() ({hint}), "
+            f"got {type(params).__name__}"
+        )
+
+
+def check_filter(filter, name: str = "filter") -> None:
+    """``ValueError`` unless ``filter`` is a filter value (it has a parameter ``schema``)."""
+    if not isinstance(getattr(filter, "schema", None), Schema):
+        raise ValueError(
+            f"{name} must be a filter value (jaxtma.filters.UKF(), EKF(), IMM()), got "
+            f"{short(filter)}"
+        )
+
+
 def make_bank(filter: Parametrised, settings=None, *, base=None, dtype=None):
     """Validated filter bank for ``filter``: its params container with ``(F,)`` leaves.
 
@@ -479,6 +516,7 @@ def make_bank(filter: Parametrised, settings=None, *, base=None, dtype=None):
     Raises:
         ValueError: naming the member and the key, for unknown keys or bad values.
     """
+    check_filter(filter)
     schema = filter.schema
     leaves = None
     if base is None:

@@ -160,3 +160,13 @@ def test_with_gate_refuses_a_bogus_gate():
     assert IMM().with_gate("soft") == IMM()
     with pytest.raises(ValueError, match="gate = 'bogus'"):
         IMM().with_gate("bogus")
+
+
+def test_ukf_params_to_the_imm_is_a_message():
+    from jaxtma import scenario
+
+    _, meas = scenario.simulate(jax.random.PRNGKey(0), scenario.scenario1(), 20)
+    with pytest.raises(
+        ValueError, match=r"params must be IMMParams for IMM\(\) .*got FilterParams"
+    ):
+        IMM().run(make_params(), meas)

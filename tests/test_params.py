@@ -240,3 +240,16 @@ def test_make_params_names_threshold_probability_and_refuses_non_numbers():
         make_params(window=2.5)
     with pytest.raises(ValueError, match="out of range"):
         make_params(fudge=10**401)  # no OverflowError
+
+
+def test_make_bank_and_check_pairing_name_the_argument():
+    from jaxtma.filters import IMM, UKF
+    from jaxtma.params import check_pairing, make_bank
+
+    with pytest.raises(ValueError, match=r"filter must be a filter value .*got 'ukf'"):
+        make_bank("ukf", {"fudge": [1.0]})
+    with pytest.raises(ValueError, match=r"bank must be FilterParams for UKF\(\) \(make_bank"):
+        check_pairing(UKF(), {"fudge": 1.0}, name="bank", hint="make_bank(filter, ...)")
+    with pytest.raises(ValueError, match=r"params must be IMMParams for IMM\(\)"):
+        check_pairing(IMM(), make_params())
+    check_pairing(UKF(), make_params())  # the right pair passes

@@ -235,3 +235,24 @@ def test_run_detector_filter_with_a_linear_update_is_the_kalman_filter():
         np.testing.assert_allclose(np.asarray(est.x[k]), x, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(np.asarray(est.P[k]), P, rtol=1e-9, atol=1e-9)
     assert bool(info.fused[2:].all())
+
+
+def test_another_filters_params_or_config_is_a_message_not_an_attribute_error():
+    # Before: AttributeError deep in the step, or IMM fields read positionally as a FilterConfig
+    # ("gate = 5: allowed (...)").
+    from jaxtma import scenario
+    from jaxtma.filters import EKF, IMM, UKF
+    from jaxtma.filters.ukf import run_filter
+
+    _, meas = scenario.simulate(jax.random.PRNGKey(0), scenario.scenario1(), 20)
+    imm_params = IMM().default_params()
+    for filt in (UKF(), EKF()):
+        name = type(filt).__name__
+        with pytest.raises(ValueError, match=f"params must be FilterParams for {name}\\(\\)"):
+            filt.run(imm_params, meas)
+    with pytest.raises(
+        ValueError, match="config must be a FilterConfig or a UKF/EKF value, got IMM"
+    ):
+        run_filter(imm_params, meas, IMM())
+    with pytest.raises(ValueError, match="params must be FilterParams for FilterConfig"):
+        run_filter(imm_params, meas)

@@ -342,6 +342,7 @@ class IMM(IMMConfig, drivers.ReferenceFilter):
                 "gates: the IMM has no gate to replace (its mode probabilities decide); "
                 "allowed None"
             )
+        params_lib.check_pairing(self, params)
         est, info, _ = self.run_with_modes(params, measurements)
         return est, info
 

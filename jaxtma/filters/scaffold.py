@@ -424,6 +424,17 @@ def run_detector_filter(update_fn, params, measurements: Measurements, config, g
         ValueError: for a bad configuration, bad measurements, or ``gate_source = "truth"``
             without ``gates``.
     """
+    if not isinstance(config, FilterConfig):
+        # Another filter's value would be read positionally as this config.
+        raise ValueError(
+            f"config must be a FilterConfig or a UKF/EKF value, got {type(config).__name__}"
+        )
+    if not isinstance(params, FilterParams):
+        owner = type(config).__name__
+        hint = "make_params(...)" if owner == "FilterConfig" else f"{owner}().make_params(...)"
+        raise ValueError(
+            f"params must be FilterParams for {owner}() ({hint}), got {type(params).__name__}"
+        )
     config = FilterConfig(*config).validate()  # an unknown detector/gate must raise
     if config.gate_source == "truth" and gates is None:
         raise ValueError(

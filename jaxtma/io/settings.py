@@ -216,17 +216,8 @@ def save_params(path, filter, params, extra: dict | None = None, *, inputs=()):
             is not its container, or a value is out of range or not finite (naming the field,
             ``params.fudge = nan``, and its allowed range).
     """
-    schema = getattr(filter, "schema", None)
-    if schema is None:
-        raise ValueError(
-            f"filter must be a filter value (jaxtma.filters.UKF(), EKF(), IMM()), got "
-            f"{type(filter).__name__}"
-        )
-    if not isinstance(params, schema.container):
-        raise ValueError(
-            f"params must be {schema.container.__name__} for {type(filter).__name__}() "
-            f"({type(filter).__name__}().make_params(...)), got {type(params).__name__}"
-        )
+    params_lib.check_pairing(filter, params)
+    schema = filter.schema
     params_lib.check(schema, params, prefix="params.")
     data = params_to_dict(filter, params)
     for key, value in (extra or {}).items():
