@@ -47,8 +47,14 @@ def _read_int(path: str) -> int | None:
 
 
 def available_memory() -> int | None:
-    """Bytes this process may still allocate: the smaller of the cgroup's room (limit less
-    usage, v2 or v1) and ``MemAvailable``; ``None`` if neither can be read."""
+    """Bytes this process may still allocate, or ``None`` if that cannot be read.
+
+    The smaller of the cgroup's room (limit less usage, v2 or v1) and ``MemAvailable`` from
+    ``/proc/meminfo``; where neither can be read, ``SC_AVPHYS_PAGES`` pages.
+
+    Returns:
+        The number of bytes, or ``None`` if no source could be read.
+    """
     room = []
     for limit_file, usage_file in (
         ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
@@ -82,9 +88,14 @@ def mc_memory(num_runs: int, num_samples: int, bank_size: int, block: int, num_d
     """Peak memory of a Monte Carlo run, in bytes, by part.
 
     Args:
-        num_runs: ``N``. num_samples: ``T``. bank_size: ``F``.
-        block: trajectories per device per compiled call. num_devices: devices used.
-        itemsize: bytes of the float dtype (8 or 4). num_histories: ``H``.
+        num_runs: ``N``, the number of Monte Carlo trajectories.
+        num_samples: ``T``, the samples per trajectory.
+        bank_size: ``F``, the number of filters in the bank.
+        block: trajectories per device per compiled call.
+        num_devices: devices used.
+        itemsize: bytes of the float dtype (8 or 4).
+        num_histories: ``H``, the trajectories whose full per-sample histories are kept.
+
 
     Returns:
         ``{"summaries": ..., "block": ..., "histories": ..., "total": ...}``: the summaries

@@ -82,8 +82,13 @@ def _rotate_left(x, d: int):
 def threefry2x32(k1, k2, x1, x2):
     """Threefry-2x32 with 20 rounds, unrolled: the hash of ``jax.random``'s default PRNG.
 
+    All four words are uint32 arrays that broadcast together.
+
     Args:
-        k1, k2: uint32 key words; x1, x2: uint32 counter words (all broadcast together).
+        k1: first uint32 key word.
+        k2: second uint32 key word.
+        x1: first uint32 counter word.
+        x2: second uint32 counter word.
 
     Returns:
         The two uint32 output words.
@@ -280,8 +285,12 @@ _Ramps = tuple[tuple[tuple[jax.Array, jax.Array, jax.Array], bool], ...]
 
 
 def _velocity(args: _ProfileArgs, ramps: _Ramps, dt, num_samples: int):
-    """Velocity ``(T, 3, B)`` of a profile: constant, tabulated when every ramp settles within
-    ``RAMP_TABLE`` samples, else evaluated at every sample (the same values in every case)."""
+    """Velocity ``(T, 3, B)`` of a profile.
+
+    Constant when no ramp moves within the run, tabulated when every ramp settles within
+    ``RAMP_TABLE`` samples, else evaluated at every sample (the same values in every case).
+    """
+
     onset = args[3]
     samples = jnp.arange(1, num_samples + 1, dtype=jnp.int32)[:, None]
     shape = (num_samples, 3) + onset.shape

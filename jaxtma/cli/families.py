@@ -43,13 +43,29 @@ def family_from_args(args, num_samples: int | None = None, dtype=None, *,
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the ``show NAME`` action to the ``jaxtma families`` subcommand's parser.
+
+    Args:
+        parser: the ``families`` subparser.
+    """
     sub = parser.add_subparsers(dest="action", metavar="ACTION")
     show = sub.add_parser("show", help="print a family as a family file to copy and edit")
     show.add_argument("name", help="a name listed by 'jaxtma families' (or a file's path)")
 
 
 def main(args) -> int:
+    """Run ``jaxtma families``: list the named families, or ``show`` one as a family file.
+
+    Args:
+        args: the parsed namespace; ``args.action`` is ``"show"`` (with ``args.name``) or
+            absent for the listing.
+
+    Returns:
+        The exit code: 0, or 2 (message on stderr) for an unknown name, a bad family file, or
+        a Python family that has no family-file form.
+    """
     from jaxtma import families
+
 
     if getattr(args, "action", None) == "show":
         try:

@@ -184,9 +184,16 @@ def add_dtype_argument(
 
 
 def select_dtype(name: str):
-    """The JAX dtype ``name`` of :data:`DTYPES`; ``float64`` switches JAX's x64 mode on for
-    the process. The CLI chooses the dtype; the library never enables x64 (it follows its
-    inputs), so this is the one place that does.
+    """The JAX dtype ``name`` of :data:`DTYPES`; ``float64`` switches x64 on for the process.
+
+    The CLI chooses the dtype; the library never enables x64 (it follows its inputs), so this
+    is the one place that does.
+
+    Args:
+        name: ``"float64"`` or ``"float32"``.
+
+    Returns:
+        ``jnp.float64`` or ``jnp.float32``.
 
     Raises:
         ValueError: for a name outside :data:`DTYPES`.
@@ -254,10 +261,19 @@ def add_results_json_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def check_output_folder(path: str, flag: str) -> Path:
-    """Check a folder the command will create (if missing) and write figures into
-    (:func:`jaxtma.io.files.check_output_folder`).
+    """Check a folder the command will create (if missing) and write figures into.
+
+    The CLI's edge of :func:`jaxtma.io.files.check_output_folder`.
+
+    Args:
+        path: the folder.
+        flag: how messages name it (e.g. ``"--out"``).
+
+    Returns:
+        The folder, symbolic links resolved.
 
     Raises:
+
         ValueError: if ``path`` is empty or names an existing file (not a folder).
         OSError: if the nearest existing folder above it is not writable.
     """

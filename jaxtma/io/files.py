@@ -117,8 +117,11 @@ def _file_above(path: Path) -> Path:
 
 
 def _probe(folder: Path, label: str) -> None:
-    """Create and delete a file in ``folder``: ``os.access`` says yes to root everywhere, also
-    where the file system refuses new files (``/proc``), so this is the only honest check."""
+    """Create and delete a file in ``folder``, or raise ``PermissionError`` naming ``label``.
+
+    ``os.access`` says yes to root everywhere, also where the file system refuses new files
+    (``/proc``), so this is the only honest check.
+    """
     try:
         fd, tmp = tempfile.mkstemp(prefix=".jaxtma-probe.", suffix=".tmp", dir=folder)
     except OSError as err:
@@ -201,18 +204,28 @@ def _umask() -> int:
 
 @contextlib.contextmanager
 def atomic_writer(path, *, inputs=(), flag: str = "output", binary: bool = False):
-    """Context manager: a file handle (text, or bytes with ``binary``) whose content replaces
-    ``path`` atomically on exit.
+    """Context manager: a file handle whose content replaces ``path`` atomically on exit.
 
-    The text goes to a temporary file in the destination's folder (the symlink target's, for a
+    The handle is UTF-8 text (newlines untranslated), or bytes with ``binary``. The text goes to a temporary file in the destination's folder (the symlink target's, for a
     link), which is flushed, fsynced and renamed over the destination only when the ``with``
     block ends without an exception; on any exception it is deleted and the destination is
     left as it was (so nothing partial is ever visible). The new file gets the mode of the file
     it replaces, or ``0666`` less the umask for a new file (as ``open`` would give it);
     ownership is the writer's. The path is checked first (:func:`check_output_path`).
 
+    Args:
+        path: the file to replace (or create).
+        inputs: paths of the command's input files, which the output may not be.
+        flag: how messages name the path (e.g. ``"--json"``).
+        binary: yield a bytes handle instead of a text one.
+
+    Yields:
+        The open temporary file.
+
     Raises:
-        ValueError, OSError: see :func:`check_output_path`; OSError from writing.
+        ValueError: for a refused path (:func:`check_output_path`).
+        OSError: for a missing or read-only folder (:func:`check_output_path`), or from
+            writing.
     """
     target = check_output_path(path, inputs=inputs, flag=flag)
     try:
@@ -243,8 +256,15 @@ def atomic_writer(path, *, inputs=(), flag: str = "output", binary: bool = False
 
 
 def atomic_write_text(path, text: str, *, inputs=(), flag: str = "output") -> None:
-    """Write ``text`` to ``path`` atomically (see :func:`atomic_writer`: every file the command
-    line writes goes through it).
+    """Write ``text`` to ``path`` atomically (:func:`atomic_writer`).
+
+    Every file the command line writes goes through :func:`atomic_writer`.
+
+    Args:
+        path: the file to replace (or create).
+        text: its new content, written as UTF-8.
+        inputs: paths of the command's input files, which the output may not be.
+        flag: how messages name the path (e.g. ``"--json"``).
 
     Raises:
         ValueError: for a refused path (:func:`check_output_path`).
@@ -285,10 +305,17 @@ def read_json(path, what: str):
 
 
 def to_jsonable(obj):
-    """Plain JSON value of ``obj``: numpy/JAX scalars and arrays (nested lists), NamedTuples
-    (objects), dicts, lists, tuples, paths (strings), dtypes (names).
+    """Plain JSON value of ``obj``, for ``json.dumps``.
 
-    Non-finite floats (NaN, +-inf) become ``None`` (JSON ``null``); JSON has no infinities.
+    Numpy/JAX scalars and arrays become numbers and nested lists, NamedTuples and dicts
+    objects, lists and tuples lists, paths strings, dtypes their names. Non-finite floats
+    (NaN, +-inf) become ``None`` (JSON ``null``); JSON has no infinities.
+
+    Args:
+        obj: the value to convert.
+
+    Returns:
+        A value of ``None``, bool, int, float, str, list and dict only.
 
     Raises:
         TypeError: for any other object.
