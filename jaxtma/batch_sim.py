@@ -290,7 +290,6 @@ def _velocity(args: _ProfileArgs, ramps: _Ramps, dt, num_samples: int):
     Constant when no ramp moves within the run, tabulated when every ramp settles within
     ``RAMP_TABLE`` samples, else evaluated at every sample (the same values in every case).
     """
-
     onset = args[3]
     samples = jnp.arange(1, num_samples + 1, dtype=jnp.int32)[:, None]
     shape = (num_samples, 3) + onset.shape

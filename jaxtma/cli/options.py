@@ -273,7 +273,6 @@ def check_output_folder(path: str, flag: str) -> Path:
         The folder, symbolic links resolved.
 
     Raises:
-
         ValueError: if ``path`` is empty or names an existing file (not a folder).
         OSError: if the nearest existing folder above it is not writable.
     """

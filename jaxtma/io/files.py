@@ -206,12 +206,13 @@ def _umask() -> int:
 def atomic_writer(path, *, inputs=(), flag: str = "output", binary: bool = False):
     """Context manager: a file handle whose content replaces ``path`` atomically on exit.
 
-    The handle is UTF-8 text (newlines untranslated), or bytes with ``binary``. The text goes to a temporary file in the destination's folder (the symlink target's, for a
-    link), which is flushed, fsynced and renamed over the destination only when the ``with``
-    block ends without an exception; on any exception it is deleted and the destination is
-    left as it was (so nothing partial is ever visible). The new file gets the mode of the file
-    it replaces, or ``0666`` less the umask for a new file (as ``open`` would give it);
-    ownership is the writer's. The path is checked first (:func:`check_output_path`).
+    The handle is UTF-8 text (newlines untranslated), or bytes with ``binary``. The text goes
+    to a temporary file in the destination's folder (the symlink target's, for a link), which
+    is flushed, fsynced and renamed over the destination only when the ``with`` block ends
+    without an exception; on any exception it is deleted and the destination is left as it was
+    (so nothing partial is ever visible). The new file gets the mode of the file it replaces,
+    or ``0666`` less the umask for a new file (as ``open`` would give it); ownership is the
+    writer's. The path is checked first (:func:`check_output_path`).
 
     Args:
         path: the file to replace (or create).
