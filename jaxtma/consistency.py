@@ -100,7 +100,8 @@ def run_average(values, mask):
     """Average over runs per sample.
 
     Args:
-        values: ``(N, T)``; mask: ``(N, T)`` bool, counted entries.
+        values: ``(N, T)`` per-run values.
+        mask: ``(N, T)`` bool, the entries counted.
 
     Returns:
         ``(mean (T,), count (T,))`` as numpy; mean 0 where nothing is counted.
@@ -152,8 +153,11 @@ def summarise(
     """ANEES and ANIS with their bands from per-run histories.
 
     Args:
-        nees: ``(N, T)`` per-run NEES (:func:`nees_history`, vmapped); nees_mask ``(N, T)``.
-        nis: ``(N, T)`` per-run full NIS (:func:`nis_history`); nis_mask ``(N, T)`` (fused).
+        nees: ``(N, T)`` per-run NEES (:func:`nees_history`, vmapped).
+        nees_mask: ``(N, T)`` bool, the NEES entries counted.
+        nis: ``(N, T)`` per-run full NIS (:func:`nis_history`).
+        nis_mask: ``(N, T)`` bool, the NIS entries counted (the samples that fused a
+            measurement).
         first_sample: first sample number counted in the outside fractions.
         probability: band probability.
 

@@ -156,7 +156,9 @@ def posterior_crlb(true_states, time, sigma_w, sigma_range, sigma_bearing, sigma
             ``(T, 6)`` for a single truth.
         time: ``(T,)`` sample times (common to the runs; intervals may be uneven).
         sigma_w: model white-acceleration std (m/s^2).
-        sigma_range, sigma_bearing, sigma_elevation: measurement noise stds (m, rad, rad).
+        sigma_range: range measurement noise std (m).
+        sigma_bearing: bearing measurement noise std (rad).
+        sigma_elevation: elevation measurement noise std (rad).
 
     Returns:
         :class:`Bound` with leading axis ``T``; the bound starts at sample 2 (the first

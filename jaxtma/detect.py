@@ -111,17 +111,28 @@ class DetectorParams(Protocol):
     """The leaves a detector step reads (:class:`jaxtma.params.FilterParams` has them)."""
 
     @property
-    def threshold(self) -> jax.Array: ...
+    def threshold(self) -> jax.Array:
+        """Scalar chi-square threshold ``c`` on the detector statistic."""
+
     @property
-    def gate_temperature(self) -> jax.Array: ...
+    def gate_temperature(self) -> jax.Array:
+        """Scalar ``tau`` of the soft gate (statistic units)."""
+
     @property
-    def forgetting(self) -> jax.Array: ...
+    def forgetting(self) -> jax.Array:
+        """Scalar EWMA forgetting factor ``lambda`` (``statistic="ewma"`` only)."""
+
     @property
-    def weight_range(self) -> jax.Array: ...
+    def weight_range(self) -> jax.Array:
+        """Scalar weight of the range innovation in the EWMA statistic."""
+
     @property
-    def weight_bearing(self) -> jax.Array: ...
+    def weight_bearing(self) -> jax.Array:
+        """Scalar weight of the bearing innovation in the EWMA statistic."""
+
     @property
-    def weight_elevation(self) -> jax.Array: ...
+    def weight_elevation(self) -> jax.Array:
+        """Scalar weight of the elevation innovation in the EWMA statistic."""
 
 
 def _default(name: str):

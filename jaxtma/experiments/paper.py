@@ -126,7 +126,21 @@ def reproduce_scenario(
     Args:
         scenario_id: 1 (Table 2) or 2 (Table 4).
         filter: the filter value (e.g. ``UKF()``; its ``run`` is vmapped).
-        params: its parameters (scalar leaves).
+        params: its parameters (scalar leaves), cast to ``dtype``.
+        seed: seed of ``jax.random.PRNGKey``; the single run uses ``fold_in(key, 0)``, the
+            Monte Carlo trajectories ``fold_in(key, 1)`` (:func:`montecarlo.trajectory_keys`).
+        runs: Monte Carlo trajectories.
+        num_samples: samples per trajectory.
+        dtype: computation dtype of the scenario and the parameters.
+        block_size: trajectories per compiled call (the last block is padded, then trimmed).
+        progress: ``None`` or a callable ``progress(done, runs)`` called after each block.
+
+    Returns:
+        :class:`ScenarioResult`: the single run (convergence samples, errors, truth,
+        estimate) and the Monte Carlo convergence samples and 5/50/95 % error percentiles.
+
+    Raises:
+        ValueError: for a ``scenario_id`` other than 1 or 2, or ``runs < 1``.
     """
     filter.validate()
     if scenario_id not in (1, 2):

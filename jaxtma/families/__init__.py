@@ -268,8 +268,21 @@ FAMILIES = {n: (lambda num_samples=600, dtype=None, _n=n: resolve(_n, num_sample
 
 
 def get_family(name: str, num_samples: int = 600, dtype=None, *, maneuver_fraction: float = 0.5):
-    """A family by name or file path (:func:`resolve`); ``maneuver_fraction`` applies to
-    ``paper`` and ``mixed`` (the same family)."""
+    """A family by name or file path (:func:`resolve`).
+
+    Args:
+        name: a name of :func:`names` or the path of a family file.
+        num_samples: run length (replaces the file's ``samples``).
+        dtype: floating dtype of the scenario leaves (``None``: the default float).
+        maneuver_fraction: fraction of manoeuvring scenarios, replacing ``paper``'s (and
+            ``mixed``'s: the same family) ``maneuver.fraction``; ignored for other names.
+
+    Returns:
+        The family value (hashable, ``key -> Scenario``).
+
+    Raises:
+        ValueError: for an unknown name that is no file, or a bad family file.
+    """
     mf = maneuver_fraction if str(name) in ("paper", "mixed") else None
     return resolve(name, num_samples, dtype, maneuver_fraction=mf)
 

@@ -222,9 +222,19 @@ class Broad(NamedTuple):
 
     @property
     def max_samples(self):
+        """``num_samples``: the longest run the minimum-range guarantee covers."""
         return self.num_samples
 
     def validate(self) -> Broad:
+        """This family, its fields checked.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: for ``num_samples`` not an integer in [3, 10_000_000], ``candidates``
+                not an integer in [1, 64], or ``overhead_fraction`` outside [0, 1].
+        """
         _check_samples(self.num_samples)
         if not (isinstance(self.candidates, int) and 1 <= self.candidates <= 64):
             raise ValueError(f"candidates = {self.candidates!r}: allowed integer [1, 64]")
@@ -233,6 +243,17 @@ class Broad(NamedTuple):
         return self
 
     def __call__(self, key) -> Scenario:
+        """One scenario drawn from ``key``.
+
+        Its true range stays at least ``MIN_RANGE_M`` for ``num_samples`` samples
+        (resample-and-select, module docstring).
+
+        Args:
+            key: PRNG key.
+
+        Returns:
+            A :class:`~jaxtma.scenario.Scenario` of the family's dtype.
+        """
         dt = _dtype(self.dtype)
         T = self.num_samples
         k_mode, k_gen, k_over, k_pos = jax.random.split(key, 4)

@@ -109,6 +109,7 @@ class Dist(NamedTuple):
 
     @property
     def is_fixed(self) -> bool:
+        """Whether nothing is drawn: ``kind`` is ``"fixed"`` or ``"never"``."""
         return self.kind in ("fixed", "never")
 
 
@@ -151,9 +152,12 @@ class Maneuver(NamedTuple):
 
 
 class Leg(NamedTuple):
-    """One observer leg: ``course`` (deg) or, after the first, ``turn`` (deg, + = right) from
-    the previous leg; ``speed`` (m/s, horizontal) and ``depth_rate`` (m/s, + = down), ``None``
-    = the previous leg's; the turn into it starts at sample ``start`` at ``turn_rate`` deg/s."""
+    """One observer leg of a family file.
+
+    ``course`` (deg) or, after the first leg, ``turn`` (deg, + = right) from the previous leg;
+    ``speed`` (m/s, horizontal) and ``depth_rate`` (m/s, + = down), ``None`` = the previous
+    leg's; the turn into it starts at sample ``start`` at ``turn_rate`` deg/s.
+    """
 
     course: Dist | None = None
     turn: Dist | None = None
@@ -258,6 +262,14 @@ class Spec(NamedTuple):
         return self
 
     def __call__(self, key) -> Scenario:
+        """One scenario drawn from ``key`` by the spec's distributions.
+
+        Args:
+            key: PRNG key.
+
+        Returns:
+            A :class:`~jaxtma.scenario.Scenario` of the spec's dtype.
+        """
         return _sample(self, key)
 
 
