@@ -94,11 +94,44 @@ class Filter(Protocol):
 
     schema: Schema
 
-    def init(self, params, dtype) -> Any: ...
+    def init(self, params, dtype) -> Any:
+        """The scan carry before the first sample.
 
-    def step(self, params, state, inputs) -> tuple[Any, tuple[Estimates, StepInfo]]: ...
+        Args:
+            params: the params container (scalar leaves).
+            dtype: floating dtype of the carry.
 
-    def run(self, params, measurements: Measurements, gates=None) -> tuple[Estimates, StepInfo]: ...
+        Returns:
+            The filter's state pytree.
+        """
+
+    def step(self, params, state, inputs) -> tuple[Any, tuple[Estimates, StepInfo]]:
+        """One sample: the ``lax.scan`` body of :meth:`run`.
+
+        Args:
+            params: the params container (scalar leaves).
+            state: the carry from :meth:`init` or the previous step.
+            inputs: ``(time, z (3,), observer_position (3,))`` of the sample, and the external
+                gate as a fourth entry when ``gates`` is given
+                (:func:`jaxtma.filters.drivers.scan_filter`).
+
+        Returns:
+            ``(state, (Estimates, StepInfo))``: the new carry and the sample's outputs (no
+            leading ``T`` axis).
+        """
+
+    def run(self, params, measurements: Measurements, gates=None) -> tuple[Estimates, StepInfo]:
+        """One trajectory: :meth:`step` scanned over time from :meth:`init`.
+
+        Args:
+            params: the params container (scalar leaves).
+            measurements: ``(T, ...)`` leaves of one trajectory.
+            gates: optional ``(T,)`` gate sequence replacing the filter's own decisions (the
+                clairvoyant bound); a filter without a gate rejects it.
+
+        Returns:
+            ``(Estimates, StepInfo)`` with leading axis ``T``.
+        """
 
 
 class Driven(Filter, Protocol):
@@ -111,23 +144,78 @@ class Driven(Filter, Protocol):
     tuned_names: tuple[str, ...]
     search_names: tuple[str, ...]
 
-    def validate(self) -> Any: ...
+    def validate(self) -> Any:
+        """Check every static field against ``config_options``.
 
-    def make_params(self, *, dtype=None, prefix: str = "", **values) -> Any: ...
+        Returns:
+            The filter itself.
 
-    def default_params(self, dtype=None) -> Any: ...
+        Raises:
+            ValueError: naming the field and its allowed values.
+        """
 
-    def with_gate(self, gate: str) -> Any: ...
+    def make_params(self, *, dtype=None, prefix: str = "", **values) -> Any:
+        """A validated params container from user-unit keywords (keys of ``schema``).
+
+        Args:
+            dtype: floating dtype of the leaves (``None``: the default float).
+            prefix: prepended to error messages.
+            **values: user-unit values; a key left out (or ``None``) takes its default.
+
+        Returns:
+            The filter's params container with scalar leaves.
+
+        Raises:
+            ValueError: for an unknown key or a value out of range (naming the key).
+        """
+
+    def default_params(self, dtype=None) -> Any:
+        """``make_params(dtype=dtype)``: every parameter at its default."""
+
+    def with_gate(self, gate: str) -> Any:
+        """The same filter with gate form ``gate`` (tuning relaxes the hard gate).
+
+        Args:
+            gate: a name of :data:`jaxtma.detect.GATES`.
+
+        Returns:
+            A filter value (the filter itself where it has no gate form to change).
+        """
 
     @property
-    def differentiable(self) -> Any: ...
+    def differentiable(self) -> Any:
+        """The filter value tuning differentiates in this one's place."""
 
     def summaries(
         self, keys, scenarios, params, num_samples: int, temperatures=..., horizon=None, *,
         random_acceleration: bool = True,
-    ) -> TrajectorySummary: ...  # fmt: skip
+    ) -> TrajectorySummary:  # fmt: skip
+        """Simulate, filter and summarise a batch of trajectories.
 
-    def histories(self, params, measurements: Measurements) -> tuple[Estimates, StepInfo]: ...
+        Args:
+            keys: ``(B,)`` trajectory keys.
+            scenarios: :class:`~jaxtma.scenario.Scenario` with ``(B, ...)`` leaves.
+            params: the params container (scalar leaves).
+            num_samples: ``T``, samples per trajectory (static).
+            temperatures: 3 soft-violation temperatures (course rad, speed m/s, elevation
+                rad; ``None``: :data:`jaxtma.summary.DEFAULT_TEMPERATURES`).
+            horizon: optional bound on the samples counted by the soft convergence.
+            random_acceleration: static: whether a scenario may have ``sigma_accel != 0``.
+
+        Returns:
+            :class:`~jaxtma.summary.TrajectorySummary` with leading axis ``B``.
+        """
+
+    def histories(self, params, measurements: Measurements) -> tuple[Estimates, StepInfo]:
+        """Full per-sample outputs of a batch of trajectories.
+
+        Args:
+            params: the params container (scalar leaves).
+            measurements: :class:`~jaxtma.scenario.Measurements` with ``(B, T, ...)`` leaves.
+
+        Returns:
+            ``(Estimates, StepInfo)`` with leading axes ``(B, T)``.
+        """
 
 
 def value_semantics(cls):

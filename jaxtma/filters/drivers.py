@@ -79,8 +79,18 @@ def scan_filter(step, carry, measurements: Measurements, gates=None):
 
 
 def truth_gates(filter, scen, num_samples: int, dtype):
-    """The clairvoyant gates ``(T,)`` of ``scen`` for a filter with ``gate_source="truth"``,
-    else ``None``."""
+    """The clairvoyant gates ``(T,)`` of ``scen``, or ``None``.
+
+    Args:
+        filter: the filter value; only one with ``gate_source="truth"`` gets gates.
+        scen: the scenario (its manoeuvre window).
+        num_samples: ``T``.
+        dtype: floating dtype of the gates.
+
+    Returns:
+        ``(T,)`` gates from :func:`jaxtma.detect.clairvoyant_gates` (on at samples
+        ``onset .. end + filter.truth_margin - 1``), or ``None`` for any other filter.
+    """
     if filter.gate_source != "truth":
         return None
     onset, end = scenario_lib.maneuver_window(scen)
@@ -189,14 +199,24 @@ def vmap_summaries(
     filter, keys, scenarios, params, num_samples, temperatures=None, horizon=None, *,
     random_acceleration: bool = True,
 ):  # fmt: skip
-    """Summaries of a batch through ``filter.run`` under ``vmap``, in sub-batches of at most
-    :data:`REFERENCE_SUB_BATCH` trajectories (``lax.map``) to bound the histories' memory.
+    """Summaries of a batch through ``filter.run`` under ``vmap`` (the reference path).
+
+    The batch runs in sub-batches of at most :data:`REFERENCE_SUB_BATCH` trajectories
+    (``lax.map``) to bound the histories' memory.
 
     Args:
         filter: any filter value (its ``run`` is the per-trajectory function).
-        keys: ``(B,)`` trajectory keys; scenarios: leaves ``(B, ...)``.
+        keys: ``(B,)`` trajectory keys.
+        scenarios: :class:`~jaxtma.scenario.Scenario` with ``(B, ...)`` leaves.
         params: scalar leaves (one setting for the whole batch).
+        num_samples: ``T``, samples per trajectory (static).
+        temperatures: 3 soft-violation temperatures (``None``:
+            :data:`jaxtma.summary.DEFAULT_TEMPERATURES`).
+        horizon: optional bound on the samples counted by the soft convergence.
         random_acceleration: static (:func:`simulate_and_summarise`).
+
+    Returns:
+        :class:`~jaxtma.summary.TrajectorySummary` with leading axis ``B``.
     """
 
     def one(args):
@@ -252,8 +272,17 @@ class ReferenceFilter:
         return self.make_params(dtype=dtype)
 
     def with_gate(self, gate: str):
-        """This filter: it has no gate form to relax (a gate name outside
-        :data:`jaxtma.detect.GATES` is still an error)."""
+        """This filter: it has no gate form to relax.
+
+        Args:
+            gate: a name of :data:`jaxtma.detect.GATES`.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: for a gate name outside :data:`jaxtma.detect.GATES`.
+        """
         if gate not in detect.GATES:
             raise ValueError(f"gate = {gate!r}: allowed {detect.GATES}")
         return self
