@@ -198,7 +198,7 @@ class Driven(Filter, Protocol):
             params: the params container (scalar leaves).
             num_samples: ``T``, samples per trajectory (static).
             temperatures: 3 soft-violation temperatures (course rad, speed m/s, elevation
-                rad; ``None``: :data:`jaxtma.summary.DEFAULT_TEMPERATURES`).
+                rad).
             horizon: optional bound on the samples counted by the soft convergence.
             random_acceleration: static: whether a scenario may have ``sigma_accel != 0``.
 

@@ -45,7 +45,8 @@ def update(x, P, z, params: FilterParams, measure=models.measure, jacobian=None)
     """Extended Kalman measurement update.
 
     Args:
-        x: ``(6,)`` predicted state; P: ``(6, 6)`` predicted covariance.
+        x: ``(6,)`` predicted state.
+        P: ``(6, 6)`` predicted covariance.
         z: ``(3,)`` measurement ``[R, B, E]`` (bearing is component 1 and is wrapped).
         params: filter parameters (``sigma_range``, ``sigma_bearing``, ``sigma_elevation``).
         measure: measurement function ``(6,) -> (3,)``.

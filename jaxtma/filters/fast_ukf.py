@@ -118,7 +118,8 @@ def atan2(y, x):
     """Accurate, vectorisable ``atan2(y, x)`` with the quadrants of ``jnp.arctan2``.
 
     Args:
-        y, x: arrays of the same shape and floating dtype.
+        y: the sine-side coordinate, a floating array.
+        x: the cosine-side coordinate, of the same shape and dtype as ``y``.
 
     Returns:
         Angle in ``[-pi, pi]``; signed zeros as ``jnp.arctan2``: ``atan2(+-0, +0) = +-0``,

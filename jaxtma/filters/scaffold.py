@@ -128,8 +128,18 @@ def covariance_update(P, G, S, H, R):
 
 
 def polar_to_cartesian_with_cov(z, R):
-    """Relative position of a measurement ``z = [R, B, E]`` and its covariance ``(3, 3)``:
-    ``J R J^T`` with the :func:`vertical_floor`."""
+    """Relative position ``(3,)`` of a measurement and its covariance ``(3, 3)``.
+
+    The covariance is ``J R J^T`` (``J`` the polar-to-Cartesian Jacobian at ``z``) with the
+    :func:`vertical_floor`.
+
+    Args:
+        z: ``(3,)`` measurement ``[R, B, E]``.
+        R: ``(3, 3)`` measurement noise.
+
+    Returns:
+        ``(r (3,), P (3, 3))``.
+    """
     r = geometry.polar_to_cartesian(z[0], z[1], z[2])
     J = geometry.polar_to_cartesian_jacobian(z[0], z[1], z[2])
     return r, vertical_floor(symmetrise(J @ R @ J.T), z, R)
@@ -238,8 +248,13 @@ def begin_track(track: TrackState, time, z, observer, R) -> TrackStep:
 
     Args:
         track: the bookkeeping before the sample.
-        time: the sample's time; z: ``(3,)`` measurement (NaN = missing); observer: ``(3,)``.
+        time: the sample's time (scalar).
+        z: ``(3,)`` measurement ``[R, B, E]`` (NaN = missing).
+        observer: ``(3,)`` observer position at the sample.
         R: ``(3, 3)`` measurement noise (for the initial covariance).
+
+    Returns:
+        :class:`TrackStep`: the sample's classification and its two-point initialisation.
     """
     dtype = time.dtype
     valid = jnp.all(jnp.isfinite(z))
@@ -478,24 +493,45 @@ class DetectorFilter(FilterConfig, drivers.ReferenceFilter):
 
     @property
     def search_names(self) -> tuple[str, ...]:
-        """Keys :func:`jaxtma.tune.search` searches: the inflation and the detector's own
-        leaves (the EWMA statistic adds its forgetting factor and two component weights)."""
+        """Keys :func:`jaxtma.tune.search` searches: the inflation and the detector's leaves.
+
+        ``fudge``, ``threshold`` and ``sigma_w``; the EWMA statistic adds its forgetting
+        factor and two of its component weights (range and elevation).
+        """
         if self.statistic == "ewma":
             return ("fudge", "threshold", "sigma_w", "forgetting", "weight_range",
                     "weight_elevation")  # fmt: skip
         return ("fudge", "threshold", "sigma_w")
 
     def user_defaults(self) -> dict:
-        """Defaults that follow the configuration: the threshold of this detector, window and
-        statistic (chi-square 99 % of the window's ``window * m`` dof; chi-square(3) 99 % for
-        the EWMA statistic)."""
+        """Defaults that follow the configuration: the threshold of this detector.
+
+        The chi-square 99 % quantile of the window's ``window * m`` dof
+        (:func:`jaxtma.detect.default_threshold`), or of 3 dof for the EWMA statistic.
+
+        Returns:
+            ``{"threshold": value}`` in user units.
+        """
         if self.statistic == "ewma":
             return {"threshold": detect.chi2_quantile(0.99, 3)}
         return {"threshold": detect.default_threshold(self.detector, 0.99, self.window)}
 
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> FilterParams:
-        """Validated :class:`FilterParams` from user keywords (``jaxtma.params.UKF_SCHEMA``),
-        the threshold defaulting to :meth:`user_defaults`."""
+        """Validated :class:`FilterParams` from user keywords (``jaxtma.params.UKF_SCHEMA``).
+
+        The threshold defaults to :meth:`user_defaults`.
+
+        Args:
+            dtype: floating dtype of the leaves (``None``: the default float).
+            prefix: prepended to error messages.
+            **values: user-unit values; a key left out (or ``None``) takes its default.
+
+        Returns:
+            :class:`FilterParams` with scalar leaves.
+
+        Raises:
+            ValueError: for an unknown key or a value out of range (naming the key).
+        """
         self.validate()
         return params_lib.from_user(
             self.schema, values, defaults=self.user_defaults(), dtype=dtype, prefix=prefix

@@ -121,7 +121,8 @@ def update(x, P, z, params: FilterParams, measure=models.measure):
     """Unscented measurement update.
 
     Args:
-        x: ``(6,)`` predicted state; P: ``(6, 6)`` predicted covariance.
+        x: ``(6,)`` predicted state.
+        P: ``(6, 6)`` predicted covariance.
         z: ``(3,)`` measurement ``[R, B, E]``.
         params: filter parameters.
         measure: measurement function.
@@ -192,11 +193,13 @@ class UKF(scaffold.DetectorFilter):
 
     @property
     def differentiable(self):
-        """``Vmapped(self)``: tuning differentiates the readable reference. The batch-last
-        kernel's forward-mode gradients are equal (tested) and 2.6x faster per trajectory-step
-        at N = 1000, but compile in 24-28 s against 11 s, and at the refinement's batch sizes
-        (16-32 trajectories) the compile dominates: ``jaxtma tune --study quick --filter ukf``
-        took 86 s to refine on the kernel against 31 s on the reference (same run conditions).
+        """``Vmapped(self)``: tuning differentiates the readable reference.
+
+        The batch-last kernel's forward-mode gradients are equal (tested) and 2.6x faster per
+        trajectory-step at N = 1000, but compile in 24-28 s against 11 s, and at the
+        refinement's batch sizes (16-32 trajectories) the compile dominates: ``jaxtma tune
+        --study quick --filter ukf`` took 86 s to refine on the kernel against 31 s on the
+        reference (same run conditions).
         """
         return drivers.Vmapped(self)
 
