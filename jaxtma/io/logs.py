@@ -196,8 +196,11 @@ def _parse_cell(text: str, row: int, line: int, column: str, *, optional: bool) 
 
 
 def _number(v: float) -> str:
-    """``repr`` of a float, or ``%g`` for a long one that it gives exactly (1e+15, not
-    1000000000000000.0)."""
+    """``repr`` of a float, or its ``%g`` form where that is shorter and exact.
+
+    ``1e+15``, not ``1000000000000000.0``: ``%g`` is used for a ``repr`` longer than 12
+    characters that it gives exactly.
+    """
     text = repr(v)
     return f"{v:g}" if len(text) > 12 and float(f"{v:g}") == v else text
 
@@ -530,8 +533,14 @@ class Origin(NamedTuple):
 
 
 def log_origin(measurements) -> Origin:
-    """The first row's time and observer position (float64) of :class:`Measurements` or a
-    :class:`LogChunk`: the origin :func:`shift_origin` recentres on."""
+    """The origin :func:`shift_origin` recentres on: the first row's time and position.
+
+    Args:
+        measurements: :class:`Measurements` or a :class:`LogChunk` (``(T, ...)`` leaves).
+
+    Returns:
+        :class:`Origin` with the first row's time and observer position ``(3,)``, float64.
+    """
     time = np.asarray(measurements.time, dtype=np.float64)
     observer = np.asarray(measurements.observer_position, dtype=np.float64)
     return Origin(time=time[0], observer_position=observer[0].copy())

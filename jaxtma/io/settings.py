@@ -207,14 +207,21 @@ def params_from_dict(
 
 
 def save_params(path, filter, params, extra: dict | None = None, *, inputs=()):
-    """Write a parameter JSON (atomic, :func:`atomic_write_text`; ``inputs``: files it must not
-    replace); ``extra`` top-level keys are added via :func:`to_jsonable` and ignored by
-    :func:`load_params`.
+    """Write a parameter JSON (atomically, :func:`atomic_write_text`).
+
+    Args:
+        path: the file to write.
+        filter: the filter value (its kind and configuration are written).
+        params: its params container (written in user units).
+        extra: top-level keys added via :func:`to_jsonable` and ignored by
+            :func:`load_params`; one may not clash with the parameter sections.
+        inputs: files the output must not replace.
 
     Raises:
         ValueError: before anything is written: ``filter`` is not a filter value, ``params``
-            is not its container, or a value is out of range or not finite (naming the field,
-            ``params.fudge = nan``, and its allowed range).
+            is not its container, a value is out of range or not finite (naming the field,
+            ``params.fudge = nan``, and its allowed range), or an ``extra`` key clashes.
+        OSError: if the file cannot be written (:func:`atomic_write_text`).
     """
     params_lib.check_pairing(filter, params)
     schema = filter.schema
