@@ -58,6 +58,20 @@ def write_log(path: str, rows: int, seed: int = 0) -> None:
 
 
 def run_track(log: str, out: str, extra: list[str]) -> dict:
+    """Run ``jaxtma track LOG -o OUT`` in a fresh Python process and time it.
+
+    Args:
+        log: the log file to track.
+        out: the track file to write.
+        extra: further command-line arguments (e.g. ``["--dtype", "float32"]``).
+
+    Returns:
+        The child's report ``{"rc", "wall_s", "peak_rss_mib"}`` (wall time of the command
+        in-process, peak RSS in MiB) plus ``process_s``, the wall time of the whole process.
+
+    Raises:
+        SystemExit: if the child process fails (its stderr's tail in the message).
+    """
     cmd = [sys.executable, "-c", _CHILD, "track", log, "-o", out, *extra]
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
@@ -70,6 +84,14 @@ def run_track(log: str, out: str, extra: list[str]) -> dict:
 
 
 def main(argv=None) -> int:
+    """Benchmark each requested log length and print (and optionally save) the table.
+
+    Args:
+        argv: command-line arguments (``None``: ``sys.argv[1:]``).
+
+    Returns:
+        The exit code, 0.
+    """
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", default="10000,1000000", help="comma list of log lengths")
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))

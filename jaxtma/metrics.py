@@ -123,8 +123,12 @@ def violation_logits(err: Errors, temperatures, bounds=BOUNDS):
     """``(T, 3)`` logits ``(error - bound) / temperature`` of a soft violation per quantity.
 
     Args:
-        err: per-sample errors.
+        err: per-sample errors (``(T,)`` fields).
         temperatures: 3 temperatures (course rad, speed m/s, elevation rad).
+        bounds: 3 acceptance bounds in the same units (default :data:`BOUNDS`).
+
+    Returns:
+        ``(T, 3)`` logits, columns course, speed, elevation.
     """
     return jnp.stack(
         [

@@ -215,9 +215,11 @@ class Field(NamedTuple):
         return v
 
     def to_internal(self, user: float) -> float:
+        """The leaf value of user value ``user`` (degrees to radians where ``degrees``)."""
         return math.radians(user) if self.degrees else user
 
     def to_user(self, internal: float) -> float:
+        """The user value of leaf value ``internal`` (radians to degrees where ``degrees``)."""
         return math.degrees(internal) if self.degrees else internal
 
 
@@ -294,8 +296,22 @@ _IMM_P_UP, _IMM_P_DOWN = 0.02, 0.10
 
 
 def two_state_rates(p_up: float, p_down: float, dt: float = 1.0) -> tuple[float, float]:
-    """Rates ``(up, down)`` per second whose two-state chain has these switch probabilities
-    over ``dt``: inverts ``P_up = up / s (1 - exp(-s dt))``, ``s = up + down``."""
+    """Rates ``(up, down)`` per second whose two-state chain has these switch probabilities.
+
+    Inverts ``P_up = up / s (1 - exp(-s dt))`` and ``P_down = down / s (1 - exp(-s dt))``,
+    ``s = up + down``.
+
+    Args:
+        p_up: probability of switching quiet -> high-noise over ``dt``.
+        p_down: probability of switching high-noise -> quiet over ``dt``.
+        dt: the interval (s).
+
+    Returns:
+        ``(up, down)`` rates (1/s).
+
+    Raises:
+        ValueError: unless both probabilities are positive with a sum below 1.
+    """
     total = p_up + p_down
     if not (0.0 < p_up and 0.0 < p_down and total < 1.0):
         raise ValueError(f"switch probabilities {p_up}, {p_down}: allowed > 0 with sum < 1")
@@ -377,6 +393,11 @@ def to_user(schema: Schema, params, index: int | None = None) -> dict[str, float
     Args:
         schema: the filter's schema.
         params: scalar leaves, or ``(F,)`` leaves with ``index`` choosing the member.
+        index: the member of ``(F,)`` leaves to convert (``None`` for a setting); scalar
+            leaves are taken as they are.
+
+    Returns:
+        ``{key: value}`` in user units (degrees for angles), in schema order.
     """
     out = {}
     for f in schema.fields:
@@ -456,9 +477,11 @@ class Parametrised(Protocol):
 
     schema: Schema
 
-    def validate(self) -> Any: ...
+    def validate(self) -> Any:
+        """Check the filter's static fields; returns the filter."""
 
-    def make_params(self, *, dtype=None, prefix: str = "", **values) -> Any: ...
+    def make_params(self, *, dtype=None, prefix: str = "", **values) -> Any:
+        """A validated params container from user-unit keywords (keys of ``schema``)."""
 
 
 def check_pairing(filter, params, *, name: str = "params", hint: str | None = None) -> None:

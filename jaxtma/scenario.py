@@ -426,7 +426,9 @@ def ramp(start, end, rate, onset, samples, dt, *, angular, relative=False):
     onset sample is still ``start`` and the last step is shortened to land on ``end``.
 
     Args:
-        start, end, rate: arrays broadcasting with ``samples`` (rate per second).
+        start: the value before the onset; an array broadcasting with ``samples``.
+        end: the value the ramp moves towards (broadcasting likewise).
+        rate: the ramp's rate per second (broadcasting likewise).
         onset: int32 onset sample numbers.
         samples: int32 sample numbers (any shape broadcasting with the others).
         dt: measurement interval (s); its dtype is the computation's.
@@ -456,11 +458,17 @@ def legs_velocity(onsets, courses, speeds, depth_rates, turn_rates, samples, dt)
     Shared by :func:`simulate` and the batch-last simulator so both run the same operations
     in the same order (the course changes are added leg by leg, from the first).
 
+    Each of the five leg sequences holds ``MAX_LEGS`` arrays (one per leg) broadcasting with
+    ``samples``.
+
     Args:
-        onsets, courses, speeds, depth_rates, turn_rates: sequences of ``MAX_LEGS`` arrays
-            (one per leg) broadcasting with ``samples``.
+        onsets: int32 sample number at which the turn into each leg starts.
+        courses: course of each leg (rad).
+        speeds: horizontal speed of each leg (m/s), taken after the leg's onset.
+        depth_rates: depth rate of each leg (m/s), taken after the leg's onset.
+        turn_rates: rate of the turn into each leg (rad/s).
         samples: int32 sample numbers, e.g. ``(T,)`` or ``(T, B)``.
-        dt: measurement interval.
+        dt: measurement interval (s); its dtype is the computation's.
 
     Returns:
         ``(vx, vy, vz)``, each of the broadcast shape of ``samples``.
@@ -520,7 +528,6 @@ def maneuver_window(scenario: Scenario):
         quantity has reached its final value (312 for scenario 2). Both are ``NO_MANEUVER``
         when there is no manoeuvre.
     """
-
     dtype = jnp.result_type(scenario.dt)
 
     def steps(delta, rate):
@@ -671,7 +678,7 @@ def simulate(
 
 
 def _sin_cos_small(x):
-    """sin and cos of small angles (|x| <= 0.2 rad) by Taylor series, errors below 2e-12."""
+    """Sine and cosine of small angles (|x| <= 0.2 rad) by Taylor series, errors below 2e-12."""
     x2 = x * x
     sin = x * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0 * (1.0 - x2 / 72.0))))
     cos = 1.0 - x2 / 2.0 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0 * (1.0 - x2 / 56.0)))

@@ -66,7 +66,6 @@ def main(args) -> int:
     """
     from jaxtma import families
 
-
     if getattr(args, "action", None) == "show":
         try:
             family = families.resolve(args.name)
