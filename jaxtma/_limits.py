@@ -96,7 +96,6 @@ def mc_memory(num_runs: int, num_samples: int, bank_size: int, block: int, num_d
         itemsize: bytes of the float dtype (8 or 4).
         num_histories: ``H``, the trajectories whose full per-sample histories are kept.
 
-
     Returns:
         ``{"summaries": ..., "block": ..., "histories": ..., "total": ...}``: the summaries
         (held twice while the blocks are joined), two blocks in flight, the histories.
