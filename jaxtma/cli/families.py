@@ -20,7 +20,13 @@ import sys
 
 def add_family_argument(parser: argparse.ArgumentParser, default: str = "paper",
                         help: str = "scenario family") -> None:  # fmt: skip
-    """Add ``--family NAME|FILE`` (a shipped name or a family file's path)."""
+    """Add ``--family NAME|FILE`` (a shipped name or a family file's path).
+
+    Args:
+        parser: the command's parser.
+        default: the default family name.
+        help: the start of the option's help text.
+    """
     parser.add_argument(
         "--family",
         default=default,
@@ -33,6 +39,15 @@ def add_family_argument(parser: argparse.ArgumentParser, default: str = "paper",
 def family_from_args(args, num_samples: int | None = None, dtype=None, *,
                      maneuver_fraction: float | None = None):  # fmt: skip
     """The family of ``args.family`` (:func:`jaxtma.families.resolve`).
+
+    Args:
+        args: the parsed namespace (``args.family``: a name or a family file's path).
+        num_samples: run length (``None``: the family's own).
+        dtype: floating dtype of the scenario leaves (``None``: the default float).
+        maneuver_fraction: replaces the family's ``maneuver.fraction`` (``None``: keep it).
+
+    Returns:
+        The family value (hashable, ``key -> Scenario``).
 
     Raises:
         ValueError: an unknown name that is no file, or a bad family file (naming the key).
