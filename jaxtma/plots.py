@@ -24,6 +24,8 @@ __all__ = [
     "rmse_bound_figure",
     "gate_figure",
     "comparison_figures",
+    "track_figure",
+    "TRACK_BOUNDS",
     "save",
 ]
 
@@ -276,3 +278,295 @@ def save(fig, path):
     finally:
         plt.close(fig)
     return path
+
+
+# --------------------------------------------------------------------------------------------
+# The track picture (``jaxtma track --plot``, ``jaxtma plot``)
+
+#: Acceptance bounds drawn on the truth-error panels: course (deg), speed (m/s), elevation (deg).
+TRACK_BOUNDS = (3.0, 1.0, 1.0)
+
+
+def _as_track(track):
+    """``{column: (n,) float64}`` of a track CSV path, a mapping or a ``(n, 28)`` table."""
+    from jaxtma.io import tracks
+
+    if isinstance(track, (str, os.PathLike)):
+        return tracks.read_track(track)
+    if isinstance(track, np.ndarray):
+        if track.ndim != 2 or track.shape[1] != len(tracks.TRACK_COLUMNS):
+            raise ValueError(
+                f"track: a table of shape (n, {len(tracks.TRACK_COLUMNS)}) expected "
+                f"(jaxtma.io.track_table), got {track.shape}"
+            )
+        return {c: track[:, j] for j, c in enumerate(tracks.TRACK_COLUMNS)}
+    return {c: np.asarray(v, dtype=np.float64) for c, v in track.items()}
+
+
+def _truth_on_track(track_time, truth):
+    """Truth quantities at the track's rows: ``(state (n, 6), have (n,) bool)`` (NaN: none)."""
+    from jaxtma.io import tracks
+
+    if isinstance(truth, (str, os.PathLike)):
+        truth = tracks.read_truth(truth)
+    t = np.asarray(truth["time_s"], dtype=np.float64)
+    state = np.column_stack([np.asarray(truth[c], dtype=np.float64) for c in tracks.TRUTH_COLUMNS[1:]])
+    # Rows are matched on time (to 1 us, relative to the time's size): no interpolation.
+    idx = np.clip(np.searchsorted(t, track_time), 0, t.size - 1)
+    left = np.clip(idx - 1, 0, t.size - 1)
+    nearest = np.where(np.abs(t[left] - track_time) < np.abs(t[idx] - track_time), left, idx)
+    tol = 1e-6 * np.maximum(1.0, np.abs(track_time))
+    have = np.abs(t[nearest] - track_time) <= tol
+    out = np.where(have[:, None], state[nearest], np.nan)
+    if not have.any():
+        raise ValueError(
+            "truth: no truth row has a time_s of the track (rows are matched on time, to 1e-6 "
+            "relative)"
+        )
+    return out, have
+
+
+def _quantities(v, r):
+    """Course [0, 360), speed, elevation (deg, from the vertical) of ``v, r (n, 3)``."""
+    course = np.rad2deg(np.arctan2(v[:, 0], v[:, 1])) % 360.0
+    speed = np.linalg.norm(v, axis=1)
+    elevation = np.rad2deg(np.arctan2(np.hypot(r[:, 0], r[:, 1]), r[:, 2]))
+    return course, speed, elevation
+
+
+def _unwrap_deg(a):
+    """Course unwrapped through 0/360 (NaN kept) so that a line does not jump across the axis."""
+    out = np.array(a, dtype=np.float64)
+    ok = np.isfinite(out)
+    if ok.any():
+        out[ok] = np.rad2deg(np.unwrap(np.deg2rad(out[ok])))
+    return out
+
+
+def _mark_missing(ax, t, missing, label=None):
+    """A rug of ticks on the axis bottom at the rows that were not fused."""
+    if missing.any():
+        ax.plot(
+            t[missing],
+            np.full(int(missing.sum()), 0.02),
+            "|",
+            color="C3",
+            ms=7,
+            mew=0.8,
+            transform=ax.get_xaxis_transform(),
+            label=label,
+        )
+
+
+def track_figure(
+    track,
+    truth=None,
+    *,
+    threshold=None,
+    threshold_label=None,
+    title: str = "",
+    path=None,
+):
+    """The picture of one track: paths, course/speed/elevation with 3-sigma bands, detector.
+
+    Panels: the relative path (target minus observer) in plan view and in depth (relative depth
+    against horizontal range, down is deeper); course, speed and elevation against time with
+    their +-3 sigma bands (:func:`jaxtma.io.track_sigmas`, first order from the covariance);
+    the window statistic against the detector threshold with the manoeuvre gate (for the IMM,
+    the high-noise mode probability) on a second axis; with ``truth``, the true values on every
+    panel and the estimate's errors against the acceptance bounds (:data:`TRACK_BOUNDS`) with
+    the 3-sigma band. Rows that were not fused (a missing measurement: predicted through) are
+    marked with red ticks on every time axis and as open circles on the paths.
+
+    Args:
+        track: a track CSV path, ``{column: (n,)}`` (:func:`jaxtma.io.read_track`) or the
+            ``(n, 28)`` table of :func:`jaxtma.io.track_table`.
+        truth: optional truth file path or ``{column: (m,)}`` (:func:`jaxtma.io.read_truth`);
+            its rows are matched to the track's on ``time_s``.
+        threshold: the detector threshold on the window statistic, or ``None`` for none drawn
+            (the IMM has none).
+        threshold_label: legend text of the threshold (default ``"threshold c = ..."``).
+        title: figure title (default: the number of rows and the time span).
+        path: optional file to write (PNG, SVG, ... by extension).
+
+    Returns:
+        ``matplotlib.figure.Figure``.
+
+    Raises:
+        ValueError: a malformed track or truth, or a track with no estimate at all.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from jaxtma.io import tracks
+
+    tr = _as_track(track)
+    time = tr["time_s"]
+    n = time.size
+    init = np.isfinite(tr["vx_mps"])
+    if not init.any():
+        raise ValueError("track: no row has an estimate (the filter never initialised)")
+    t = time - time[0]
+    fused = tr["fused"] > 0.5
+    missing = init & ~fused
+    sig = tracks.track_sigmas(tr)
+    v = np.column_stack([tr[c] for c in ("vx_mps", "vy_mps", "vz_mps")])
+    r = np.column_stack([tr[c] for c in ("rx_m", "ry_m", "rz_m")])
+    true_state = have = None
+    if truth is not None:
+        true_state, have = _truth_on_track(time, truth)
+
+    fig = Figure(figsize=(11.0, 13.0 if truth is not None else 11.0), layout="constrained")
+    FigureCanvasAgg(fig)
+    rows = 5
+    gs = fig.add_gridspec(rows, 2, height_ratios=[1.5, 1, 1, 1, 1])
+    ax_plan, ax_depth = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[0, 1])
+    if truth is not None:
+        ax_q = [fig.add_subplot(gs[1 + i, 0]) for i in range(3)]
+        ax_e = [fig.add_subplot(gs[1 + i, 1], sharex=ax_q[0]) for i in range(3)]
+    else:
+        ax_q = [fig.add_subplot(gs[1 + i, :]) for i in range(3)]
+        ax_e = []
+    for ax in ax_q[1:]:
+        ax.sharex(ax_q[0])
+    ax_det = fig.add_subplot(gs[4, :], sharex=ax_q[0])
+
+    # Paths. Truth first and thick, so that a coinciding estimate stays visible on top of it.
+    horizontal = np.hypot(r[:, 0], r[:, 1])
+    if true_state is not None:
+        tr_r = true_state[:, 3:]
+        ax_plan.plot(tr_r[:, 0], tr_r[:, 1], "-", color="0.55", lw=3.0, label="truth")
+        ax_depth.plot(np.hypot(tr_r[:, 0], tr_r[:, 1]), tr_r[:, 2], "-", color="0.55", lw=3.0,
+                      label="truth")
+    ax_plan.plot(r[:, 0], r[:, 1], "-", color="C0", lw=1.2, label="estimate")
+    ax_depth.plot(horizontal, r[:, 2], "-", color="C0", lw=1.2, label="estimate")
+    first = int(np.argmax(init))
+    for ax, xs, ys in ((ax_plan, r[:, 0], r[:, 1]), (ax_depth, horizontal, r[:, 2])):
+        ax.plot(xs[first], ys[first], "o", color="C2", ms=7, label="first estimate")
+        ax.plot(xs[-1], ys[-1], "s", color="C3", ms=6, label="last row")
+        if missing.any():
+            ax.plot(xs[missing], ys[missing], "o", mfc="none", mec="C3", ms=4, mew=0.8,
+                    label="not fused (predicted)")
+        ax.grid(True, alpha=0.3)
+    ax_plan.plot(0.0, 0.0, "k+", ms=10, mew=1.5, label="observer (origin)")
+    ax_plan.set_aspect("equal", adjustable="datalim")
+    ax_plan.set_xlabel("relative east x (m)")
+    ax_plan.set_ylabel("relative north y (m)")
+    ax_plan.set_title("relative path, plan view (target - observer)", fontsize=9)
+    ax_plan.legend(fontsize=7, loc="best")
+    ax_depth.axhline(0.0, color="k", lw=0.6, ls=":")
+    ax_depth.invert_yaxis()
+    ax_depth.set_xlabel("horizontal range (m)")
+    ax_depth.set_ylabel("relative depth z (m, down)")
+    ax_depth.set_title("relative path in depth (dotted: observer's depth)", fontsize=9)
+    ax_depth.legend(fontsize=7, loc="best")
+
+    # Course, speed, elevation with 3-sigma bands.
+    course, speed, elevation = (tr["course_deg"], tr["speed_mps"], tr["elevation_deg"])
+    course_plot = _unwrap_deg(course)
+    values = (course_plot, speed, elevation)
+    sigmas = (sig.course_deg, sig.speed_mps, sig.elevation_deg)
+    labels = ("course (deg)", "speed (m/s)", "elevation (deg, from vertical)")
+    band_note = "" if sig.full_covariance else " (variances only: file without cov_* columns)"
+    truths = None
+    if true_state is not None:
+        truths = _quantities(true_state[:, :3], true_state[:, 3:])
+    for i, (ax, val, s, label) in enumerate(zip(ax_q, values, sigmas, labels, strict=True)):
+        ax.fill_between(t, val - 3 * s, val + 3 * s, color="C0", alpha=0.2, lw=0,
+                        label="+-3 sigma" + band_note)
+        if truths is not None:
+            true_val = truths[i]
+            if i == 0:  # the true course on the estimate's branch of the unwrapped angle
+                true_val = course_plot + ((true_val - course + 180.0) % 360.0 - 180.0)
+            ax.plot(t, true_val, "-", color="0.55", lw=2.5, label="truth")
+        ax.plot(t, val, "-", color="C0", lw=1.0, label="estimate")
+        # The band can be huge at start-up: limit the view to the estimates' span plus margin.
+        ok = np.isfinite(val)
+        lo, hi = np.nanpercentile(val[ok], [0.5, 99.5])
+        pad = max(0.15 * (hi - lo), 3 * float(np.nanmedian(s[ok])), 1e-6)
+        ax.set_ylim(lo - pad, hi + pad)
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+        _mark_missing(ax, t, missing, "not fused" if i == 0 else None)
+        ax.legend(fontsize=7, loc="upper right", ncol=4)
+        ax.tick_params(labelbottom=False)
+
+    # Errors against the acceptance bounds.
+    if truths is not None:
+        wrap = ((course - truths[0] + 180.0) % 360.0) - 180.0
+        errors = (wrap, speed - truths[1], elevation - truths[2])
+        names = ("course error (deg)", "speed error (m/s)", "elevation error (deg)")
+        for ax, err, s, bound, name in zip(ax_e, errors, sigmas, TRACK_BOUNDS, names, strict=True):
+            ax.fill_between(t, -3 * s, 3 * s, color="C0", alpha=0.2, lw=0, label="+-3 sigma")
+            ax.plot(t, err, "-", color="k", lw=0.9, label="estimate - truth")
+            ax.axhline(bound, color="C3", ls="--", lw=1.0, label=f"acceptance +-{bound:g}")
+            ax.axhline(-bound, color="C3", ls="--", lw=1.0)
+            ok = np.isfinite(err)
+            late = ok & (t >= t[ok][0] + 0.1 * (t[-1] - t[ok][0]))
+            span = max(3.0 * bound, float(np.nanmax(np.abs(err[late]))) * 1.2 if late.any() else 0)
+            ax.set_ylim(-span, span)
+            ax.set_ylabel(name)
+            ax.grid(True, alpha=0.3)
+            _mark_missing(ax, t, missing)
+            outside = ok & (np.abs(err) > bound)
+            ax.set_title(
+                f"{100 * outside.sum() / max(ok.sum(), 1):.0f} % of rows outside the bound "
+                f"(last outside at t = {t[outside][-1]:.0f} s)" if outside.any() else
+                "inside the bound on every row",
+                fontsize=8,
+            )
+            ax.legend(fontsize=7, loc="upper right", ncol=3)
+            ax.tick_params(labelbottom=False)
+
+    # Detector: the window statistic against its threshold, the gate on a second axis.
+    stat = tr["window_statistic"]
+    gate = tr["maneuver"]
+    soft = bool(np.any((gate > 0.0) & (gate < 1.0)))
+    ax_det.plot(t, stat, "-", color="C0", lw=0.9, label="window statistic")
+    if threshold is not None:
+        ax_det.axhline(float(threshold), color="C3", ls="--", lw=1.0,
+                       label=threshold_label or f"threshold c = {float(threshold):.4g}")
+    positive = stat[np.isfinite(stat) & (stat > 0)]
+    if positive.size:
+        ax_det.set_yscale("log")
+        _plain_log_axis(ax_det, "y")
+    ax_det.set_ylabel("window statistic")
+    ax_det.set_xlabel(f"time from the first row (s; first row at time_s = {time[0]:.10g})")
+    ax_det.grid(True, alpha=0.3)
+    ax_gate = ax_det.twinx()
+    gate_name = "P(high-noise mode) / soft gate" if soft else "manoeuvre flag"
+    ax_gate.fill_between(t, 0, np.nan_to_num(gate), step="post", color="C1", alpha=0.3, lw=0,
+                         label=gate_name)
+    ax_gate.set_ylim(0, 1.05)
+    ax_gate.set_ylabel(gate_name + " (0-1)")
+    _mark_missing(ax_det, t, missing, "not fused")
+    handles, names = ax_det.get_legend_handles_labels()
+    h2, n2 = ax_gate.get_legend_handles_labels()
+    ax_det.legend(handles + h2, names + n2, fontsize=7, loc="upper left", ncol=4)
+    on = int(np.sum(np.nan_to_num(gate) > 0.5))
+    ax_det.set_title(
+        f"detector: gate on {on} of {n} rows; {int(missing.sum())} rows not fused (red ticks)",
+        fontsize=9,
+    )
+    fig.suptitle(
+        title or f"track: {n} rows over {t[-1]:.0f} s, first estimate at row {first + 1}",
+        fontsize=11,
+    )
+    if path is not None:
+        _write(fig, path, 100)
+    return fig
+
+
+def _plain_log_axis(ax, which="y"):
+    """Label a log axis with plain numbers (``60``, ``0.5``), not ``6 x 10^1``."""
+    from matplotlib.ticker import FuncFormatter, LogLocator
+
+    def plain(value, _pos):
+        if value <= 0 or not np.isfinite(value):
+            return ""
+        return f"{value:g}"
+
+    axis = ax.yaxis if which == "y" else ax.xaxis
+    axis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(FuncFormatter(plain))
+    axis.set_minor_formatter(FuncFormatter(lambda v, p: ""))

@@ -1,4 +1,4 @@
-"""Command-line entry point: ``jaxtma paper | track | mc | tune | compare | families``.
+"""Command-line entry point: ``jaxtma paper | track | plot | mc | tune | compare | families``.
 
 A thin layer: each sub-command lives in its own module of this package exposing
 ``configure(parser)`` and ``main(args) -> int``; they parse, call the library, print and write
@@ -21,6 +21,7 @@ from jaxtma.runtime import avoid_cpu_scheduler_deadlock
 COMMANDS = {
     "paper": ("jaxtma.cli.paper", "reproduce the paper's Tables 3 and 5 and Figures 5-12"),
     "track": ("jaxtma.cli.track", "run a filter over a recorded sonar log (CSV)"),
+    "plot": ("jaxtma.cli.plot", "draw a track CSV (paths, course/speed/elevation, detector)"),
     "mc": ("jaxtma.cli.mc", "batched Monte Carlo over a scenario family and a filter bank"),
     "tune": ("jaxtma.cli.tune", "tune a filter's parameters (UKF, EKF or IMM)"),
     "compare": ("jaxtma.cli.compare", "compare the UKF, EKF and IMM against the CRLB"),
@@ -28,9 +29,23 @@ COMMANDS = {
 }
 
 
+def version() -> str:
+    """The installed distribution's version (``importlib.metadata``), else ``__version__``."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("jaxtma")
+    except metadata.PackageNotFoundError:
+        import jaxtma
+
+        return jaxtma.__version__
+
+
 def main(argv=None) -> int:
+    """Run the command line ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     avoid_cpu_scheduler_deadlock()
     parser = argparse.ArgumentParser(prog="jaxtma", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = argv[0] if argv and argv[0] in COMMANDS else None

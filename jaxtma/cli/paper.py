@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from jaxtma.cli import options
+from jaxtma.cli import header, options
 
 FIGURES = {
     1: {"paths": 5, "speed": 6, "course": 7, "elevation": 8},
@@ -178,6 +178,16 @@ def main(args) -> int:
         print(f"jaxtma paper: {exc}", file=sys.stderr)
         return 2
     start = time.perf_counter()
+    print(
+        header.header_line(
+            "paper",
+            filt,
+            source=header.params_source(args),
+            family="the paper's scenarios 1 and 2 (Tables 2 and 4)",
+            dtype=args.dtype,
+        ),
+        file=sys.stderr,
+    )
     print(
         f"jaxtma paper: scenarios 1 and 2, single run + {args.runs} Monte Carlo runs each, "
         f"{args.samples} samples, {args.dtype}",

@@ -23,6 +23,8 @@ Thin layer: parse the options, check the output path, choose the filter
   (the filter only sees differences), so ``--dtype float32`` keeps its precision on epoch times
   and large navigation coordinates. The output keeps the log's own times, as read (float64).
 * ``--dtype float64`` (default) enables JAX's x64 mode for this process.
+* ``--plot TRACK.png`` also draws the track (:func:`jaxtma.plots.track_figure`, the figure of
+  ``jaxtma plot``), with the filter's own threshold, once the CSV is written.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import argparse
 import sys
 import time as _time
 
-from jaxtma.cli import options
+from jaxtma.cli import header, options
 
 EXIT_BAD_INPUT = options.EXIT_BAD_INPUT
 #: Exit code when the filter's output is not finite (nothing is written).
@@ -57,6 +59,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="elevation column is from the horizontal in [-90, 90], positive "
         "below the horizon (deeper); default: paper convention, from the "
         "vertical in [0, 180]",
+    )
+    parser.add_argument(
+        "--plot",
+        metavar="TRACK.png",
+        help="also draw the track (paths, course/speed/elevation with 3-sigma bands, detector) "
+        "into this figure (PNG/SVG/PDF by extension); see also jaxtma plot",
     )
     options.add_filter_arguments(parser)
     parser.add_argument(
@@ -84,11 +92,19 @@ def main(args) -> int:
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     try:
         io.check_output_path(args.output, inputs=[args.log], flag="--output")
+        if args.plot is not None:
+            io.check_output_path(args.plot, inputs=[args.log, args.output], flag="--plot")
         filt, params = options.filter_from_args(args, dtype)
     except (ValueError, OSError) as err:
         return _fail(str(err))
 
-    print(f"filtering {args.log} ({args.dtype}, {filt!r}) ...", file=sys.stderr)
+    print(
+        header.header_line(
+            "track", filt, source=header.params_source(args), family=None, dtype=args.dtype
+        ),
+        file=sys.stderr,
+    )
+    print(f"filtering {args.log} ...", file=sys.stderr)
     start = _time.perf_counter()
     try:
         result = io.track_log(
@@ -126,4 +142,18 @@ def main(args) -> int:
         f"speed {final['speed_mps']:.3f} m/s, elevation {final['elevation_deg']:.2f} deg, "
         f"range {final['range_m']:.1f} m, bearing {final['bearing_deg']:.2f} deg"
     )
+    if args.plot is not None:
+        from jaxtma import plots
+
+        threshold = getattr(params, "threshold", None)
+        try:
+            plots.track_figure(
+                args.output,
+                threshold=None if threshold is None else float(threshold),
+                title=f"{args.log}: {filt.kind.upper()}, settings {header.params_source(args)}",
+                path=args.plot,
+            )
+        except (ValueError, OSError) as err:
+            return _fail(str(err))
+        print(f"wrote {args.plot}")
     return 0

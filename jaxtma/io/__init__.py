@@ -56,11 +56,17 @@ from jaxtma.io.settings import (
 )
 from jaxtma.io.tracks import (
     TRACK_COLUMNS,
+    TRUTH_COLUMNS,
     TrackResult,
+    TrackSigmas,
     format_track_rows,
+    read_track,
+    read_truth,
     track_log,
+    track_sigmas,
     track_table,
     write_track,
+    write_truth,
 )
 
 __all__ = [
@@ -94,6 +100,12 @@ __all__ = [
     "write_track",
     "TrackResult",
     "track_log",
+    "TRUTH_COLUMNS",
+    "read_track",
+    "read_truth",
+    "write_truth",
+    "TrackSigmas",
+    "track_sigmas",
     # settings
     "filter_classes",
     "filter_kind",

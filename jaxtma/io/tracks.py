@@ -4,10 +4,21 @@ Track output (:func:`write_track`, :func:`track_log`), one row per log row, colu
 :data:`TRACK_COLUMNS`: time, estimated velocity and relative position (target minus observer),
 course [0, 360), 3-D speed, elevation of the estimated relative position (paper convention,
 from the vertical), range and bearing [0, 360) of it, NIS (empty where the row was not fused),
-window statistic, manoeuvre gate (0/1 for the hard gate, a value in [0, 1] for the soft one),
-fused flag and the covariance diagonal. Rows before initialisation have empty estimate cells.
-Floats are written with the shortest text that reads back to the same float64 (``repr``), or 9
-significant digits for float32 results.
+window statistic, manoeuvre gate (0/1 for the hard gate, a value in [0, 1] for the soft one;
+for the IMM, the high-noise mode probability), fused flag (0/1 on every row), the covariance
+diagonal (``var_*``) and, appended at the end in 0.3, the covariance terms within the velocity
+block and within the position block (``cov_*``) that the course, speed and elevation
+uncertainties need (:func:`track_sigmas`; the velocity-position cross terms do not enter them).
+Rows before initialisation have every cell empty except time and fused (0): no estimate, no
+statistic, no gate yet. Floats are written with the precision they carry: 10 significant
+digits for a float64 run (``%.10g``: the filter's results agree across CPUs to about 1e-12
+relative, so more digits would be noise), 7 for a float32 run (``%.7g``); the time column is
+the log's own, written so that it reads back exactly (``repr``).
+
+A truth file (:func:`read_truth`, :func:`write_truth`) is a CSV with a header and the columns
+:data:`TRUTH_COLUMNS`: time and the true filter state (target velocity and target minus
+observer position, the simulator's ``Truth.state``), in any order; the track figure
+(:func:`jaxtma.plots.track_figure`) draws the errors of the rows whose time it holds.
 
 The table is plain numpy: the angles are computed in the estimates' dtype with the formulas of
 :func:`jaxtma.geometry.cartesian_to_polar`, :func:`~jaxtma.geometry.course` and
@@ -41,7 +52,13 @@ from jaxtma.scenario import Measurements
 
 __all__ = [
     "TRACK_COLUMNS",
+    "TRUTH_COLUMNS",
+    "TrackSigmas",
     "track_table",
+    "track_sigmas",
+    "read_track",
+    "read_truth",
+    "write_truth",
     "format_track_rows",
     "write_track",
     "TrackResult",
@@ -56,6 +73,17 @@ _COV_COLUMNS = (
     "var_ry_m2",
     "var_rz_m2",
 )
+_CROSS_COLUMNS = (
+    "cov_vx_vy_m2_s2",
+    "cov_vx_vz_m2_s2",
+    "cov_vy_vz_m2_s2",
+    "cov_rx_ry_m2",
+    "cov_rx_rz_m2",
+    "cov_ry_rz_m2",
+)
+# (row, column) of P for each cross term, in _CROSS_COLUMNS order (state [v, r]).
+_CROSS_INDEX = ((0, 1), (0, 2), (1, 2), (3, 4), (3, 5), (4, 5))
+_STATE_COLUMNS = ("vx_mps", "vy_mps", "vz_mps", "rx_m", "ry_m", "rz_m")
 _ESTIMATE_COLUMNS = (
     "vx_mps",
     "vy_mps",
@@ -78,7 +106,10 @@ TRACK_COLUMNS = (
     "maneuver",
     "fused",
     *_COV_COLUMNS,
+    *_CROSS_COLUMNS,
 )
+#: Columns of a truth file (:func:`read_truth`): time and the true state ``[v, target - obs]``.
+TRUTH_COLUMNS = (TIME, *_STATE_COLUMNS)
 
 
 _TWO_PI = 2.0 * np.pi
@@ -135,33 +166,43 @@ def track_table(measurements: Measurements, estimates: Estimates, info: StepInfo
         ]
     )
     variances = np.diagonal(P, axis1=-2, axis2=-1)
+    cross = np.stack([P[:, i, j] for i, j in _CROSS_INDEX], axis=-1)
     estimate = np.where(init[:, None], estimate, np.nan)
     variances = np.where(init[:, None], variances, np.nan)
+    cross = np.where(init[:, None], cross, np.nan)
     nis = np.where(fused, np.asarray(info.nis, dtype=np.float64), np.nan)
+    # No statistic or gate before the first estimate: a reader sees an empty row there.
+    statistic = np.where(init, np.asarray(info.statistic, dtype=np.float64), np.nan)
+    gate = np.where(init, np.asarray(info.gate, dtype=np.float64), np.nan)
     return np.column_stack(
         [
             np.asarray(measurements.time, dtype=np.float64),
             estimate,
             nis,
-            np.asarray(info.statistic, dtype=np.float64),
-            np.asarray(info.gate, dtype=np.float64),
+            statistic,
+            gate,
             fused.astype(np.float64),
             variances,
+            cross,
         ]
     )
 
 
 def format_track_rows(time, table, dtype, time_dtype=np.float64) -> str:
-    """CSV text (no header) of track rows: ``time (n,)`` and :func:`track_table` ``(n, 22)``.
+    """CSV text (no header) of track rows: ``time (n,)`` and :func:`track_table` ``(n, 28)``.
 
-    Floats as the module docstring says (``repr`` of float64, 9 significant digits for a
-    float32 ``dtype``; ``time`` by ``time_dtype``); non-finite cells empty; the fused flag
-    and a hard gate as integers.
+    Floats as the module docstring says (``%.10g`` for a float64 ``dtype``, ``%.7g`` for
+    float32); ``time`` so that it reads back exactly (``repr``; 9 significant digits if
+    ``time_dtype`` is float32); non-finite cells empty; the fused flag and a hard gate as
+    integers.
     """
 
-    def column(values, kind):
+    def column(values, kind, exact=False):
         values = np.asarray(values, dtype=np.float64)
-        fmt = "{:.9g}".format if np.dtype(kind) == np.float32 else repr
+        if np.dtype(kind) == np.float32:
+            fmt = "{:.9g}".format if exact else "{:.7g}".format
+        else:
+            fmt = repr if exact else "{:.10g}".format
         cells = list(map(fmt, values.tolist()))  # map, not a lambda per cell: 2e7 cells/1e6 rows
         for i in np.flatnonzero(~np.isfinite(values)).tolist():
             cells[i] = ""
@@ -171,7 +212,7 @@ def format_track_rows(time, table, dtype, time_dtype=np.float64) -> str:
     if table.shape[0] == 0:
         return ""
     fused, maneuver = TRACK_COLUMNS.index("fused"), TRACK_COLUMNS.index("maneuver")
-    out = [column(time, time_dtype)]
+    out = [column(time, time_dtype, exact=True)]
     for j in range(1, len(TRACK_COLUMNS)):
         if j == fused:
             out.append(["1" if v else "0" for v in table[:, j].tolist()])
@@ -201,6 +242,182 @@ def write_track(path, measurements: Measurements, estimates: Estimates, info: St
         measurements.time, table, estimates.x.dtype, time_dtype=measurements.time.dtype
     )
     atomic_write_text(path, ",".join(TRACK_COLUMNS) + "\n" + text)
+
+
+# --------------------------------------------------------------------------------------------
+# Reading tracks and truth, the uncertainties of the derived quantities
+
+
+def _read_table(path, required, what):
+    """``{column: (n,) float64}`` of a CSV with a header (empty cell = NaN; ``#`` comments)."""
+    import csv
+
+    with open(path, newline="") as fh:
+        lines = [line for line in fh if line.strip() and not line.lstrip().startswith("#")]
+    reader = csv.reader(lines)
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise ValueError(f"{path}: empty {what} file (no header)") from None
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise ValueError(
+            f"{path}: not a {what} file: missing column(s) {', '.join(missing)} "
+            f"(required: {', '.join(required)})"
+        )
+    rows = []
+    for number, row in enumerate(reader, start=1):
+        if len(row) != len(header):
+            raise ValueError(
+                f"{path}: row {number}: {len(row)} cells, the header has {len(header)}"
+            )
+        try:
+            rows.append([float(c) if c.strip() != "" else np.nan for c in row])
+        except ValueError:
+            bad = next(c for c in row if c.strip() != "" and not _is_float(c))
+            raise ValueError(f"{path}: row {number}: {bad[:40]!r} is not a number") from None
+    if not rows:
+        raise ValueError(f"{path}: no data rows in the {what} file")
+    table = np.asarray(rows, dtype=np.float64)
+    return {name: table[:, j] for j, name in enumerate(header)}
+
+
+def _is_float(text):
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def read_track(path) -> dict[str, np.ndarray]:
+    """Read a track CSV written by :func:`write_track` / :func:`track_log`.
+
+    Args:
+        path: the track CSV. A file of 0.2 (without the ``cov_*`` columns) reads too.
+
+    Returns:
+        ``{column: (n,) float64}`` for every column of the file, NaN for an empty cell.
+
+    Raises:
+        ValueError: naming the file and the missing column or bad row.
+    """
+    required = [c for c in TRACK_COLUMNS if c not in _CROSS_COLUMNS]
+    return _read_table(path, required, "track")
+
+
+def read_truth(path) -> dict[str, np.ndarray]:
+    """Read a truth file: columns :data:`TRUTH_COLUMNS` (any order; others ignored).
+
+    Args:
+        path: CSV with a header ``time_s, vx_mps, vy_mps, vz_mps, rx_m, ry_m, rz_m``: the true
+            target velocity (m/s) and target minus observer position (m), x east, y north,
+            z down.
+
+    Returns:
+        ``{column: (n,) float64}`` over :data:`TRUTH_COLUMNS`.
+
+    Raises:
+        ValueError: a missing column, a bad or empty cell, or times not strictly increasing.
+    """
+    table = _read_table(path, TRUTH_COLUMNS, "truth")
+    out = {c: table[c] for c in TRUTH_COLUMNS}
+    stacked = np.column_stack(list(out.values()))
+    if not np.all(np.isfinite(stacked)):
+        row = int(np.argmax(~np.all(np.isfinite(stacked), axis=1))) + 1
+        raise ValueError(f"{path}: row {row}: every truth cell must be a finite number")
+    if np.any(np.diff(out[TIME]) <= 0):
+        row = int(np.argmax(np.diff(out[TIME]) <= 0)) + 2
+        raise ValueError(f"{path}: row {row}: {TIME} must be strictly increasing")
+    return out
+
+
+def write_truth(path, time, state) -> None:
+    """Write a truth file (:data:`TRUTH_COLUMNS`), atomically: the reference of a track figure.
+
+    Args:
+        path: output CSV.
+        time: ``(T,)`` times (s), as in the log.
+        state: ``(T, 6)`` true state ``[v_target (m/s), target - observer (m)]``, e.g. the
+            simulator's ``Truth.state``.
+    """
+    time = np.asarray(time, dtype=np.float64)
+    state = np.asarray(state, dtype=np.float64)
+    if state.shape != (time.shape[0], 6):
+        raise ValueError(f"state: shape {state.shape}, expected ({time.shape[0]}, 6)")
+    rows = (
+        ",".join([repr(t), *map(repr, row)]) for t, row in zip(time.tolist(), state.tolist())
+    )
+    atomic_write_text(path, ",".join(TRUTH_COLUMNS) + "\n" + "\n".join(rows) + "\n")
+
+
+class TrackSigmas(NamedTuple):
+    """One-sigma uncertainties of the derived track quantities, ``(n,)`` each, NaN = none.
+
+    Attributes:
+        course_deg: course sigma (deg).
+        speed_mps: 3-D speed sigma (m/s).
+        elevation_deg: elevation sigma (deg, paper convention).
+        full_covariance: the ``cov_*`` terms were used (``False``: a file without them, the
+            sigmas from the variances alone, correlations taken as zero).
+    """
+
+    course_deg: np.ndarray
+    speed_mps: np.ndarray
+    elevation_deg: np.ndarray
+    full_covariance: bool
+
+
+def track_sigmas(track) -> TrackSigmas:
+    """First-order (linearised) sigmas of course, speed and elevation from the covariance.
+
+    ``sigma^2 = g^T P g`` with ``g`` the gradient of the quantity: course ``atan2(vx, vy)`` and
+    speed ``|v|`` use the velocity block of ``P``, elevation ``atan2(hypot(rx, ry), rz)`` the
+    position block, each with its within-block covariances (``cov_*`` columns; zero if the
+    file lacks them, flagged in ``full_covariance``). Near zero horizontal speed or range the
+    linearisation fails; the sigma is then large, as the angle is undefined.
+
+    Args:
+        track: ``{column: (n,)}`` from :func:`read_track` (or any mapping of those columns).
+
+    Returns:
+        :class:`TrackSigmas`.
+    """
+    full = all(c in track for c in _CROSS_COLUMNS)
+
+    def block(names, offset):
+        n = len(np.asarray(track[names[0]]))
+        P = np.zeros((n, 3, 3))
+        for i in range(3):
+            P[:, i, i] = np.asarray(track[_COV_COLUMNS[offset + i]], dtype=np.float64)
+        if full:
+            for name, (i, j) in zip(_CROSS_COLUMNS, _CROSS_INDEX, strict=True):
+                if i >= offset and i < offset + 3:
+                    P[:, i - offset, j - offset] = P[:, j - offset, i - offset] = track[name]
+        return P
+
+    def quadratic(g, P):
+        return np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", g, P, g), 0.0))
+
+    v = np.column_stack([np.asarray(track[c], dtype=np.float64) for c in _STATE_COLUMNS[:3]])
+    r = np.column_stack([np.asarray(track[c], dtype=np.float64) for c in _STATE_COLUMNS[3:]])
+    Pv, Pr = block(_STATE_COLUMNS[:3], 0), block(_STATE_COLUMNS[3:], 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        speed = np.linalg.norm(v, axis=1)
+        h2 = v[:, 0] ** 2 + v[:, 1] ** 2
+        g_course = np.column_stack([v[:, 1] / h2, -v[:, 0] / h2, np.zeros_like(h2)])
+        g_speed = v / speed[:, None]
+        hr = np.hypot(r[:, 0], r[:, 1])
+        rho2 = hr**2 + r[:, 2] ** 2
+        g_elev = np.column_stack(
+            [r[:, 2] * r[:, 0] / (hr * rho2), r[:, 2] * r[:, 1] / (hr * rho2), -hr / rho2]
+        )
+    return TrackSigmas(
+        course_deg=np.rad2deg(quadratic(g_course, Pv)),
+        speed_mps=quadratic(g_speed, Pv),
+        elevation_deg=np.rad2deg(quadratic(g_elev, Pr)),
+        full_covariance=full,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -240,7 +457,7 @@ class TrackResult(NamedTuple):
 
 _COLUMN = {c: i for i, c in enumerate(TRACK_COLUMNS)}
 # Every cell that should hold a number once initialised: estimates and variances.
-_ESTIMATE_CELLS = [_COLUMN[c] for c in (*_ESTIMATE_COLUMNS, *_COV_COLUMNS)]
+_ESTIMATE_CELLS = [_COLUMN[c] for c in (*_ESTIMATE_COLUMNS, *_COV_COLUMNS, *_CROSS_COLUMNS)]
 
 
 class _Totals:
@@ -266,8 +483,8 @@ class _Totals:
         # NIS where fused, window statistic and gate everywhere.
         ok = np.where(init, np.all(np.isfinite(table[:, _ESTIMATE_CELLS]), axis=1), True)
         ok &= np.where(fused, np.isfinite(table[:, _COLUMN["nis"]]), True)
-        ok &= np.isfinite(table[:, _COLUMN["window_statistic"]])
-        ok &= np.isfinite(table[:, _COLUMN["maneuver"]])
+        ok &= np.where(init, np.isfinite(table[:, _COLUMN["window_statistic"]]), True)
+        ok &= np.where(init, np.isfinite(table[:, _COLUMN["maneuver"]]), True)
         if not ok.all():
             i = int(np.argmax(~ok))
             self.nonfinite = (chunk.first_row + i, int(chunk.line[i]))
