@@ -31,7 +31,11 @@ __all__ = [
 
 
 def paths_figure(true_target, estimated_target, observer, title, onset_index=None):
-    """Plan view (east, north) of the true and estimated target paths and the observer path.
+    """Plan view (east, north) and depth against sample of the target paths and the observer.
+
+    Left: plan view of the true and estimated target paths and the observer path; right: the
+    depth (z down) of the three against sample number, so that the target's depth below the
+    observer is seen. The start markers and the onset are in the legend.
 
     Args:
         true_target: ``(T, 3)`` true target positions (m).
@@ -40,26 +44,44 @@ def paths_figure(true_target, estimated_target, observer, title, onset_index=Non
         title: figure title.
         onset_index: optional index of the manoeuvre onset, marked on the true path.
     """
-    fig, ax = plt.subplots(figsize=(6.4, 5.6))
-    ax.plot(true_target[:, 0], true_target[:, 1], "k-", lw=2, label="true target")
-    ax.plot(estimated_target[:, 0], estimated_target[:, 1], "C1.", ms=2.5, label="estimated target")
-    ax.plot(observer[:, 0], observer[:, 1], "C0--", lw=1.5, label="observer")
-    ax.plot(true_target[0, 0], true_target[0, 1], "ko", ms=6)
-    ax.plot(observer[0, 0], observer[0, 1], "C0o", ms=6)
-    if onset_index is not None:
-        ax.plot(
-            true_target[onset_index, 0],
-            true_target[onset_index, 1],
-            "r^",
-            ms=9,
-            label=f"manoeuvre onset (sample {onset_index + 1})",
-        )
+    true_target, estimated_target, observer = (
+        np.asarray(a, dtype=np.float64) for a in (true_target, estimated_target, observer)
+    )
+    fig, (ax, ax_z) = plt.subplots(
+        1, 2, figsize=(11.0, 5.0), gridspec_kw={"width_ratios": [1.25, 1]}
+    )
+    samples = np.arange(1, true_target.shape[0] + 1)
+    for a, xs in ((ax, None), (ax_z, samples)):
+
+        def xy(p, a=a, xs=xs):
+            return (p[..., 0], p[..., 1]) if a is ax else (xs, p[..., 2])
+
+        a.plot(*xy(true_target), "k-", lw=2, label="true target")
+        a.plot(*xy(estimated_target), "C1.", ms=2.5, label="estimated target")
+        a.plot(*xy(observer), "C0--", lw=1.5, label="observer")
+        if a is ax:
+            a.plot(true_target[0, 0], true_target[0, 1], "ko", ms=6, label="target start")
+            a.plot(observer[0, 0], observer[0, 1], "C0o", ms=6, label="observer start")
+        else:
+            a.plot(1, true_target[0, 2], "ko", ms=6, label="target start")
+            a.plot(1, observer[0, 2], "C0o", ms=6, label="observer start")
+        if onset_index is not None:
+            px, py = xy(true_target[onset_index])
+            if a is ax_z:
+                px = onset_index + 1
+            a.plot(px, py, "r^", ms=9, label=f"manoeuvre onset (sample {onset_index + 1})")
+        a.grid(True, alpha=0.3)
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    ax.set_title(title)
+    ax.set_title("plan view", fontsize=9)
+    ax_z.set_xlabel("sample")
+    ax_z.set_ylabel("depth z (m, down)")
+    ax_z.invert_yaxis()
+    ax_z.set_title("depth", fontsize=9)
+    ax_z.legend(loc="best", fontsize=8)
+    fig.suptitle(title)
     fig.tight_layout()
     return fig
 
@@ -113,8 +135,9 @@ def error_figure(
     if onset is not None:
         ax.axvline(onset, color="r", lw=1.0, alpha=0.7, label=f"manoeuvre onset ({onset})")
     elif k0 is not None:
-        ax.axvline(k0, color="0.4", ls=":", lw=1.0)
+        ax.axvline(k0, color="0.4", ls=":", lw=1.0, label=f"first counted sample ({k0})")
     ax.set_yscale("log")
+    _plain_log_axis(ax)
     ax.set_ylim(bound * 5e-3, None)
     ax.set_xlim(1, samples[-1])
     ax.set_xlabel("sample")
@@ -158,9 +181,10 @@ def consistency_figure(result, title: str = "", path=None):
         ax.fill_between(
             samples[use], band[use, 0], band[use, 1], alpha=0.25, color="C1", label=f"{pct} % band"
         )
-        ax.axhline(dof, color="k", lw=0.5, ls="--")
+        ax.axhline(dof, color="k", lw=0.5, ls="--", label=f"expected value ({dof})")
         ax.set_ylabel(f"{name} ({dof} dof)")
         ax.set_yscale("log")
+        _plain_log_axis(ax)
         ax.set_title(f"{name}: {100 * frac:.1f} % of samples outside", fontsize=9)
         ax.legend(fontsize=8, loc="upper right")
     ax2.set_xlabel("sample")
@@ -186,9 +210,10 @@ def rmse_bound_figure(rmse, bound, title: str = "", path=None):
     fig, (ax1, ax2) = _figure(2)
     defined = np.asarray(bound.defined)
     samples = np.arange(1, defined.shape[0] + 1)
-    for i, (name, (pos, vel)) in enumerate(rmse.items()):
-        ax1.plot(samples[2:], np.asarray(pos)[2:], lw=0.8, color=f"C{i}", label=name)
-        ax2.plot(samples[2:], np.asarray(vel)[2:], lw=0.8, color=f"C{i}", label=name)
+    names = list(rmse)
+    for k, ax in enumerate((ax1, ax2)):
+        curves = {n: np.asarray(rmse[n][k], dtype=np.float64) for n in names}
+        _draw_curves(ax, samples, curves, start=2)
     ax1.plot(
         samples[defined], np.asarray(bound.position)[defined], "k--", lw=1.0, label="sqrt(PCRLB)"
     )
@@ -200,7 +225,8 @@ def rmse_bound_figure(rmse, bound, title: str = "", path=None):
     ax2.set_xlabel("sample")
     for ax in (ax1, ax2):
         ax.set_yscale("log")
-        ax.legend(fontsize=7, ncol=3, loc="upper right")
+        _plain_log_axis(ax)
+        ax.legend(fontsize=7, ncol=2, loc="upper right")
     if title:
         fig.suptitle(title)
     if path is not None:
@@ -217,9 +243,9 @@ def gate_figure(mean_gates, title: str = "", path=None):
         path: optional output file.
     """
     fig, (ax,) = _figure(1, height=3.0)
-    for i, (name, gate) in enumerate(mean_gates.items()):
-        gate = np.asarray(gate)
-        ax.plot(np.arange(1, gate.size + 1), gate, lw=0.8, color=f"C{i}", label=name)
+    curves = {n: np.asarray(g, dtype=np.float64) for n, g in mean_gates.items()}
+    size = next(iter(curves.values())).size if curves else 0
+    _draw_curves(ax, np.arange(1, size + 1), curves)
     ax.set_xlabel("sample")
     ax.set_ylabel("mean gate / P(high-noise mode)")
     ax.set_title(title, fontsize=9)
@@ -260,6 +286,50 @@ def comparison_figures(comparison, out_dir) -> list:
             gate_figure(gates, title, path)
             paths.append(path)
     return paths
+
+
+_STYLES = ("-", "--", "-.", ":")
+_MARKERS = ("o", "s", "^", "v", "D", "x", "+", "*")
+
+
+def _identical_to(curves):
+    """``{name: earlier name}`` for each curve equal to an earlier one (NaN equal to NaN)."""
+    names, same = list(curves), {}
+    for j, b in enumerate(names):
+        for a in names[:j]:
+            x, y = curves[a], curves[b]
+            if a not in same and x.shape == y.shape and np.allclose(x, y, rtol=1e-9,
+                                                                    equal_nan=True):
+                same[b] = a
+                break
+    return same
+
+
+def _draw_curves(ax, x, curves, start=0):
+    """Draw ``{name: (T,)}`` so that every curve stays visible where they coincide.
+
+    Each has its own colour, line style and marker (every ~T/12 samples, offset per curve);
+    the first is drawn thickest and underneath, later ones thinner on top; a curve equal to an
+    earlier one says so in its legend entry ("= ukf").
+    """
+    same = _identical_to(curves)
+    count = max(len(curves), 1)
+    for i, (name, y) in enumerate(curves.items()):
+        n = max(y.size - start, 1)
+        every = max(n // 12, 1)
+        label = name + (f" (identical to {same[name]})" if name in same else "")
+        ax.plot(
+            x[start:],
+            y[start:],
+            color=f"C{i}",
+            ls=_STYLES[i % len(_STYLES)],
+            lw=0.8 + 1.4 * (count - 1 - i) / max(count - 1, 1),
+            marker=_MARKERS[i % len(_MARKERS)],
+            ms=4,
+            markevery=(min(i * every // count, n - 1), every),
+            label=label,
+            zorder=2 + i,
+        )
 
 
 def _write(fig, path, dpi, fmt=None):

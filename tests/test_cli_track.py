@@ -68,15 +68,24 @@ def _check_against_reference(header, table, meas, params, config=None):
     np.testing.assert_allclose(
         var[init], np.diagonal(np.asarray(est.P), 0, 1, 2)[init], rtol=1e-6, atol=1e-9
     )
+    cross = np.column_stack([_col(header, table, c) for c in header if c.startswith("cov_")])
+    P = np.asarray(est.P)
+    want = np.stack([P[:, i, j] for i, j in ((0, 1), (0, 2), (1, 2), (3, 4), (3, 5), (4, 5))], -1)
+    np.testing.assert_allclose(cross[init], want[init], rtol=1e-6, atol=1e-9)
     np.testing.assert_array_equal(_col(header, table, "fused"), np.asarray(info.fused))
-    np.testing.assert_array_equal(_col(header, table, "maneuver"), np.asarray(info.gate))
+    # No statistic or gate before the first estimate (empty cells).
+    gate = np.where(init, np.asarray(info.gate), np.nan)
+    np.testing.assert_array_equal(_col(header, table, "maneuver"), gate)
     fused = np.asarray(info.fused)
     np.testing.assert_allclose(
         _col(header, table, "nis")[fused], np.asarray(info.nis)[fused], rtol=1e-6, atol=1e-9
     )
     assert np.all(np.isnan(_col(header, table, "nis")[~fused]))
     np.testing.assert_allclose(
-        _col(header, table, "window_statistic"), np.asarray(info.statistic), rtol=1e-6, atol=1e-9
+        _col(header, table, "window_statistic"),
+        np.where(init, np.asarray(info.statistic), np.nan),
+        rtol=1e-6,
+        atol=1e-9,
     )
     return est, info
 

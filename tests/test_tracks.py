@@ -53,11 +53,11 @@ def test_write_track_columns_and_values(tmp_path):
     assert lines[0].split(",") == list(tracks.TRACK_COLUMNS)
     assert len(lines) == 7
     rows = [dict(zip(tracks.TRACK_COLUMNS, line.split(","), strict=True)) for line in lines[1:]]
-    # Before initialisation: estimate and covariance cells empty, flags present.
+    # Before initialisation: every cell empty but the time and the fused flag.
     for row in rows[:2]:
-        for col in ("vx_mps", "course_deg", "range_m", "var_rz_m2", "nis"):
-            assert row[col] == ""
-        assert row["fused"] == "0" and row["maneuver"] == "0"
+        empty = [c for c in tracks.TRACK_COLUMNS if c not in ("time_s", "fused")]
+        assert all(row[c] == "" for c in empty), row
+        assert row["fused"] == "0"
     r2 = rows[2]
     assert float(r2["time_s"]) == 4.5
     assert float(r2["course_deg"]) == pytest.approx(180.0, abs=1e-12)
@@ -66,6 +66,8 @@ def test_write_track_columns_and_values(tmp_path):
     assert float(r2["elevation_deg"]) == pytest.approx(45.0, abs=1e-12)
     assert float(r2["range_m"]) == pytest.approx(200.0, rel=1e-14)
     assert float(r2["var_vy_m2_s2"]) == 2.0 and float(r2["var_rz_m2"]) == 6.0
+    assert float(r2["cov_vx_vy_m2_s2"]) == 0.0 and r2["maneuver"] == "0"
+    assert float(r2["window_statistic"]) == 2.0
     assert float(r2["nis"]) == 2.5 and r2["fused"] == "1"
     assert rows[3]["maneuver"] == "1"
     assert rows[4]["nis"] == "" and rows[4]["fused"] == "0"  # predicted through
@@ -201,7 +203,10 @@ def test_track_log_streams_equal_one_pass_and_returns_the_counts(tmp_path, sim_r
     assert result.nonfinite_row is None and result.nonfinite_line is None
     last = ref.read_text().splitlines()[-1].split(",")
     for name, cell in zip(tracks.TRACK_COLUMNS, last, strict=True):
-        assert result.final[name] == float(cell), name
+        if cell == "":
+            assert math.isnan(result.final[name]), name
+        else:  # the file holds 10 significant digits (%.10g), the result the float64
+            assert result.final[name] == pytest.approx(float(cell), rel=1e-9, abs=1e-300), name
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv", "ref.csv", "track.csv"]
 
 
@@ -240,3 +245,85 @@ def test_track_log_bad_log_and_nonfinite_estimates_write_nothing(tmp_path, sim_r
     with pytest.raises(logs.LogError, match="column range_m"):
         tracks.track_log(bad, out, filt, params, dtype=jnp.float64, chunk_rows=16)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv", "log.csv", "track.csv"]
+
+
+# --------------------------------------------------------------------------------------------
+# Precision, covariance terms, reading tracks and truth, the derived sigmas (issue 19)
+
+
+def test_numbers_are_printed_with_the_precision_they_carry():
+    table = np.full((1, len(tracks.TRACK_COLUMNS)), np.pi)
+    table[0, tracks.TRACK_COLUMNS.index("fused")] = 1.0
+    t = np.array([1700000000.123456])
+    for dtype, digits in ((np.float64, 10), (np.float32, 7)):
+        cells = tracks.format_track_rows(t, table, dtype).strip().split(",")
+        assert cells[0] == repr(1700000000.123456)  # the log's time, exactly
+        assert cells[1] == f"{np.pi:.{digits}g}" and len(cells[1]) == digits + 1
+
+
+def test_covariance_terms_and_the_sigmas_equal_a_finite_difference_reference():
+    rng = np.random.default_rng(4)
+    n = 20
+    x = np.column_stack([rng.normal(0, 8, (n, 3)), rng.normal(0, 2000, (n, 3))])
+    A = rng.normal(size=(n, 6, 6))
+    P = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(6)
+    init = np.ones(n, bool)
+    info = StepInfo(
+        innovation=jnp.zeros((n, 3)), innovation_cov=jnp.broadcast_to(jnp.eye(3), (n, 3, 3)),
+        nis=jnp.ones(n), statistic=jnp.ones(n), gate=jnp.zeros(n), fused=jnp.asarray(init),
+        initialised=jnp.asarray(init), repaired=jnp.zeros(n, bool),
+    )
+    m = Measurements(jnp.arange(n) * 1.0, jnp.ones((n, 3)), jnp.zeros((n, 3)))
+    table = tracks.track_table(m, Estimates(jnp.asarray(x), jnp.asarray(P)), info)
+    col = {c: table[:, j] for j, c in enumerate(tracks.TRACK_COLUMNS)}
+    np.testing.assert_array_equal(col["cov_vx_vz_m2_s2"], P[:, 0, 2])
+    np.testing.assert_array_equal(col["cov_ry_rz_m2"], P[:, 4, 5])
+    sig = tracks.track_sigmas(col)
+    assert sig.full_covariance
+
+    def quantities(s):
+        v, r = s[:3], s[3:]
+        return np.array([
+            math.atan2(v[0], v[1]), np.linalg.norm(v),
+            math.atan2(math.hypot(r[0], r[1]), r[2]),
+        ])
+
+    for i in range(n):  # central differences of the formulas, then g^T P g
+        J = np.zeros((3, 6))
+        for k in range(6):
+            h = 1e-6 * max(1.0, abs(x[i, k]))
+            e = np.zeros(6)
+            e[k] = h
+            J[:, k] = (quantities(x[i] + e) - quantities(x[i] - e)) / (2 * h)
+        want = np.sqrt(np.diag(J @ P[i] @ J.T))
+        got = [math.radians(sig.course_deg[i]), sig.speed_mps[i], math.radians(sig.elevation_deg[i])]
+        np.testing.assert_allclose(got, want, rtol=1e-5)
+    # Without the cov_* columns (a 0.2 file): the variances alone, flagged.
+    diag_only = {c: v for c, v in col.items() if not c.startswith("cov_")}
+    assert not tracks.track_sigmas(diag_only).full_covariance
+
+
+def test_read_track_and_truth_round_trip_and_refuse_bad_files(tmp_path):
+    m, est, info = _fake_run()
+    path = tmp_path / "track.csv"
+    tracks.write_track(path, m, est, info)
+    got = tracks.read_track(path)
+    assert list(got) == list(tracks.TRACK_COLUMNS)
+    assert np.isnan(got["vx_mps"][:2]).all() and got["var_rz_m2"][2] == 6.0
+    truth = tmp_path / "truth.csv"
+    state = np.arange(18.0).reshape(3, 6)
+    tracks.write_truth(truth, [0.0, 1.0, 2.5], state)
+    t = tracks.read_truth(truth)
+    np.testing.assert_array_equal(np.column_stack([t[c] for c in tracks.TRUTH_COLUMNS[1:]]), state)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,vx_mps\n0,1\n")
+    with pytest.raises(ValueError, match="missing column.*vy_mps"):
+        tracks.read_truth(bad)
+    bad.write_text(",".join(tracks.TRUTH_COLUMNS) + "\n1,1,1,1,1,1,1\n0,1,1,1,1,1,1\n")
+    with pytest.raises(ValueError, match="row 2: time_s must be strictly increasing"):
+        tracks.read_truth(bad)
+    bad.write_text(",".join(tracks.TRUTH_COLUMNS) + "\n0,1,x,1,1,1,1\n")
+    with pytest.raises(ValueError, match="row 1: 'x' is not a number"):
+        tracks.read_truth(bad)
+    with pytest.raises(ValueError, match="not a track file"):
+        tracks.read_track(truth)
