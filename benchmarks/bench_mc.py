@@ -594,33 +594,68 @@ def print_table(rows):
 
 
 def plot(rows, path):
+    """Throughput (trajectory-steps/s) against N, one line per kind and dtype, legend outside.
+
+    With several N run (the default sizes), a log-log line per (kind, dtype); with a single N
+    (``--quick``), a throughput-against-N plot would be one column of points, so the figure is
+    a bar chart of the rows (each at its own N) and its title says that the sizes of a full run are needed
+    for the curve.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for dtype in ("float64", "float32"):
-        pts = sorted(
-            (r["n"], r["tsteps_per_s"])
-            for r in rows
-            if r.get("kind") == "fast" and r.get("dtype") == dtype
-        )
-        if pts:
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=f"fast kernel, {dtype}")
+    plain = FuncFormatter(lambda v, _pos: f"{v:,.0f}" if v >= 1 else f"{v:g}")
+    series: dict[str, list] = {}
     for r in rows:
-        if r.get("kind", "").startswith(("reference", "filterpy", "montecarlo.run")) and (
-            "tsteps_per_s" in r
+        kind = r.get("kind", "")
+        if "tsteps_per_s" not in r or not (
+            kind == "fast" or kind.startswith(("reference", "filterpy", "montecarlo.run"))
         ):
-            ax.plot([r["n"]], [r["tsteps_per_s"]], "s", label=f"{r['kind']} {r['dtype']}")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("trajectories N (T = 600)")
-    ax.set_ylabel("trajectory-steps / s")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+            continue
+        name = "fast kernel" if kind == "fast" else kind
+        series.setdefault(f"{name}, {r.get('dtype', '?')}", []).append(
+            (r["n"], r["tsteps_per_s"])
+        )
+    # The curve is the fast kernel's over N; the baselines run at their own (small) N.
+    fast = [pts for label, pts in series.items() if label.startswith("fast kernel")]
+    sizes = sorted({n for pts in (fast or list(series.values())) for n, _ in pts})
+    if len(sizes) >= 2:
+        fig, ax = plt.subplots(figsize=(9.5, 4.5))
+        markers = "os^vDxP*"
+        for i, (label, pts) in enumerate(sorted(series.items())):
+            pts = sorted(pts)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=markers[i % len(markers)],
+                    ls="-" if len(pts) > 1 else "none", label=label)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.xaxis.set_major_formatter(plain)
+        ax.yaxis.set_major_formatter(plain)
+        ax.set_xlabel("trajectories N (T = 600)")
+        ax.set_ylabel("trajectory-steps / s")
+        ax.set_title("Monte Carlo throughput against N", fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    else:
+        fig, ax = plt.subplots(figsize=(9.5, 0.9 + 0.35 * max(len(series), 1)))
+        labels = sorted(series)
+        values = [max(v for _, v in series[k]) for k in labels]
+        ax.barh(range(len(labels)), values, color="C0")
+        ax.set_xlim(min(values, default=1.0) / 3, max(values, default=10.0) * 3)
+        ax.set_yticks(range(len(labels)), [f"{k} (N = {series[k][0][0]:,})" for k in labels],
+                      fontsize=7)
+        ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(plain)
+        ax.set_xlabel("trajectory-steps / s (T = 600)")
+        only = f"N = {sizes[0]:,}" if sizes else "no N"
+        ax.set_title(f"throughput at a single size ({only}): throughput against N needs "
+                     "several N (run without --quick)", fontsize=8)
+        ax.grid(True, axis="x", which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def main(argv=None):

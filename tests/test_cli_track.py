@@ -124,7 +124,7 @@ def test_round_trip_scenario2(tmp_path, sim, capsys):
     np.testing.assert_allclose(_col(header, table, "bearing_deg")[2:], bearing, atol=1e-7)
     # The manoeuvre is detected and the course converges to 290 deg.
     gate = _col(header, table, "maneuver")
-    assert gate[300:340].sum() > 0 and gate[:290].sum() <= 5
+    assert gate[300:340].sum() > 0 and np.nansum(gate[:290]) <= 5  # row 1: empty (no estimate)
     assert _final_course_error_deg(header, table, truth, T - 1) < 3.0
 
 
