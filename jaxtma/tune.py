@@ -607,10 +607,15 @@ def search_axes(filter, names=None, ranges=None) -> tuple[Axis, ...]:
 
 def sobol_points(axes, n: int, seed: int = 0) -> np.ndarray:
     """``(n, d)`` user values of a scrambled Sobol design over ``axes`` (log-uniform on log
-    axes): space-filling where a grid of the same size would repeat each axis' few levels."""
+    axes): space-filling where a grid of the same size would repeat each axis' few levels.
+
+    The sequence is drawn as a power-of-two block (``random_base2``, ``2**ceil(log2 n)``
+    points; no scipy balance warning) and its first ``n`` points kept: the same points as
+    ``random(n)``, and for ``n`` a power of two the balanced design itself."""
     from scipy.stats import qmc
 
-    u = qmc.Sobol(len(axes), scramble=True, seed=seed).random(n)
+    m = max(int(n) - 1, 0).bit_length()
+    u = qmc.Sobol(len(axes), scramble=True, seed=seed).random_base2(m)[:n]
     out = np.empty_like(u)
     for j, a in enumerate(axes):
         if a.log:
