@@ -316,7 +316,7 @@ def _draw_curves(ax, x, curves, start=0):
     count = max(len(curves), 1)
     for i, (name, y) in enumerate(curves.items()):
         n = max(y.size - start, 1)
-        every = max(n // 12, 1)
+        every = max(n // 12, count)  # at least one offset per curve
         label = name + (f" (identical to {same[name]})" if name in same else "")
         ax.plot(
             x[start:],
@@ -478,7 +478,9 @@ def track_figure(
         raise ValueError("track: no row has an estimate (the filter never initialised)")
     t = time - time[0]
     fused = tr["fused"] > 0.5
-    missing = init & ~fused
+    first = int(np.argmax(init))
+    # Not fused after the first estimate (which is formed from two rows, not an update).
+    missing = init & ~fused & (np.arange(n) > first)
     sig = tracks.track_sigmas(tr)
     v = np.column_stack([tr[c] for c in ("vx_mps", "vy_mps", "vz_mps")])
     r = np.column_stack([tr[c] for c in ("rx_m", "ry_m", "rz_m")])
@@ -510,7 +512,6 @@ def track_figure(
                       label="truth")
     ax_plan.plot(r[:, 0], r[:, 1], "-", color="C0", lw=1.2, label="estimate")
     ax_depth.plot(horizontal, r[:, 2], "-", color="C0", lw=1.2, label="estimate")
-    first = int(np.argmax(init))
     for ax, xs, ys in ((ax_plan, r[:, 0], r[:, 1]), (ax_depth, horizontal, r[:, 2])):
         ax.plot(xs[first], ys[first], "o", color="C2", ms=7, label="first estimate")
         ax.plot(xs[-1], ys[-1], "s", color="C3", ms=6, label="last row")

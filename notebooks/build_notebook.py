@@ -84,10 +84,14 @@ for ax, lands in zip(axes, res.landscape[:2]):
     ax.scatter(lands["points"][~feasible, i], lands["points"][~feasible, j], marker="x",
                c="0.6", s=18, label="violates a constraint")
     fig.colorbar(sc, ax=ax, label="hard mean delay (samples)")
+    first = True
     for r in res.refinements:
         if getattr(r.filter, "filter", r.filter) == lands["filter"]:
-            ax.plot(r.path["fudge"], r.path["threshold"], "r.-", lw=1, ms=3)
-            ax.plot(r.path["fudge"][-1], r.path["threshold"][-1], "r*", ms=12)
+            ax.plot(r.path["fudge"], r.path["threshold"], "r.-", lw=1, ms=3,
+                    label="gradient refinement" if first else None)
+            ax.plot(r.path["fudge"][-1], r.path["threshold"][-1], "r*", ms=12,
+                    label="refined setting (end of path)" if first else None)
+            first = False
     ax.plot(10.0, lands["filter"].default_params().threshold, "wo", mec="k", label="paper")
     ax.set_xscale("log"); ax.set_yscale("log")
     ax.set_xlabel("fudge f"); ax.set_ylabel("threshold c")
@@ -107,10 +111,15 @@ sc = ax.scatter(lands["points"][feasible, i], lands["points"][feasible, j], c=me
 ax.scatter(lands["points"][~feasible, i], lands["points"][~feasible, j], marker="x", c="0.6",
            s=18, label="violates a constraint")
 fig.colorbar(sc, ax=ax, label="hard mean delay (samples)")
-ax.legend(fontsize=8)
+first = True
 for r in res.refinements:
     if r.filter == lands["filter"]:
-        ax.plot(r.path["rate_up"], r.path["sigma_w_high"], "r.-", lw=1, ms=3)
+        ax.plot(r.path["rate_up"], r.path["sigma_w_high"], "r.-", lw=1, ms=3,
+                label="gradient refinement" if first else None)
+        ax.plot(r.path["rate_up"][-1], r.path["sigma_w_high"][-1], "r*", ms=12,
+                label="refined setting (end of path)" if first else None)
+        first = False
+ax.legend(fontsize=8)
 ax.set_xscale("log"); ax.set_yscale("log")
 ax.set_xlabel("rate quiet -> high (1/s)"); ax.set_ylabel("sigma_w of the high-noise model")
 ax.set_title("IMM")""",
@@ -134,11 +143,12 @@ print(tuning_study.format_table(ev))""",
 man = np.asarray(ev["default"]["maneuvering_mask"])
 for ax, mask, title in ((axes[0], ~man, "straight targets"), (axes[1], man, "manoeuvring")):
     bins = np.linspace(0, T, 61)
-    for label in ev:
+    for n_label, label in enumerate(ev):  # distinct styles: coinciding histograms stay visible
         d = np.asarray(ev[label]["delays"])[mask]
-        ax.hist(d, bins=bins, histtype="step", label=label)
+        ax.hist(d, bins=bins, histtype="step", label=label, ls=("-", "--", ":")[n_label % 3],
+                lw=2.0 - 0.5 * n_label)
     ax.set_yscale("log"); ax.set_xlabel("total convergence delay (samples)"); ax.set_title(title)
-axes[0].legend()""",
+    ax.set_ylabel("runs"); ax.legend(fontsize=8)""",
     ),
     ("md", "## Scenario 2: errors against sample, paper defaults and the search winner"),
     (
@@ -160,9 +170,12 @@ for label in ("default", "search winner"):
         ax.plot(k[2:], e[2:], lw=0.8, label=f"{label} (total conv. sample "
                 f"{int(out.convergence_sample[3])})")
 for ax, n, b in zip(axes, names, bounds):
-    ax.axhline(b, color="k", ls=":"); ax.axvline(onset, color="grey", ls="--")
+    ax.axhline(b, color="k", ls=":", label=f"acceptance bound ({b:g})")
+    ax.axvline(onset, color="grey", ls="--", label=f"manoeuvre onset (sample {onset})")
     ax.set_ylabel(n); ax.set_yscale("log")
-axes[0].legend(fontsize=8); axes[-1].set_xlabel("sample")""",
+    ax.yaxis.set_major_formatter(plt.matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.legend(fontsize=7, loc="upper right")
+axes[-1].set_xlabel("sample")""",
     ),
     (
         "md",

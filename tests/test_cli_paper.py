@@ -28,8 +28,13 @@ def test_paper_command_writes_table_figures_and_json(tmp_path, capsys):
         ]
     )
     assert rc == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "Table 3" in printed and "Table 5" in printed and "MC median" in printed
+    # The header (stderr, so that the tables stay as they were) says what ran.
+    assert "jaxtma paper 0." in captured.err and "filter UKF(" in captured.err
+    assert "settings defaults" in captured.err and "dtype float64" in captured.err
+    assert "family the paper's scenarios 1 and 2" in captured.err and "devices " in captured.err
     pngs = sorted(os.listdir(out))
     assert len(pngs) == 8 and all(p.endswith(".png") for p in pngs)
     assert any(p.startswith("fig05_") for p in pngs) and any(p.startswith("fig12_") for p in pngs)

@@ -54,3 +54,25 @@ def test_tune_notebook_runs_small(tmp_path, monkeypatch):
     assert "size: small" in text and "search winner" in text and "clairvoyant" in text
     images = [o for o in outputs if "image/png" in o.get("data", {})]
     assert len(images) >= 4  # landscapes with refinement paths, histograms, error plots
+    assert not _warnings(outputs)
+
+
+def _warnings(outputs):
+    """Every stderr text of the outputs that reads as a warning (Python's, scipy's, JAX's)."""
+    texts = [
+        o.get("text", "")
+        for o in outputs
+        if o.get("output_type") == "stream" and o.get("name") == "stderr"
+    ]
+    return [t for t in texts if "warn" in t.lower()]
+
+
+def test_the_committed_notebook_is_executed_and_printed_no_warning():
+    # The notebook in the repository is the executed one (medium size): every code cell ran,
+    # and none wrote a warning (the Sobol design draws a power-of-two block since 0.3).
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code and all(c.get("execution_count") for c in code)
+    outputs = [o for c in code for o in c.get("outputs", [])]
+    assert not [o for o in outputs if o.get("output_type") == "error"]
+    assert not _warnings(outputs)
