@@ -598,8 +598,8 @@ def plot(rows, path):
 
     With several N run (the default sizes), a log-log line per (kind, dtype); with a single N
     (``--quick``), a throughput-against-N plot would be one column of points, so the figure is
-    a bar chart of the rows (each at its own N) and its title says that the sizes of a full run are needed
-    for the curve.
+    a bar chart of the rows (each at its own N) and its title says that the sizes of a full
+    run are needed for the curve.
     """
     import matplotlib
 
@@ -616,9 +616,7 @@ def plot(rows, path):
         ):
             continue
         name = "fast kernel" if kind == "fast" else kind
-        series.setdefault(f"{name}, {r.get('dtype', '?')}", []).append(
-            (r["n"], r["tsteps_per_s"])
-        )
+        series.setdefault(f"{name}, {r.get('dtype', '?')}", []).append((r["n"], r["tsteps_per_s"]))
     # The curve is the fast kernel's over N; the baselines run at their own (small) N.
     fast = [pts for label, pts in series.items() if label.startswith("fast kernel")]
     sizes = sorted({n for pts in (fast or list(series.values())) for n, _ in pts})
@@ -627,8 +625,13 @@ def plot(rows, path):
         markers = "os^vDxP*"
         for i, (label, pts) in enumerate(sorted(series.items())):
             pts = sorted(pts)
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=markers[i % len(markers)],
-                    ls="-" if len(pts) > 1 else "none", label=label)
+            ax.plot(
+                [p[0] for p in pts],
+                [p[1] for p in pts],
+                marker=markers[i % len(markers)],
+                ls="-" if len(pts) > 1 else "none",
+                label=label,
+            )
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.xaxis.set_major_formatter(plain)
@@ -644,14 +647,18 @@ def plot(rows, path):
         values = [max(v for _, v in series[k]) for k in labels]
         ax.barh(range(len(labels)), values, color="C0")
         ax.set_xlim(min(values, default=1.0) / 3, max(values, default=10.0) * 3)
-        ax.set_yticks(range(len(labels)), [f"{k} (N = {series[k][0][0]:,})" for k in labels],
-                      fontsize=7)
+        ax.set_yticks(
+            range(len(labels)), [f"{k} (N = {series[k][0][0]:,})" for k in labels], fontsize=7
+        )
         ax.set_xscale("log")
         ax.xaxis.set_major_formatter(plain)
         ax.set_xlabel("trajectory-steps / s (T = 600)")
         only = f"N = {sizes[0]:,}" if sizes else "no N"
-        ax.set_title(f"throughput at a single size ({only}): throughput against N needs "
-                     "several N (run without --quick)", fontsize=8)
+        ax.set_title(
+            f"throughput at a single size ({only}): throughput against N needs "
+            "several N (run without --quick)",
+            fontsize=8,
+        )
         ax.grid(True, axis="x", which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

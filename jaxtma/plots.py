@@ -298,8 +298,11 @@ def _identical_to(curves):
     for j, b in enumerate(names):
         for a in names[:j]:
             x, y = curves[a], curves[b]
-            if a not in same and x.shape == y.shape and np.allclose(x, y, rtol=1e-9,
-                                                                    equal_nan=True):
+            if (
+                a not in same
+                and x.shape == y.shape
+                and np.allclose(x, y, rtol=1e-9, equal_nan=True)
+            ):
                 same[b] = a
                 break
     return same
@@ -380,7 +383,9 @@ def _truth_on_track(track_time, truth):
     if isinstance(truth, (str, os.PathLike)):
         truth = tracks.read_truth(truth)
     t = np.asarray(truth["time_s"], dtype=np.float64)
-    state = np.column_stack([np.asarray(truth[c], dtype=np.float64) for c in tracks.TRUTH_COLUMNS[1:]])
+    state = np.column_stack(
+        [np.asarray(truth[c], dtype=np.float64) for c in tracks.TRUTH_COLUMNS[1:]]
+    )
     # Rows are matched on time (to 1 us, relative to the time's size): no interpolation.
     idx = np.clip(np.searchsorted(t, track_time), 0, t.size - 1)
     left = np.clip(idx - 1, 0, t.size - 1)
@@ -482,7 +487,6 @@ def track_figure(
     # Not fused after the first estimate (which is formed from two rows, not an update).
     missing = init & ~fused & (np.arange(n) > first)
     sig = tracks.track_sigmas(tr)
-    v = np.column_stack([tr[c] for c in ("vx_mps", "vy_mps", "vz_mps")])
     r = np.column_stack([tr[c] for c in ("rx_m", "ry_m", "rz_m")])
     true_state = have = None
     if truth is not None:
@@ -508,16 +512,25 @@ def track_figure(
     if true_state is not None:
         tr_r = true_state[:, 3:]
         ax_plan.plot(tr_r[:, 0], tr_r[:, 1], "-", color="0.55", lw=3.0, label="truth")
-        ax_depth.plot(np.hypot(tr_r[:, 0], tr_r[:, 1]), tr_r[:, 2], "-", color="0.55", lw=3.0,
-                      label="truth")
+        ax_depth.plot(
+            np.hypot(tr_r[:, 0], tr_r[:, 1]), tr_r[:, 2], "-", color="0.55", lw=3.0, label="truth"
+        )
     ax_plan.plot(r[:, 0], r[:, 1], "-", color="C0", lw=1.2, label="estimate")
     ax_depth.plot(horizontal, r[:, 2], "-", color="C0", lw=1.2, label="estimate")
     for ax, xs, ys in ((ax_plan, r[:, 0], r[:, 1]), (ax_depth, horizontal, r[:, 2])):
         ax.plot(xs[first], ys[first], "o", color="C2", ms=7, label="first estimate")
         ax.plot(xs[-1], ys[-1], "s", color="C3", ms=6, label="last row")
         if missing.any():
-            ax.plot(xs[missing], ys[missing], "o", mfc="none", mec="C3", ms=4, mew=0.8,
-                    label="not fused (predicted)")
+            ax.plot(
+                xs[missing],
+                ys[missing],
+                "o",
+                mfc="none",
+                mec="C3",
+                ms=4,
+                mew=0.8,
+                label="not fused (predicted)",
+            )
         ax.grid(True, alpha=0.3)
     ax_plan.plot(0.0, 0.0, "k+", ms=10, mew=1.5, label="observer (origin)")
     ax_plan.set_aspect("equal", adjustable="datalim")
@@ -543,8 +556,9 @@ def track_figure(
     if true_state is not None:
         truths = _quantities(true_state[:, :3], true_state[:, 3:])
     for i, (ax, val, s, label) in enumerate(zip(ax_q, values, sigmas, labels, strict=True)):
-        ax.fill_between(t, val - 3 * s, val + 3 * s, color="C0", alpha=0.2, lw=0,
-                        label="+-3 sigma" + band_note)
+        ax.fill_between(
+            t, val - 3 * s, val + 3 * s, color="C0", alpha=0.2, lw=0, label="+-3 sigma" + band_note
+        )
         if truths is not None:
             true_val = truths[i]
             if i == 0:  # the true course on the estimate's branch of the unwrapped angle
@@ -582,8 +596,9 @@ def track_figure(
             outside = ok & (np.abs(err) > bound)
             ax.set_title(
                 f"{100 * outside.sum() / max(ok.sum(), 1):.0f} % of rows outside the bound "
-                f"(last outside at t = {t[outside][-1]:.0f} s)" if outside.any() else
-                "inside the bound on every row",
+                f"(last outside at t = {t[outside][-1]:.0f} s)"
+                if outside.any()
+                else "inside the bound on every row",
                 fontsize=8,
             )
             ax.legend(fontsize=7, loc="upper right", ncol=3)
@@ -595,8 +610,13 @@ def track_figure(
     soft = bool(np.any((gate > 0.0) & (gate < 1.0)))
     ax_det.plot(t, stat, "-", color="C0", lw=0.9, label="window statistic")
     if threshold is not None:
-        ax_det.axhline(float(threshold), color="C3", ls="--", lw=1.0,
-                       label=threshold_label or f"threshold c = {float(threshold):.4g}")
+        ax_det.axhline(
+            float(threshold),
+            color="C3",
+            ls="--",
+            lw=1.0,
+            label=threshold_label or f"threshold c = {float(threshold):.4g}",
+        )
     positive = stat[np.isfinite(stat) & (stat > 0)]
     if positive.size:
         ax_det.set_yscale("log")
@@ -606,14 +626,15 @@ def track_figure(
     ax_det.grid(True, alpha=0.3)
     ax_gate = ax_det.twinx()
     gate_name = "P(high-noise mode) / soft gate" if soft else "manoeuvre flag"
-    ax_gate.fill_between(t, 0, np.nan_to_num(gate), step="post", color="C1", alpha=0.3, lw=0,
-                         label=gate_name)
+    ax_gate.fill_between(
+        t, 0, np.nan_to_num(gate), step="post", color="C1", alpha=0.3, lw=0, label=gate_name
+    )
     ax_gate.set_ylim(0, 1.05)
     ax_gate.set_ylabel(gate_name + " (0-1)")
     _mark_missing(ax_det, t, missing, "not fused")
-    handles, names = ax_det.get_legend_handles_labels()
-    h2, n2 = ax_gate.get_legend_handles_labels()
-    ax_det.legend(handles + h2, names + n2, fontsize=7, loc="upper left", ncol=4)
+    handles, texts = ax_det.get_legend_handles_labels()
+    h2, t2 = ax_gate.get_legend_handles_labels()
+    ax_det.legend([*handles, *h2], [*texts, *t2], fontsize=7, loc="upper left", ncol=4)
     on = int(np.sum(np.nan_to_num(gate) > 0.5))
     ax_det.set_title(
         f"detector: gate on {on} of {n} rows; {int(missing.sum())} rows not fused (red ticks)",
@@ -624,7 +645,7 @@ def track_figure(
         fontsize=11,
     )
     if path is not None:
-        _write(fig, path, 100)
+        _write(fig, path, 90)
     return fig
 
 

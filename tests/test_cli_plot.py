@@ -34,7 +34,9 @@ def test_track_with_plot_then_plot_with_truth(example, capsys):
     assert "jaxtma track 0." in err and "filter UKF(" in err and "settings defaults" in err
     assert "dtype float64" in err and "devices cpu" in err
     assert (d / "a.png").read_bytes()[:4] == b"\x89PNG"
-    rc = cli.main(["plot", str(d / "t.csv"), "--truth", str(d / "truth.csv"), "-o", str(d / "b.png")])
+    rc = cli.main(
+        ["plot", str(d / "t.csv"), "--truth", str(d / "truth.csv"), "-o", str(d / "b.png")]
+    )
     assert rc == 0 and (d / "b.png").stat().st_size > 10_000
 
 

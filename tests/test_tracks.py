@@ -269,9 +269,14 @@ def test_covariance_terms_and_the_sigmas_equal_a_finite_difference_reference():
     P = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(6)
     init = np.ones(n, bool)
     info = StepInfo(
-        innovation=jnp.zeros((n, 3)), innovation_cov=jnp.broadcast_to(jnp.eye(3), (n, 3, 3)),
-        nis=jnp.ones(n), statistic=jnp.ones(n), gate=jnp.zeros(n), fused=jnp.asarray(init),
-        initialised=jnp.asarray(init), repaired=jnp.zeros(n, bool),
+        innovation=jnp.zeros((n, 3)),
+        innovation_cov=jnp.broadcast_to(jnp.eye(3), (n, 3, 3)),
+        nis=jnp.ones(n),
+        statistic=jnp.ones(n),
+        gate=jnp.zeros(n),
+        fused=jnp.asarray(init),
+        initialised=jnp.asarray(init),
+        repaired=jnp.zeros(n, bool),
     )
     m = Measurements(jnp.arange(n) * 1.0, jnp.ones((n, 3)), jnp.zeros((n, 3)))
     table = tracks.track_table(m, Estimates(jnp.asarray(x), jnp.asarray(P)), info)
@@ -283,10 +288,13 @@ def test_covariance_terms_and_the_sigmas_equal_a_finite_difference_reference():
 
     def quantities(s):
         v, r = s[:3], s[3:]
-        return np.array([
-            math.atan2(v[0], v[1]), np.linalg.norm(v),
-            math.atan2(math.hypot(r[0], r[1]), r[2]),
-        ])
+        return np.array(
+            [
+                math.atan2(v[0], v[1]),
+                np.linalg.norm(v),
+                math.atan2(math.hypot(r[0], r[1]), r[2]),
+            ]
+        )
 
     for i in range(n):  # central differences of the formulas, then g^T P g
         J = np.zeros((3, 6))
@@ -296,7 +304,11 @@ def test_covariance_terms_and_the_sigmas_equal_a_finite_difference_reference():
             e[k] = h
             J[:, k] = (quantities(x[i] + e) - quantities(x[i] - e)) / (2 * h)
         want = np.sqrt(np.diag(J @ P[i] @ J.T))
-        got = [math.radians(sig.course_deg[i]), sig.speed_mps[i], math.radians(sig.elevation_deg[i])]
+        got = [
+            math.radians(sig.course_deg[i]),
+            sig.speed_mps[i],
+            math.radians(sig.elevation_deg[i]),
+        ]
         np.testing.assert_allclose(got, want, rtol=1e-5)
     # Without the cov_* columns (a 0.2 file): the variances alone, flagged.
     diag_only = {c: v for c, v in col.items() if not c.startswith("cov_")}

@@ -22,9 +22,7 @@ def params_source(args) -> str:
         when parameter flags (``p_*`` or ``c_*`` options) override them.
     """
     params, preset = getattr(args, "params", None), getattr(args, "preset", None)
-    source = (
-        f"--params {params}" if params else f"--preset {preset}" if preset else "defaults"
-    )
+    source = f"--params {params}" if params else f"--preset {preset}" if preset else "defaults"
     flagged = sorted(
         k[2:].replace("_", "-")
         for k, v in vars(args).items()
@@ -56,8 +54,16 @@ def devices_text(devices=None) -> str:
     return ", ".join(parts)
 
 
-def header_line(command: str, filter=None, *, source: str = "defaults", family=None,
-                dtype=None, devices=None, extra: str = "") -> str:
+def header_line(
+    command: str,
+    filter=None,
+    *,
+    source: str = "defaults",
+    family=None,
+    dtype=None,
+    devices=None,
+    extra: str = "",
+) -> str:
     """``jaxtma COMMAND VERSION: filter ... | settings ... | family ... | dtype ... | devices``.
 
     Args:

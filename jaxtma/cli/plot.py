@@ -47,8 +47,9 @@ def main(args) -> int:
     from jaxtma import detect, io, plots
 
     try:
-        io.check_output_path(args.output, inputs=[args.track, args.truth or args.track],
-                             flag="--output")
+        io.check_output_path(
+            args.output, inputs=[args.track, args.truth or args.track], flag="--output"
+        )
         track = io.read_track(args.track)
         truth = io.read_truth(args.truth) if args.truth else None
         threshold, label = args.threshold, None

@@ -346,7 +346,8 @@ def write_truth(path, time, state) -> None:
     if state.shape != (time.shape[0], 6):
         raise ValueError(f"state: shape {state.shape}, expected ({time.shape[0]}, 6)")
     rows = (
-        ",".join([repr(t), *map(repr, row)]) for t, row in zip(time.tolist(), state.tolist())
+        ",".join([repr(t), *map(repr, row)])
+        for t, row in zip(time.tolist(), state.tolist(), strict=True)
     )
     atomic_write_text(path, ",".join(TRUTH_COLUMNS) + "\n" + "\n".join(rows) + "\n")
 
