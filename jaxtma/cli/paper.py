@@ -24,6 +24,7 @@ FIGURES = {
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``jaxtma paper`` to ``parser``."""
     options.add_seed_argument(parser)
     parser.add_argument(
         "--runs", type=int, default=1000, help="Monte Carlo runs per scenario (default 1000)"
@@ -60,6 +61,7 @@ def _fmt(value):
 
 
 def format_table(record) -> str:
+    """The text table of one scenario record (:func:`jaxtma.experiments.paper.table_row`)."""
     mc = record["monte_carlo"]
     title = (
         "Table 3 - scenario 1, non-manoeuvring"
@@ -137,6 +139,7 @@ def _figures(result, out_dir, runs):
 
 
 def main(args) -> int:
+    """Run ``jaxtma paper`` on the parsed ``args``; returns the exit code (0, or 2: bad input)."""
     if args.runs < 1 or args.runs > 10_000_000:
         print(
             f"jaxtma paper: --runs = {args.runs} is out of range: allowed [1, 10000000]",

@@ -16,6 +16,7 @@ from jaxtma.cli import options
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``jaxtma plot`` to ``parser``."""
     parser.add_argument("track", metavar="TRACK.csv", help="track CSV written by jaxtma track")
     parser.add_argument(
         "-o",
@@ -44,6 +45,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args) -> int:
+    """Run ``jaxtma plot`` on the parsed ``args``; returns the exit code (0, or 2: bad input)."""
     from jaxtma import detect, io, plots
 
     try:

@@ -43,6 +43,7 @@ CHUNK_ROWS = 4096
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``jaxtma track`` to ``parser``."""
     parser.add_argument("log", metavar="LOG.csv", help="recorded log (see README, Recorded logs)")
     parser.add_argument(
         "-o",
@@ -81,6 +82,7 @@ def _fail(message: str, code: int = EXIT_BAD_INPUT) -> int:
 
 
 def main(args) -> int:
+    """Run ``jaxtma track`` on the parsed ``args``; returns the exit code (0, 2 or 3)."""
     import jax
 
     if args.dtype == "float64":
