@@ -78,6 +78,7 @@ def peak_rss_mib() -> float:
 
 
 def load() -> str:
+    """The 1, 5 and 15 minute load averages, as text (a busy machine skews the figures)."""
     try:
         return " ".join(f"{x:.2f}" for x in os.getloadavg())
     except OSError:
@@ -85,6 +86,7 @@ def load() -> str:
 
 
 def log(msg):
+    """Progress line on stderr, flushed at once."""
     print(msg, file=sys.stderr, flush=True)
 
 
@@ -150,8 +152,10 @@ def bench_fast(n, dtype, block, repeats, config):
 
 
 def bench_reference(n, dtype, repeats, config):
-    """The straightforward formulation: jit(vmap(run_one)) over n trajectories (unchanged:
-    the simulator draws the acceleration, as it did before the engine's fast paths)."""
+    """The straightforward formulation: jit(vmap(run_one)) over n trajectories.
+
+    Unchanged: the simulator draws the acceleration, as it did before the engine's fast paths.
+    """
     sc = _batch_scenarios(scenario.scenario2(dtype=dtype), n)
     params = make_params(dtype=dtype)
     keys = montecarlo.trajectory_keys(jax.random.PRNGKey(0), 0, n)
@@ -185,7 +189,7 @@ def bench_reference(n, dtype, repeats, config):
 
 
 def bench_filterpy(n):
-    """filterpy's UKF in a Python loop over n trajectories of scenario 2 (UKF only)."""
+    """Filterpy's UKF in a Python loop over n trajectories of scenario 2 (UKF only)."""
     try:
         from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
     except ImportError:
@@ -570,6 +574,8 @@ def bench_million(block):
 
 
 def fmt_row(r):
+    """One result row of the table as text."""
+
     def g(key, f="{:.2f}"):
         v = r.get(key)
         return "" if v is None else f.format(v)
@@ -583,6 +589,7 @@ def fmt_row(r):
 
 
 def print_table(rows):
+    """Print the result rows under a header (fits 100 columns)."""
     print(
         f"{'what':46s} {'dtype':8s} {'N':>8} {'compile':>8} {'run s':>9} "
         f"{'tsteps/s':>12} {'padding':>7} {'peakMiB':>8}"
@@ -667,6 +674,7 @@ def plot(rows, path):
 
 
 def main(argv=None):
+    """Run the benchmark rows chosen by ``argv`` and print (and optionally save) the table."""
     global DEVICE
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes, a few minutes")

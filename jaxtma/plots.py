@@ -104,11 +104,15 @@ def error_figure(
 
     Args:
         single: ``(T,)`` the single run's error.
-        mc_median, mc_low, mc_high: ``(T,)`` Monte Carlo median and band.
+        mc_median: ``(T,)`` Monte Carlo median.
+        mc_low: ``(T,)`` lower edge of the Monte Carlo band.
+        mc_high: ``(T,)`` upper edge of the Monte Carlo band.
         bound: the acceptance bound (same unit).
-        ylabel, title: labels.
+        ylabel: the y-axis label (with its unit).
+        title: the figure title.
         k0: first counted sample (drawn as a dotted line).
         onset: manoeuvre onset sample (drawn as a red line).
+        band_label: the legend entry of the Monte Carlo band.
         runs: number of Monte Carlo runs, for the legend.
     """
     samples = np.arange(1, single.shape[0] + 1)
@@ -256,10 +260,11 @@ def gate_figure(mean_gates, title: str = "", path=None):
 
 
 def comparison_figures(comparison, out_dir) -> list:
-    """The figures of a :class:`jaxtma.experiments.compare.Comparison`, written into ``out_dir``
-    (created if missing; files replaced): per case ``rmse_bound_<case>.png`` (every row's RMSE
-    against ``sqrt`` of the bound), per row of the matched case
-    ``consistency_matched_<row>.png``, and for scenario 2 ``gate_scenario2.png``.
+    """Draw a :class:`jaxtma.experiments.compare.Comparison` into ``out_dir``.
+
+    ``out_dir`` is created if missing and files are replaced: per case
+    ``rmse_bound_<case>.png`` (every row's RMSE against ``sqrt`` of the bound), per row of the
+    matched case ``consistency_matched_<row>.png``, and for scenario 2 ``gate_scenario2.png``.
 
     Returns:
         The paths written.

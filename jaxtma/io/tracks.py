@@ -121,8 +121,10 @@ def _wrap_to_2pi(a):
 
 
 def _track_angles(x):
-    """Course, range, bearing, elevation (rad) of ``x (T, 6)``, computed in x's dtype, as
-    float64."""
+    """Course, range, bearing, elevation (rad) of ``x (T, 6)``.
+
+    Computed in x's dtype, returned as float64.
+    """
     v, r = x[:, :3], x[:, 3:]
     horizontal = np.hypot(r[:, 0], r[:, 1])
     rng = np.sqrt(horizontal**2 + r[:, 2] ** 2)
