@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from jaxtma._limits import MAX_SAMPLES
 from jaxtma.cli import header, options
 
 FIGURES = {
@@ -29,7 +30,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--runs", type=int, default=1000, help="Monte Carlo runs per scenario (default 1000)"
     )
-    parser.add_argument("--samples", type=int, default=600, help="run length (default 600)")
+    parser.add_argument(
+        "--samples",
+        type=int,
+        default=600,
+        help=f"run length, 320 to {MAX_SAMPLES} (the bound of every command; default 600)",
+    )
     parser.add_argument(
         "--out",
         default="paper_out",
@@ -146,10 +152,10 @@ def main(args) -> int:
             file=sys.stderr,
         )
         return 2
-    if args.samples < 320 or args.samples > 100_000:
+    if args.samples < 320 or args.samples > MAX_SAMPLES:
         print(
-            f"jaxtma paper: --samples = {args.samples} is out of range: allowed [320, 100000] "
-            "(scenario 2 turns at sample 300-312)",
+            f"jaxtma paper: --samples = {args.samples} is out of range: allowed "
+            f"[320, {MAX_SAMPLES}] (scenario 2 turns at sample 300-312)",
             file=sys.stderr,
         )
         return 2
