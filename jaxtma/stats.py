@@ -23,6 +23,7 @@ __all__ = [
     "Convergence",
     "Delays",
     "MemberMetrics",
+    "CONSISTENCY_FIELDS",
     "summary_metrics",
     "member_metrics",
     "bank_metrics",
@@ -148,6 +149,17 @@ class MemberMetrics(NamedTuple):
         false_alarm_rate: pooled, ``false_alarms / false_alarm_samples``.
         repairs, runs_with_repairs: covariance repairs (total, runs with any).
         nonfinite, runs_nonfinite: non-finite values (total, runs with any).
+        anees_straight, anees_maneuvering: pooled ANEES of the straight and the manoeuvring
+            runs, ``sum(nees_sum) / sum(nees_count)`` (6 for a consistent filter; ``None``
+            without counted samples).
+        nees_outlier_fraction: pooled over all runs, counted samples whose NEES exceeds
+            :data:`jaxtma.summary.NEES_OUTLIER` (chi-square(6) 99.5 %: 0.005 for a consistent
+            filter), ``sum(nees_outliers) / sum(nees_count)``.
+        nees_outlier_fraction_straight, nees_outlier_fraction_maneuvering: the same over the
+            straight and the manoeuvring runs.
+        nees_peak_p99: 99th percentile (numpy's linear rule) over the manoeuvring runs of the
+            per-run ``nees_peak`` (the largest NEES during and after the turn); ``None``
+            without manoeuvring runs.
     """
 
     course: Convergence = Convergence()
@@ -172,12 +184,50 @@ class MemberMetrics(NamedTuple):
     runs_with_repairs: int | None = None
     nonfinite: int | None = None
     runs_nonfinite: int | None = None
+    anees_straight: float | None = None
+    anees_maneuvering: float | None = None
+    nees_outlier_fraction: float | None = None
+    nees_outlier_fraction_straight: float | None = None
+    nees_outlier_fraction_maneuvering: float | None = None
+    nees_peak_p99: float | None = None
+
+
+#: The consistency fields of :class:`MemberMetrics`, in order (tables and JSON rows).
+CONSISTENCY_FIELDS = (
+    "anees_straight",
+    "anees_maneuvering",
+    "nees_outlier_fraction",
+    "nees_outlier_fraction_straight",
+    "nees_outlier_fraction_maneuvering",
+    "nees_peak_p99",
+)
 
 
 def _mean(x):
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
     return float(np.mean(x)) if x.size else None
+
+
+def _ratio(num, den):
+    """``sum(num) / sum(den)`` as a float; ``None`` when ``sum(den) == 0``."""
+    n = float(np.sum(np.asarray(num, dtype=float)))
+    d = float(np.sum(np.asarray(den, dtype=float)))
+    return n / d if d > 0 else None
+
+
+def _consistency(s, man) -> dict:
+    """The consistency fields of :class:`MemberMetrics` from a numpy summary."""
+    peaks = np.asarray(s.nees_peak, dtype=float)[man]
+    peaks = peaks[np.isfinite(peaks)]
+    return dict(
+        anees_straight=_ratio(s.nees_sum[~man], s.nees_count[~man]),
+        anees_maneuvering=_ratio(s.nees_sum[man], s.nees_count[man]),
+        nees_outlier_fraction=_ratio(s.nees_outliers, s.nees_count),
+        nees_outlier_fraction_straight=_ratio(s.nees_outliers[~man], s.nees_count[~man]),
+        nees_outlier_fraction_maneuvering=_ratio(s.nees_outliers[man], s.nees_count[man]),
+        nees_peak_p99=float(np.percentile(peaks, 99)) if peaks.size else None,
+    )
 
 
 def _convergence(samples, converged, k0, soft) -> Convergence:
@@ -255,6 +305,7 @@ def summary_metrics(s: summary.TrajectorySummary, maneuvering) -> MemberMetrics:
         runs_with_repairs=int(np.sum(s.repairs > 0)),
         nonfinite=int(np.sum(s.nonfinite)),
         runs_nonfinite=int(np.sum(s.nonfinite > 0)),
+        **_consistency(s, man),
     )
 
 

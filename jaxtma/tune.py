@@ -95,6 +95,7 @@ __all__ = [
     "search_coordinates",
     "Constraints",
     "DEFAULT_CONSTRAINTS",
+    "consistency_excess",
     "objective",
     "constrained_figures",
     "Candidate",
@@ -633,18 +634,75 @@ class Constraints(NamedTuple):
     """What a tuned setting must respect, judged with the hard metric on the same runs as a
     reference setting (the paper's defaults).
 
+    Consistency (:data:`jaxtma.summary.NEES_OUTLIER`): the constraint reads the NEES outlier
+    fraction **pooled over all the selection runs** (:attr:`jaxtma.stats.MemberMetrics.
+    nees_outlier_fraction`), not the straight and manoeuvring fractions each. Pooled, the
+    family's manoeuvre fraction weighs the two kinds of run as the user's engagements do, and
+    the figure rests on every counted sample: on a few hundred selection runs the straight
+    runs' fraction is often near zero for the defaults (their straight ANEES is about 3), so
+    a per-subset ratio would turn one unlucky run into a violation and exclude settings by
+    noise. Both subsets are reported on every row, so a trade between them stays visible.
+
     Attributes:
         false_alarm_rate: the largest allowed false-alarm rate (gate on, or for the IMM the
             high-noise mode probability above 0.5, over straight-motion samples).
         straight_p90_ratio: the straight targets' 90th percentile of the delay may be at most
             this times the reference's.
+        nees_outlier_ratio: the pooled NEES outlier fraction may be at most this times the
+            reference's (1.0: no worse than the defaults'); ``None``: off.
+        nees_peak_ratio: the 99th percentile over manoeuvring runs of the post-onset NEES peak
+            (``nees_peak_p99``) may be at most this times the reference's; ``None`` (default):
+            off.
         penalty: the objective's cost per unit of violation (samples per relative excess):
             large, so that a violating setting never wins while any feasible one exists.
+            A violated consistency constraint costs ``penalty`` on top (a step), so that a
+            tiny excess still loses against every feasible setting.
     """
 
     false_alarm_rate: float = 0.01
     straight_p90_ratio: float = 1.05
+    nees_outlier_ratio: float | None = 1.0
+    nees_peak_ratio: float | None = None
     penalty: float = 1000.0
+
+    def validate(self) -> Constraints:
+        """Check the fields (``ValueError`` naming the field and the allowed range)."""
+        for name in ("false_alarm_rate", "straight_p90_ratio", "penalty"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} = {v!r} is out of range: allowed [0, inf)")
+        for name in ("nees_outlier_ratio", "nees_peak_ratio"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} = {v!r} is out of range: allowed None or (0, inf)")
+        return self
+
+
+def _ratio_excess(value, reference, ratio) -> float:
+    """Relative excess of ``value`` over ``ratio * reference`` (0 when within; ``None`` values
+    have nothing to exceed). A zero reference makes any positive value a unit excess."""
+    if ratio is None or value is None or reference is None:
+        return 0.0
+    if reference <= 0:
+        return 1.0 if value > 0 else 0.0
+    return max(0.0, value / reference - ratio)
+
+
+def consistency_excess(
+    metrics: stats.MemberMetrics, reference: stats.MemberMetrics, constraints: Constraints
+) -> dict:
+    """Relative excess per consistency constraint (0 when respected or off):
+    ``{"nees_outlier": ..., "nees_peak": ...}``."""
+    return {
+        "nees_outlier": _ratio_excess(
+            metrics.nees_outlier_fraction,
+            reference.nees_outlier_fraction,
+            constraints.nees_outlier_ratio,
+        ),
+        "nees_peak": _ratio_excess(
+            metrics.nees_peak_p99, reference.nees_peak_p99, constraints.nees_peak_ratio
+        ),
+    }
 
 
 def objective(
@@ -656,7 +714,8 @@ def objective(
         metrics, reference: :class:`jaxtma.stats.MemberMetrics` of the setting and of the
             reference on the same runs (:func:`jaxtma.stats.member_metrics`); the straight
             runs' p90 counts censored runs at their bound. A false-alarm rate without counted
-            samples (``None``) has nothing to exceed, nor has a p90 without straight runs.
+            samples (``None``) has nothing to exceed, nor has a p90 without straight runs, nor
+            a NEES figure without counted samples.
         constraints: :class:`Constraints`.
     """
     excess_fa = max(0.0, (metrics.false_alarm_rate or 0.0) - constraints.false_alarm_rate)
@@ -664,16 +723,19 @@ def objective(
     p90 = metrics.straight.p90_at_bound or 0.0
     excess_p90 = max(0.0, p90 / p90_ref - constraints.straight_p90_ratio)
     bad = 1.0 if metrics.nonfinite else 0.0
+    nees = sum((1.0 + e) if e > 0 else 0.0 for e in consistency_excess(
+        metrics, reference, constraints).values())  # fmt: skip
     if metrics.delays.mean is None:
         raise ValueError("metrics.delays.mean is None: the objective needs at least one run")
-    return metrics.delays.mean + constraints.penalty * (100.0 * excess_fa + excess_p90 + bad)
+    return metrics.delays.mean + constraints.penalty * (100.0 * excess_fa + excess_p90 + bad + nees)
 
 
 def constrained_figures(metrics: stats.MemberMetrics) -> dict:
     """The figures of a :class:`jaxtma.stats.MemberMetrics` that :func:`objective` weighs,
     JSON-ready: ``mean`` (total delay, censored runs at their bound), ``maneuvering_mean``,
     ``straight_p90`` (censored runs at their bound), ``false_alarm_rate``, ``converged``
-    (fraction, total), ``nonfinite``; ``None`` where a count is empty."""
+    (fraction, total), ``nonfinite``, ``nees_outlier_fraction`` (pooled) and
+    ``nees_peak_p99``; ``None`` where a count is empty."""
     return {
         "mean": metrics.delays.mean,
         "maneuvering_mean": metrics.maneuvering.mean,
@@ -681,6 +743,8 @@ def constrained_figures(metrics: stats.MemberMetrics) -> dict:
         "false_alarm_rate": metrics.false_alarm_rate,
         "converged": metrics.total.fraction_converged,
         "nonfinite": metrics.nonfinite,
+        "nees_outlier_fraction": metrics.nees_outlier_fraction,
+        "nees_peak_p99": metrics.nees_peak_p99,
     }
 
 
@@ -728,7 +792,8 @@ class SearchResult(NamedTuple):
     seconds: dict
 
 
-#: The default constraints (1 % false alarms, straight p90 within 5 % of the reference).
+#: The default constraints (1 % false alarms, straight p90 within 5 % of the reference, pooled
+#: NEES outlier fraction no worse than the reference's, no peak constraint).
 DEFAULT_CONSTRAINTS = Constraints()
 
 #: ``fold_in`` constants deriving the stages' trajectory keys from the search key.
@@ -804,6 +869,7 @@ def search(
         raise ValueError("structures is empty: need at least one filter value")
     for s in structures:
         s.validate()
+    constraints = constraints.validate()
     key = jax.random.PRNGKey(0) if key is None else key
     if reference is None:
         reference = (structures[0], structures[0].default_params())

@@ -154,3 +154,33 @@ def test_gap_closed_closed_forms_and_no_gap():
     assert stats.gap_closed(40.0, 20.0, None) is None
     assert stats.gap_closed(40.0, 20.0, float("inf")) is None
     assert stats.gap_closed(100.0, 94.0, 97.0) == pytest.approx(0.5)
+
+
+def test_member_metrics_consistency_fields_against_numpy():
+    # Hand-made NEES counts: runs 0, 1 straight, runs 2, 3 manoeuvring (see _hand_result).
+    result = _hand_result()
+    s = result.summary._replace(
+        nees_sum=np.array([[600.0, 900.0, 2000.0, 1000.0]]),
+        nees_count=np.array([[100, 150, 100, 50]], np.int32),
+        nees_outliers=np.array([[0, 3, 10, 2]], np.int32),
+        nees_peak=np.array([[12.0, 30.0, 400.0, 90.0]]),
+    )
+    m = stats.member_metrics(result._replace(summary=s), 0)
+    assert m.anees_straight == pytest.approx((600 + 900) / 250, rel=1e-12)  # pooled, not 6, 6
+    assert m.anees_maneuvering == pytest.approx(3000 / 150, rel=1e-12)
+    assert m.nees_outlier_fraction == pytest.approx(15 / 400, rel=1e-12)
+    assert m.nees_outlier_fraction_straight == pytest.approx(3 / 250, rel=1e-12)
+    assert m.nees_outlier_fraction_maneuvering == pytest.approx(12 / 150, rel=1e-12)
+    assert m.nees_peak_p99 == pytest.approx(np.percentile([400.0, 90.0], 99), rel=1e-12)
+    assert m.nees_peak_p99 == pytest.approx(90.0 + 0.99 * 310.0, rel=1e-12)  # by hand
+    (st,) = stats.summarise_bank(result._replace(summary=s))
+    assert set(stats.CONSISTENCY_FIELDS) <= set(st)
+    # Empty counts are None: no manoeuvring runs, no counted straight samples.
+    s0 = s._replace(nees_count=np.array([[0, 0, 100, 50]], np.int32))
+    none = stats.member_metrics(result._replace(summary=s0, maneuvering=np.zeros(4, bool)), 0)
+    assert none.anees_maneuvering is None and none.nees_peak_p99 is None
+    assert none.nees_outlier_fraction_maneuvering is None
+    assert none.anees_straight == pytest.approx(4500 / 150, rel=1e-12)
+    s1 = s._replace(nees_count=np.zeros((1, 4), np.int32))
+    empty = stats.member_metrics(result._replace(summary=s1), 0)
+    assert empty.anees_straight is None and empty.nees_outlier_fraction is None

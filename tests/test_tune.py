@@ -243,6 +243,30 @@ def test_objective_penalties_closed_forms():
     assert tune.objective(_metrics(30.0, None, None), _metrics(40.0, None, None), c) == 30.0
 
 
+def test_nees_outlier_constraint_excludes_a_violating_setting():
+    ref = _metrics(40.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.04, nees_peak_p99=100.0)
+    good = _metrics(30.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.04, nees_peak_p99=300.0)
+    # Faster, but 5 % more outliers than the reference: loses against a slower feasible one.
+    bad = _metrics(10.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.042, nees_peak_p99=50.0)
+    c = tune.Constraints()
+    assert tune.objective(good, ref, c) == 30.0
+    assert tune.objective(bad, ref, c) == pytest.approx(10.0 + 1000.0 * (1.0 + 0.05))
+    assert tune.objective(bad, ref, c) > tune.objective(good, ref, c)
+    assert tune.objective(bad, ref, c._replace(nees_outlier_ratio=None)) == 10.0  # off
+    assert tune.objective(bad, ref, c._replace(nees_outlier_ratio=1.1)) == 10.0
+    # The optional peak constraint: 300 / 100 = 3 > 2.
+    peak = c._replace(nees_peak_ratio=2.0)
+    assert tune.objective(good, ref, peak) == pytest.approx(30.0 + 1000.0 * (1.0 + 1.0))
+    assert tune.objective(bad, ref, peak) == pytest.approx(10.0 + 1000.0 * 1.05)
+    # A reference without outliers: any outlier is a (unit) violation; no samples: nothing.
+    clean = ref._replace(nees_outlier_fraction=0.0)
+    assert tune.objective(good, clean, c) == pytest.approx(30.0 + 2000.0)
+    assert tune.objective(good._replace(nees_outlier_fraction=None), ref, c) == 30.0
+    for bad_c in (c._replace(nees_outlier_ratio=0.0), c._replace(nees_peak_ratio=float("nan"))):
+        with pytest.raises(ValueError, match="nees_"):
+            bad_c.validate()
+
+
 def test_ewma_parameters_gradients_match_central_differences():
     names = ("forgetting", "weight_range", "weight_bearing", "threshold")
     filt = Vmapped(UKF(statistic="ewma"))

@@ -13,6 +13,7 @@ import argparse
 import json
 import sys
 
+from jaxtma import stats
 from jaxtma.cli import options
 from jaxtma.cli.families import add_family_argument
 from jaxtma.params import _short
@@ -206,6 +207,7 @@ def _row_json(r, gaps: bool) -> dict:
         anis_mean=r.anis_mean,
         anis_fraction_outside=r.anis_fraction_outside,
         nonfinite=r.metrics.nonfinite,
+        **{name: getattr(r.metrics, name) for name in stats.CONSISTENCY_FIELDS},
         seconds=r.seconds,
         throughput_steps_per_s=r.throughput_steps_per_s,
     )
