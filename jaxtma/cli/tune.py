@@ -17,37 +17,63 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
 from jaxtma.cli import options
+from jaxtma.cli.families import add_family_argument, family_from_args
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    add_family_argument(
+        parser, default="mixed", help="the family to search, select and evaluate on"
+    )
     parser.add_argument(
         "--filter",
         default="all",
         choices=("all", *options.FILTER_KINDS),
-        help="filter kind to search (default all)",
+        help="filter kind to search (default all); one kind runs only that kind, the paper "
+        "defaults and the clairvoyant bound",
     )
     parser.add_argument(
         "--study", default="quick", choices=("quick", "full", "test"), help="size (quick)"
     )
-    parser.add_argument("--samples", type=int, default=600, help="run length T (600)")
+    parser.add_argument(
+        "--samples", type=int, default=None, help="run length T (default: the family's, 600)"
+    )
     options.add_seed_argument(parser, help="seed of the study")
     parser.add_argument("--eval-runs", type=int, default=None, help="held-out trajectories")
+    parser.add_argument(
+        "--nees-outlier-ratio",
+        default="1",
+        metavar="RATIO|off",
+        help="constraint: the pooled NEES outlier fraction (chi2(6) 99.5 %%) on the selection "
+        "runs at most RATIO times the paper defaults' (default 1: no worse); 'off'",
+    )
+    parser.add_argument(
+        "--nees-peak-ratio",
+        default="off",
+        metavar="RATIO|off",
+        help="constraint: the p99 over manoeuvring runs of the post-onset NEES peak at most "
+        "RATIO times the defaults' (default off)",
+    )
     parser.add_argument("--params-out", default="tuned.json", help="the winner (params JSON)")
     parser.add_argument(
-        "--preset-out", default=None, help="also write the winner as a preset (with its report)"
+        "--preset-out",
+        default=None,
+        help="also write the winner as a preset (with what it was tuned on and its report)",
     )
     parser.add_argument(
         "--ukf-preset-out", default=None, help="write the best UKF-detector setting as a preset"
     )
     parser.add_argument(
         "--generalise",
-        action="store_true",
-        help="also evaluate the winners on other families (paper, broad, scenarios 1 and 2, "
-        "a mixed variant with other onsets and observer course)",
+        nargs="*",
+        default=None,
+        metavar="NAME|FILE",
+        help="also evaluate the winner on other families (names or files; none given: paper, "
+        "broad, scenarios 1 and 2, a mixed variant with other onsets and observer course)",
     )
     parser.add_argument(
         "--json",
@@ -57,13 +83,29 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
+def _ratio(text: str, flag: str) -> float | None:
+    """A constraint ratio: a positive finite number, or ``off`` (``None``)."""
+    if str(text).strip().lower() == "off":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{flag} = {text!r}: allowed a positive number or 'off'") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{flag} = {text!r} is out of range: allowed (0, inf) or 'off'")
+    return value
+
+
 def main(args) -> int:
     from jaxtma.params import check_int
 
     try:
-        check_int("--samples", args.samples, 320, 100_000)
+        if args.samples is not None:
+            check_int("--samples", args.samples, 320, 100_000)
         if args.eval_runs is not None:
             check_int("--eval-runs", args.eval_runs, 2, 10**7)
+        outlier_ratio = _ratio(args.nees_outlier_ratio, "--nees-outlier-ratio")
+        peak_ratio = _ratio(args.nees_peak_ratio, "--nees-peak-ratio")
         # Every output is checked before the (long) study runs, and no two may be one file.
         seen: dict[str, str] = {}
         for flag in ("params_out", "preset_out", "ukf_preset_out", "json"):
@@ -76,73 +118,108 @@ def main(args) -> int:
             if real in seen:
                 raise ValueError(f"{name} {path}: is also {seen[real]}; give separate files")
             seen[real] = name
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        family = family_from_args(args, args.samples)
+        num_samples = args.samples or int(getattr(family, "samples", 600) or 600)
+        check_int("--samples (the family's samples)", num_samples, 320, 100_000)
+        from jaxtma import families
+
+        others = {}
+        for name in args.generalise or ():
+            others[name] = families.resolve(name)
     except (ValueError, OSError) as err:
         print(f"jaxtma tune: error: {err}", file=sys.stderr)
         return 2
 
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    from jaxtma import io
+    from jaxtma import io, tune
+    from jaxtma import params as params_lib
     from jaxtma.experiments import tuning_study
 
     kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
     overrides = {} if args.eval_runs is None else {"eval_runs": args.eval_runs}
+    constraints = tune.Constraints(nees_outlier_ratio=outlier_ratio, nees_peak_ratio=peak_ratio)
     study = tuning_study.search_study(
         kinds,
+        family=family,
+        family_name=args.family,
         profile=args.study,
         seed=args.seed,
-        num_samples=args.samples,
+        num_samples=num_samples,
+        constraints=constraints,
         progress=not args.quiet,
         **overrides,
-    )
+    )  # fmt: skip
     ev = study.evaluation
-    print(tuning_study.format_table(ev, study.compute))
     best_filter, best_params = study.winners["preset"]
-    summary = {k: v for k, v in study.report["evaluation"]["preset"].items()}
+    # search_study's preset is the first kind with the lowest selection objective.
+    winner_label = min(kinds, key=lambda k: study.searches[k].best.objective)
+    print(
+        f"jaxtma tune: family {args.family}, filter {args.filter} ({', '.join(kinds)}); study "
+        f"{args.study}, seed {args.seed}, {num_samples} samples; constraints: false alarms <= "
+        f"{100 * constraints.false_alarm_rate:g} %, straight p90 <= "
+        f"{constraints.straight_p90_ratio:g} x default, NEES outliers "
+        + (f"<= {outlier_ratio:g} x default" if outlier_ratio else "off")
+        + ", NEES peak p99 "
+        + (f"<= {peak_ratio:g} x default" if peak_ratio else "off")
+    )
+    print()
+    print(tuning_study.format_table(ev, study.compute, aliases=study.aliases))
+    summary = dict(study.report["evaluation"]["preset"])
+    user = params_lib.to_user(best_filter.schema, best_params)
+    tuned = set(best_filter.search_names)
+    print(
+        f"\nwinner: row '{winner_label}', filter {best_filter.kind} "
+        f"{dict(getattr(best_filter, 'filter', best_filter)._asdict())}"
+    )
+    for key, value in user.items():
+        mark = "tuned" if key in {best_filter.schema.field(n).key for n in tuned} else ""
+        print(f"  {key:<26} {value:.6g}  {mark}".rstrip())
+    record = tuning_study.preset_record(
+        family, args.family, seed=args.seed, profile=args.study, size=study.report["size"],
+        kinds=kinds, held_out=summary,
+    )  # fmt: skip
+    study.report["tuned_on"] = record
+    written = []
     io.save_params(
         args.params_out,
         best_filter,
         best_params,
-        extra={"evaluation": summary, "study": args.study},
+        extra={"evaluation": summary, "study": args.study, "tuned_on": record},
     )
-    print(f"winner ({best_filter.kind}) written to {args.params_out}", file=sys.stderr)
+    written.append(f"winner: {args.params_out}")
     about = (
-        f"jaxtma tune --study {args.study} --seed {args.seed}: the winner of the search over "
-        f"{', '.join(kinds)} on the mixed family (half manoeuvring), selected on separate runs "
-        "under the constraints, evaluated on held-out runs (evaluation below)."
+        f"jaxtma tune --family {args.family} --study {args.study} --seed {args.seed}: the "
+        f"winner of the search over {', '.join(kinds)} on the {args.family} family, selected "
+        "on separate runs under the constraints, evaluated on held-out runs (evaluation below;"
+        " tuned_on: the family, seed, version, study size)."
     )
     if args.preset_out:
         data = tuning_study.preset_dict(best_filter, best_params, about=about,
-                                        evaluation=summary)  # fmt: skip
+                                        evaluation=summary, tuned_on=record)  # fmt: skip
         io.atomic_write_text(args.preset_out, json.dumps(data, indent=2) + "\n")
-        print(f"preset written to {args.preset_out}", file=sys.stderr)
+        written.append(f"preset: {args.preset_out}")
     if args.ukf_preset_out and "ukf" in study.winners:
         f, p = study.winners["ukf"]
+        ukf_summary = dict(study.report["evaluation"]["ukf"])
         data = tuning_study.preset_dict(
             f, p, about=about.replace("the winner of", "the best UKF detector of"),
-            evaluation={k: v for k, v in study.report["evaluation"]["ukf"].items()},
+            evaluation=ukf_summary, tuned_on={**record, "held_out": ukf_summary},
         )  # fmt: skip
         io.atomic_write_text(args.ukf_preset_out, json.dumps(data, indent=2) + "\n")
-        print(f"UKF preset written to {args.ukf_preset_out}", file=sys.stderr)
-    if args.generalise:
-        presets = {"preset": study.winners["preset"]}
-        if "ukf" in study.winners:
-            presets["ukf"] = study.winners["ukf"]
+        written.append(f"UKF preset: {args.ukf_preset_out}")
+    if args.generalise is not None:
         runs = study.report["size"]["eval_runs"]
         gen = tuning_study.generalisation(
-            presets, num_runs=runs, num_samples=args.samples, seed=args.seed,
-            progress=not args.quiet,
+            {winner_label: study.winners["preset"]}, families_=others or None, num_runs=runs,
+            num_samples=num_samples, seed=args.seed, progress=not args.quiet,
         )  # fmt: skip
         study.report["generalisation"] = gen
-        print(f"\nOther families ({runs} held-out runs each; mean delay ± se, vs the defaults):")
-        for fam, rows in gen.items():
-            cells = [
-                f"{label} {r['mean']:6.1f}±{r['mean_se'] or 0:.1f} ({100 * r['relative']:+.0f}%, "
-                f"conv {r['fraction_converged']:.3f}, nonfinite {r['nonfinite']})"
-                for label, r in rows.items()
-            ]
-            print(f"  {fam:<14} " + "; ".join(cells))
+        print()
+        print(tuning_study.format_generalisation(gen, runs))
     if args.json:
         io.atomic_write_text(args.json, json.dumps(io.to_jsonable(study.report), indent=2) + "\n")
+        written.append(f"study: {args.json}")
+    print("\nwrote " + "; ".join(written))
     return 0

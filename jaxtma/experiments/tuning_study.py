@@ -42,7 +42,13 @@ __all__ = [
     "evaluate",
     "compare",
     "gap_closed",
+    "TABLE_WIDTH",
     "format_table",
+    "legend_lines",
+    "duplicate_labels",
+    "default_generalisation_families",
+    "format_generalisation",
+    "preset_record",
     "SearchStudy",
     "search_study",
     "generalisation",
@@ -254,35 +260,117 @@ def gap_closed(
     return stats.gap_closed(d, b, x, min_gap)
 
 
-def format_table(evaluation: dict, compute: dict | None = None, default="default") -> str:
-    """Plain-text table of an :func:`evaluate` result (delays in samples)."""
+#: Width of the study's tables (columns).
+TABLE_WIDTH = 100
+
+
+def _pct(v, width, prec=1):
+    return f"{100 * v:{width}.{prec}f}" if v is not None else "-".rjust(width)
+
+
+def format_table(
+    evaluation: dict,
+    compute: dict | None = None,
+    default="default",
+    *,
+    aliases: dict | None = None,
+    legend: bool = True,
+) -> str:
+    """Plain-text tables of an :func:`evaluate` result: delays, then consistency, then a legend
+    line per column (each table fits :data:`TABLE_WIDTH` columns).
+
+    Args:
+        evaluation: :func:`evaluate`'s result.
+        compute: trajectory-steps per label (the search that found the row's setting).
+        default: the label the ``vs default`` and ``gap`` columns compare with.
+        aliases: ``{label: primary}`` of labels that are the same setting as ``primary``: shown
+            once, on the primary's row, and named in the legend.
+        legend: append the legend.
+    """
+    aliases = dict(aliases or {})
     has_bound = "clairvoyant" in evaluation
+    rows = [k for k in evaluation if k not in aliases]
     head = (
-        f"{'setting':<16} {'filter':>6} {'mean delay':>13} {'vs default':>13} {'man mean':>9} "
-        f"{'str p90':>8} {'FA rate':>8} {'det med':>7} {'conv':>5} {'compute':>9}"
-        + (f" {'gap':>6}" if has_bound else "")
+        f"{'setting':<13} {'filter':>6} {'mean delay':>12} {'vs default':>12} {'man mean':>8} "
+        f"{'str p90':>7} {'FA %':>5} {'det med':>7} {'conv':>5} {'compute':>7}"
+        + (f" {'gap':>5}" if has_bound else "")
     )
     lines = [head, "-" * len(head)]
-    for label, r in evaluation.items():
+    for label in rows:
+        r = evaluation[label]
         a, st, mn = r["all"], r["straight"], r["maneuvering"]
         comp = (compute or {}).get(label)
         dd = r["detection_delay_median"]
         c = compare(evaluation, label, default) if label != default else None
         rel = (
-            f"{100 * c['relative']:+6.1f}±{100 * c['relative_se']:4.1f}%"
+            f"{100 * c['relative']:+5.1f}±{100 * c['relative_se']:4.1f}%"
             if c and c["relative"] is not None and c["relative_se"] is not None
-            else "-".rjust(13)
+            else "-".rjust(12)
+        )
+        mean = (
+            f"{a['mean']:6.1f} ±{a['mean_se']:4.1f}"
+            if a.get("mean_se") is not None
+            else _opt(a.get("mean"), 12, 1)
         )
         gap = gap_closed(evaluation, label, default) if has_bound else None
         lines.append(
-            f"{label:<16} {r['filter'].kind:>6} {_fmt(a['mean'], a['mean_se'])} {rel:>13} "
-            f"{_opt(mn.get('mean'), 9, 1)} {_opt(st.get('p90'), 8, 1)} "
-            f"{_opt(r['false_alarm_rate'], 8, 4)} "
-            f"{(f'{dd:7.1f}' if dd is not None else '      -')} {a['fraction_converged']:5.3f} "
-            f"{(f'{comp:9.2g}' if comp is not None else '        -')}"
-            + ((f" {100 * gap:5.0f}%" if gap is not None else "      -") if has_bound else "")
+            f"{label[:13]:<13} {r['filter'].kind:>6} {mean:>12} {rel:>12} "
+            f"{_opt(mn.get('mean'), 8, 1)} {_opt(st.get('p90'), 7, 1)} "
+            f"{_pct(r['false_alarm_rate'], 5, 2)} {_opt(dd, 7, 1)} "
+            f"{a['fraction_converged']:5.3f} "
+            f"{(f'{comp:7.2g}' if comp else '      -')}"
+            + ((f" {100 * gap:4.0f}%" if gap is not None else "     -") if has_bound else "")
         )
+    chead = (
+        f"{'setting':<13} {'ANEES str':>9} {'ANEES man':>9} {'out %':>6} {'out % str':>9} "
+        f"{'out % man':>9} {'peak p99':>9}"
+    )
+    lines += ["", chead, "-" * len(chead)]
+    for label in rows:
+        m = evaluation[label]["metrics"]
+        lines.append(
+            f"{label[:13]:<13} {_opt(m.anees_straight, 9, 2)} {_opt(m.anees_maneuvering, 9, 2)} "
+            f"{_pct(m.nees_outlier_fraction, 6, 2)} {_pct(m.nees_outlier_fraction_straight, 9, 2)}"
+            f" {_pct(m.nees_outlier_fraction_maneuvering, 9, 2)} {_opt(m.nees_peak_p99, 9, 1)}"
+        )
+    if legend:
+        lines += ["", *legend_lines(evaluation, aliases, has_bound)]
     return "\n".join(lines)
+
+
+def legend_lines(evaluation: dict, aliases: dict, has_bound: bool) -> list[str]:
+    """The legend of :func:`format_table`: one line per column, one per merged row."""
+    n = next(iter(evaluation.values()))["all"]["n"]
+    out = [
+        f"Legend (held-out runs: {n}; delays in samples after k0, the manoeuvre onset or 3):",
+        "  setting     the row (tuned rows: the search's winner of that filter kind)",
+        "  filter      filter kind: ukf, ekf, imm",
+        "  mean delay  mean total-convergence delay ± its standard error (censored runs count",
+        "              at their bound: a lower bound)",
+        "  vs default  paired relative difference of the mean delay against 'default' ± se",
+        "  man mean    mean delay of the manoeuvring runs",
+        "  str p90     90th percentile of the delay of the straight runs (censoring-aware)",
+        "  FA %        false alarms: gate-on share of the straight-motion samples, in %",
+        "  det med     median samples from the manoeuvre onset to the first gate-on",
+        "  conv        fraction of runs converged by their last sample",
+        "  compute     trajectory-steps spent by the search that found the setting",
+    ]
+    if has_bound:
+        out.append("  gap         share of the default-to-clairvoyant gap in mean delay it closes")
+    out += [
+        "  ANEES str/man  NEES of the 6-state estimate averaged over the straight / manoeuvring",
+        "              runs' samples from 10 (6 for a consistent filter; above: overconfident)",
+        "  out %       samples with NEES above the chi2(6) 99.5 % point (0.5 % if consistent):",
+        "              all runs pooled, straight runs, manoeuvring runs",
+        "  peak p99    99th percentile over manoeuvring runs of the largest NEES from the onset",
+    ]
+    merged: dict = {}
+    for alias, primary in aliases.items():
+        merged.setdefault(primary, []).append(alias)
+    for primary, names in merged.items():
+        quoted = ", ".join(f"'{a}'" for a in names)
+        out.append(f"  row '{primary}' is also {quoted} (the same setting, shown once)")
+    return out
 
 
 #: Sizes of the study: ``quick`` (the default ``jaxtma tune``, a few minutes on 2 cores) and
@@ -307,6 +395,8 @@ class SearchStudy(NamedTuple):
         compute: trajectory-steps per label.
         clairvoyant_table: the bound's cells.
         report: JSON-ready summary.
+        aliases: ``{label: primary}`` of labels whose setting is the same as an earlier
+            label's (evaluated once; ``evaluation[label]`` is the primary's entry).
     """
 
     searches: dict
@@ -315,6 +405,23 @@ class SearchStudy(NamedTuple):
     compute: dict
     clairvoyant_table: list
     report: dict
+    aliases: dict = {}
+
+
+def duplicate_labels(labelled: dict) -> dict:
+    """``{label: primary}`` for each label of ``{label: (filter, params)}`` whose filter and
+    parameter values equal an earlier label's (the first such label is the primary)."""
+    seen: list = []
+    out = {}
+    for label, (filt, p) in labelled.items():
+        leaves = tuple(float(v) for v in jax.tree_util.tree_leaves(p))
+        for other, f2, l2 in seen:
+            if f2 == filt and l2 == leaves:
+                out[label] = other
+                break
+        else:
+            seen.append((label, filt, leaves))
+    return out
 
 
 def _best_of(result, predicate):
@@ -332,21 +439,27 @@ def search_study(
     seed: int = 0,
     num_samples: int = 600,
     constraints: tune.Constraints = tune.DEFAULT_CONSTRAINTS,
+    family_name: str = "mixed",
     progress: bool = True,
     **overrides,
 ) -> SearchStudy:
     """Search every filter kind, then evaluate the winners on held-out runs.
 
     Labels of the evaluation: ``default`` (the paper's detector, ``UKF()`` defaults),
-    ``no inflation`` (``fudge = 1``), ``imm default``, ``clairvoyant`` (the bound), one tuned
-    row per searched kind and, for the UKF, the best window-statistic setting apart
-    (``ukf window``) from the best overall (``ukf``); ``preset`` is the overall winner of the
-    selection objective (what ``jaxtma/presets/tuned_mixed.json`` ships).
+    ``no inflation`` (``fudge = 1``; when the UKF is searched), ``imm default`` (when the IMM
+    is), ``clairvoyant`` (the bound), one tuned row per searched kind and, for the UKF, the
+    best window-statistic setting apart (``ukf window``) from the best overall (``ukf``);
+    ``preset`` is the overall winner of the selection objective (what
+    ``jaxtma/presets/tuned_mixed.json`` ships). Labels of the same setting
+    (:func:`duplicate_labels`: ``preset`` always, ``ukf window`` when the best UKF is a window
+    one) are evaluated once (``SearchStudy.aliases``). ``compute`` of a tuned row is the cost
+    of the search that found it.
 
     Args:
         kinds: filter kinds to search (``"ukf"``, ``"ekf"``, ``"imm"``).
         family: scenario family (default ``families.mixed(0.5, num_samples)``).
         profile: a key of :data:`PROFILES`; ``overrides`` replace its entries.
+        family_name: how the report names ``family``.
     """
     if profile not in PROFILES:
         raise ValueError(f"profile = {profile!r}: allowed {', '.join(PROFILES)}")
@@ -375,23 +488,29 @@ def search_study(
                 compute["ukf window"] = compute[kind]
     overall = min(searches.values(), key=lambda r: r.best.objective).best
     winners["preset"] = (overall.filter, overall.params)
-    compute["preset"] = sum(compute[k] for k in kinds)
+    # The preset is one of the kinds' winners: the compute of the search that found it.
+    compute["preset"] = next(compute[k] for k in kinds if searches[k].best is overall)
     (bound_f, bound_p), bound_table, bound_steps = clairvoyant_bound(
         held_out, family, num_runs=size["bound_runs"], num_samples=num_samples,
         margins=size["margins"], progress=progress,
     )  # fmt: skip
     imm = IMM()
-    labelled: dict[str, Any] = {
-        "default": reference,
-        "no inflation": (UKF(), UKF().make_params(fudge=1.0)),
-        "imm default": (imm, imm.default_params()),
-        "clairvoyant": (bound_f, bound_p),
-        **winners,
-    }
-    compute = {"default": 0.0, "no inflation": 0.0, "imm default": 0.0,
-               "clairvoyant": bound_steps, **compute}  # fmt: skip
-    ev = evaluate(held_out, family, labelled, num_runs=size["eval_runs"],
+    labelled: dict[str, Any] = {"default": reference}
+    base_compute = {"default": 0.0}
+    if "ukf" in kinds:
+        labelled["no inflation"] = (UKF(), UKF().make_params(fudge=1.0))
+        base_compute["no inflation"] = 0.0
+    if "imm" in kinds:
+        labelled["imm default"] = (imm, imm.default_params())
+        base_compute["imm default"] = 0.0
+    labelled["clairvoyant"] = (bound_f, bound_p)
+    labelled.update(winners)
+    compute = {**base_compute, "clairvoyant": bound_steps, **compute}
+    aliases = duplicate_labels(labelled)
+    unique = {k: v for k, v in labelled.items() if k not in aliases}
+    ev = evaluate(held_out, family, unique, num_runs=size["eval_runs"],
                   num_samples=num_samples, progress=progress)  # fmt: skip
+    ev = {k: ev[aliases.get(k, k)] for k in labelled}
     seconds = time.perf_counter() - t0
 
     def lean(e):
@@ -402,6 +521,10 @@ def search_study(
         return out
 
     report = {
+        "family": family_name,
+        "kinds": list(kinds),
+        "aliases": aliases,
+        "compute_total": sum(sum(r.cost.values()) for r in searches.values()) + bound_steps,
         "profile": profile,
         "size": size,
         "seed": seed,
@@ -435,37 +558,51 @@ def search_study(
             for kind, r in searches.items()
         },
     }  # fmt: skip
-    return SearchStudy(searches, winners, ev, compute, bound_table, report)
+    return SearchStudy(searches, winners, ev, compute, bound_table, report, aliases)
 
 
-def generalisation(presets: dict, *, num_runs: int = 1000, num_samples: int = 600, seed: int = 0,
-                   progress: bool = True) -> dict:  # fmt: skip
-    """Each preset against the paper's defaults on other engagement families.
-
-    Families: ``paper`` (half manoeuvring), ``broad`` (robustness), ``scenario1``,
-    ``scenario2`` and a ``mixed`` variant with onsets anywhere in 25 %..75 % of the run and the
-    observer heading north. Held-out keys of the study.
-
-    Returns:
-        ``{family: {label: {mean, mean_se, median, fraction_converged, nonfinite, relative,
-        relative_se}}}`` (delays in samples; ``median`` censoring-aware).
-    """
-    fams = {
+def default_generalisation_families(num_samples: int = 600) -> dict:
+    """The families :func:`generalisation` uses by default: ``paper`` (half manoeuvring),
+    ``broad`` (robustness), ``scenario1``, ``scenario2`` and a ``mixed`` variant with onsets
+    anywhere in 25 %..75 % of the run and the observer heading north."""
+    return {
         "paper": families.get_family("paper", num_samples),
         "broad": families.get_family("broad", num_samples),
         "scenario1": families.get_family("scenario1", num_samples),
         "scenario2": families.get_family("scenario2", num_samples),
         "mixed variant": families.Paper(0.5, num_samples, None, (0.25, 0.75), 0.0).validate(),
     }
+
+
+def generalisation(presets: dict, *, families_: dict | None = None, num_runs: int = 1000,
+                   num_samples: int = 600, seed: int = 0,
+                   progress: bool = True) -> dict:  # fmt: skip
+    """Each preset against the paper's defaults on other engagement families.
+
+    Args:
+        presets: ``{label: (filter, params)}``.
+        families_: ``{name: family}`` (default :func:`default_generalisation_families`); a
+            family's own run length is used where it has one (``samples``), else
+            ``num_samples``.
+        num_runs: held-out runs per family (the study's held-out keys).
+
+    Returns:
+        ``{family: {label: {mean, mean_se, median, fraction_converged, nonfinite, relative,
+        relative_se, straight_p90, false_alarm_rate, nees_outlier_fraction, anees_straight,
+        nees_peak_p99}}}`` (delays in samples; ``median`` censoring-aware).
+    """
+    fams = default_generalisation_families(num_samples) if families_ is None else families_
     held_out = jax.random.fold_in(jax.random.PRNGKey(seed), HELD_OUT_SALT)
     labelled = {"default": (UKF(), UKF().default_params()), **presets}
     out: dict = {}
     for name, fam in fams.items():
-        ev = evaluate(held_out, fam, labelled, num_runs=num_runs, num_samples=num_samples,
+        T = int(getattr(fam, "samples", num_samples) or num_samples)
+        ev = evaluate(held_out, fam, labelled, num_runs=num_runs, num_samples=T,
                       progress=progress)  # fmt: skip
         out[name] = {}
         for label, r in ev.items():
             c = compare(ev, label, "default") if label != "default" else None
+            m = r["metrics"]
             out[name][label] = {
                 "mean": r["all"]["mean"],
                 "mean_se": r["all"]["mean_se"],
@@ -474,17 +611,73 @@ def generalisation(presets: dict, *, num_runs: int = 1000, num_samples: int = 60
                 "nonfinite": r["nonfinite"],
                 "relative": c["relative"] if c else 0.0,
                 "relative_se": c["relative_se"] if c else 0.0,
+                "straight_p90": r["straight"].get("p90"),
+                "false_alarm_rate": m.false_alarm_rate,
+                "nees_outlier_fraction": m.nees_outlier_fraction,
+                "anees_straight": m.anees_straight,
+                "nees_peak_p99": m.nees_peak_p99,
             }
     return out
 
 
-def preset_dict(filter, params, *, about: str, evaluation: dict | None = None) -> dict:
-    """The params JSON of a shipped preset, with how it was made."""
+def format_generalisation(gen: dict, runs: int) -> str:
+    """The table of a :func:`generalisation` result (fits :data:`TABLE_WIDTH`), with a legend."""
+    head = (
+        f"{'family':<14} {'setting':<10} {'mean delay':>12} {'vs default':>12} {'str p90':>7} "
+        f"{'FA %':>5} {'conv':>5} {'out %':>6} {'ANEES str':>9} {'peak p99':>8}"
+    )
+    lines = [f"Other families ({runs} held-out runs each):", head, "-" * len(head)]
+    for fam, rows in gen.items():
+        for label, r in rows.items():
+            mean = f"{r['mean']:6.1f} ±{r['mean_se'] or 0.0:4.1f}"
+            rel = (f"{100 * r['relative']:+5.1f}±{100 * (r['relative_se'] or 0.0):4.1f}%"
+                   if label != "default" else "-".rjust(12))  # fmt: skip
+            lines.append(
+                f"{fam[:14]:<14} {label[:10]:<10} {mean:>12} {rel:>12} "
+                f"{_opt(r['straight_p90'], 7, 1)} {_pct(r['false_alarm_rate'], 5, 2)} "
+                f"{r['fraction_converged']:5.3f} {_pct(r['nees_outlier_fraction'], 6, 2)} "
+                f"{_opt(r['anees_straight'], 9, 2)} {_opt(r['nees_peak_p99'], 8, 1)}"
+            )
+    lines.append("  (columns as in the table above; 'vs default': paired, same held-out keys)")
+    return "\n".join(lines)
+
+
+def preset_record(family, family_name: str, *, seed: int, profile: str, size: dict,
+                  kinds, held_out: dict) -> dict:  # fmt: skip
+    """What a preset records about how it was tuned (JSON-ready; ``jaxtma.io`` ignores it).
+
+    Args:
+        family: the family tuned on (a :class:`jaxtma.families.Spec` is recorded as its
+            document and its TOML text; a Python family by name only).
+        family_name: the name or path given.
+        seed, profile, size, kinds: the study's seed, profile, sizes and searched kinds.
+        held_out: the winner's held-out figures.
+    """
+    from jaxtma import __version__
+    from jaxtma.families import spec as spec_lib
+
+    record: dict[str, Any] = {"family": family_name}
+    if isinstance(family, families.Spec):
+        record["family_spec"] = spec_lib.to_dict(family._replace(dtype=None))
+        record["family_toml"] = families.to_toml(family._replace(dtype=None))
+    record.update(
+        seed=int(seed), jaxtma_version=__version__, study=profile, size=dict(size),
+        kinds=list(kinds), held_out=held_out,
+    )  # fmt: skip
+    return record
+
+
+def preset_dict(filter, params, *, about: str, evaluation: dict | None = None,
+                tuned_on: dict | None = None) -> dict:  # fmt: skip
+    """The params JSON of a shipped preset, with how it was made (``tuned_on``:
+    :func:`preset_record`)."""
     from jaxtma import io
 
     data = io.params_to_dict(filter, params)
     data["about"] = about
     if evaluation is not None:
         data["evaluation"] = io.to_jsonable(evaluation)
+    if tuned_on is not None:
+        data["tuned_on"] = io.to_jsonable(tuned_on)
     json.dumps(data, allow_nan=False)
     return data
