@@ -96,6 +96,7 @@ __all__ = [
     "Constraints",
     "DEFAULT_CONSTRAINTS",
     "consistency_excess",
+    "parse_budget",
     "objective",
     "constrained_figures",
     "Candidate",
@@ -748,6 +749,35 @@ def constrained_figures(metrics: stats.MemberMetrics) -> dict:
     }
 
 
+_TIME_UNITS = {"s": 1.0 / 60.0, "sec": 1.0 / 60.0, "m": 1.0, "min": 1.0, "h": 60.0}
+
+
+def parse_budget(text) -> tuple[str, float]:
+    """A compute budget: ``"5m"``, ``"90s"``, ``"1.5h"`` (wall minutes) or a plain number such
+    as ``"2e9"`` (trajectory-steps).
+
+    Returns:
+        ``("minutes", value)`` or ``("steps", value)``.
+
+    Raises:
+        ValueError: naming the text and the allowed forms, for anything else or a value that
+            is not positive and finite.
+    """
+    raw = str(text).strip().lower()
+    allowed = "allowed minutes ('5m', '90s', '1.5h') or trajectory-steps ('2e9'), positive"
+    unit = next((u for u in sorted(_TIME_UNITS, key=len, reverse=True) if raw.endswith(u)), None)
+    number = raw[: -len(unit)].strip() if unit else raw
+    try:
+        value = float(number)
+    except ValueError:
+        raise ValueError(f"budget = {text!r}: {allowed}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"budget = {text!r} is out of range: {allowed}")
+    if unit is None:
+        return "steps", value
+    return "minutes", value * _TIME_UNITS[unit]
+
+
 class Candidate(NamedTuple):
     """A setting found by :func:`search`, with its selection-set metrics.
 
@@ -819,6 +849,7 @@ def search(
     budget: float | None = None,
     seed: int = 0,
     progress: bool = True,
+    on_stage=None,
 ) -> SearchResult:
     """Find the best settings of several filter structures: global bank, gradient refinement,
     selection on separate runs.
@@ -856,6 +887,9 @@ def search(
             this many trajectory-steps (the rest goes to refinement and selection).
         seed: the Sobol scrambling seed.
         progress: progress bars.
+        on_stage: ``None`` or a callable ``on_stage(stage)`` called as each stage starts
+            (``"global"``, ``"refine"``, ``"selection"``) and with ``"done"`` at the end (a
+            progress display's hook).
 
     Returns:
         :class:`SearchResult`. ``grid_equivalent``: a plain grid over the same ranges that
@@ -883,7 +917,9 @@ def search(
     cost = {"global": 0.0, "refine": 0.0, "selection": 0.0}
     seconds = {}
 
+    stage = on_stage or (lambda name: None)
     # ---- global stage
+    stage("global")
     t0 = time.perf_counter()
     gkey = jax.random.fold_in(key, GLOBAL_SALT)
     ref_run = montecarlo.run(gkey, family, reference[0].with_gate("hard"), reference[1],
@@ -909,6 +945,7 @@ def search(
     seconds["global"] = time.perf_counter() - t0
 
     # ---- local stage
+    stage("refine")
     t0 = time.perf_counter()
     refinements, finalists = [], []
     for filt, starts in zip(structures, starts_by_structure, strict=True):
@@ -925,6 +962,7 @@ def search(
     seconds["refine"] = time.perf_counter() - t0
 
     # ---- selection on other runs
+    stage("selection")
     t0 = time.perf_counter()
     skey = jax.random.fold_in(key, SELECTION_SALT)
     block = min(global_runs, selection_runs)  # the reference's global compilation serves
@@ -952,6 +990,7 @@ def search(
     )
     seconds["selection"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_all
+    stage("done")
     best = candidates[0]
 
     # What a plain grid would need to land as close to the winner as the refinement did.

@@ -26,19 +26,62 @@ def test_cli_tune_refuses_bad_output_files_and_seeds(tmp_path, capsys):
     assert os.listdir(tmp_path) == []
 
 
+def test_cli_tune_refuses_bad_constraints_budget_and_family(tmp_path, capsys):
+    out = str(tmp_path / "t.json")
+    for argv, text in (
+        (["--nees-outlier-ratio", "0"], "--nees-outlier-ratio"),
+        (["--nees-peak-ratio", "two"], "--nees-peak-ratio"),
+        (["--budget", "5 parsecs"], "budget"),
+        (["--budget", "0.001m"], "smallest study"),
+        (["--family", str(tmp_path / "none.toml")], "none.toml"),
+        (["--generalise", "no_such_family"], "no_such_family"),
+    ):
+        assert cli.main(["tune", "--params-out", out, *argv]) == 2
+        err = capsys.readouterr().err
+        assert text in err and "Traceback" not in err
+    assert os.listdir(tmp_path) == []
+
+
 @pytest.mark.slow
-def test_cli_tune_end_to_end(tmp_path):
+def test_cli_tune_end_to_end(tmp_path, capsys):
     out, js, preset = tmp_path / "tuned.json", tmp_path / "study.json", tmp_path / "p.json"
     rc = cli.main(
-        ["tune", "--filter", "imm", "--study", "test", "--samples", "320", "--params-out",
-         str(out), "--json", str(js), "--preset-out", str(preset), "--quiet"]
+        ["tune", "--family", "two_leg", "--filter", "imm", "--study", "test", "--samples", "320",
+         "--params-out", str(out), "--json", str(js), "--preset-out", str(preset), "--quiet"]
     )  # fmt: skip
     assert rc == 0
+    stdout = capsys.readouterr().out
+    lines = stdout.splitlines()
+    assert lines[0].startswith("jaxtma tune: family two_leg, filter imm")
+    assert all(len(line) <= 100 for line in lines), max(lines, key=len)
+    # One row per setting: 'preset' is the IMM row, named in the legend; no UKF baselines
+    # beyond the defaults and the bound.
+    rows = [ln.split()[0] for ln in lines if ln[:1].isalpha() and len(ln.split()) > 8]
+    assert rows.count("imm") == 2 and "preset" not in rows and "no" not in rows  # both tables
+    assert "row 'imm' is also 'preset'" in stdout
+    for column in ("mean delay", "vs default", "str p90", "FA %", "compute", "ANEES str",
+                   "out %", "peak p99"):  # fmt: skip
+        assert any(ln.strip().startswith(column.split()[0]) for ln in lines if ln[:2] == "  ")
+    # The winner's values in user units and the paths written, on stdout.
     filt, params = io.load_params(out)
     assert filt.kind == "imm"
+    from jaxtma.params import to_user
+
+    user = to_user(filt.schema, params)
+    winner = stdout[stdout.index("winner:") :]
+    assert f"sigma_w_high               {user['sigma_w_high']:.6g}  tuned" in winner
+    assert f"preset: {preset}" in stdout and f"winner: {out}" in stdout
     f2, _ = io.load_params(preset)
-    assert f2 == filt and "about" in json.loads(preset.read_text())
+    data = json.loads(preset.read_text())
+    assert f2 == filt and "about" in data
+    rec = data["tuned_on"]
+    assert rec["family"] == "two_leg" and rec["seed"] == 0 and rec["study"] == "test"
+    assert rec["family_spec"]["observer"]["legs"][1]["turn"] == -60.0
+    assert "[[observer.legs]]" in rec["family_toml"] and rec["jaxtma_version"]
+    assert rec["held_out"]["all"]["n"] == 4
     report = json.loads(js.read_text())
     assert {"default", "clairvoyant", "imm", "preset"} <= set(report["evaluation"])
+    assert "no inflation" not in report["evaluation"]
     assert report["gap_closed"]["clairvoyant"] == pytest.approx(1.0)
+    assert report["compute_trajectory_steps"]["preset"] == report["compute_trajectory_steps"]["imm"]
     assert cli.main(["tune", "--samples", "10"]) == 2

@@ -290,3 +290,28 @@ def test_search_end_to_end_tiny():
     assert objs == sorted(objs) and res.best is res.candidates[0]
     assert res.cost["global"] == 2 * 6 * 4 * T and res.cost["refine"] > 0
     assert res.grid_equivalent > 0 and res.seconds["total"] > 0
+
+
+def test_parse_budget_forms_and_refusals():
+    assert tune.parse_budget("5m") == ("minutes", 5.0)
+    assert tune.parse_budget(" 90s ") == ("minutes", 1.5)
+    assert tune.parse_budget("1.5h") == ("minutes", 90.0)
+    assert tune.parse_budget("10min") == ("minutes", 10.0)
+    assert tune.parse_budget("2e9") == ("steps", 2e9)
+    for bad in ("", "m", "5x", "-3m", "0", "inf", "nan", "five minutes"):
+        with pytest.raises(ValueError, match="budget"):
+            tune.parse_budget(bad)
+
+
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@given(st.text(max_size=12))
+def test_parse_budget_never_returns_a_non_positive_value(text):
+    try:
+        kind, value = tune.parse_budget(text)
+    except ValueError as err:
+        assert "budget" in str(err)
+        return
+    assert kind in ("minutes", "steps") and math.isfinite(value) and value > 0

@@ -63,3 +63,55 @@ def test_evaluation_clairvoyant_and_gap_closed():
     assert tuning_study.gap_closed(ev2, "clairvoyant", min_gap=1.0) is None
     table = tuning_study.format_table(ev2)
     assert "default" in table and "imm" in table and "gap" in table
+
+
+def test_budget_sizes_the_stages_to_the_budget():
+    kinds = ("ukf", "imm", "ekf")
+
+    def steps(size):
+        return sum(s.steps for s in tuning_study.study_plan(kinds, size, 600))
+
+    quick = tuning_study.PROFILES["quick"]
+    for budget in (2e8, 2e9):
+        size = tuning_study.budget_size(("steps", budget), kinds, 600)
+        assert steps(size) <= budget and steps(size) > 0.9 * budget  # within rounding
+    small = tuning_study.budget_size(("steps", 2e8), kinds, 600)
+    large = tuning_study.budget_size(("steps", 2e9), kinds, 600)
+    for key in ("points", "selection_runs", "eval_runs", "steps"):
+        assert small[key] < large[key]
+    assert small["top"] == quick["top"] and small["margins"] == quick["margins"]
+    # Minutes go through the estimated seconds of the plan.
+    size = tuning_study.budget_size(("minutes", 20.0), ("imm",), 600)
+    secs = sum(s.seconds for s in tuning_study.study_plan(("imm",), size, 600))
+    assert 0.8 * 20 * 60 < secs <= 20 * 60
+    with pytest.raises(ValueError, match="smallest study"):
+        tuning_study.budget_size(("minutes", 0.01), kinds, 600)
+
+
+def test_stage_progress_lines_and_time_left():
+    import io
+
+    plan = [tuning_study.Stage("a", 0.0, 1.0), tuning_study.Stage("b", 0.0, 3.0)]
+    out = io.StringIO()
+    shown = tuning_study.StageProgress(plan, stream=out, beat=0)
+    shown.start("global imm")
+    shown.finish()
+    shown.start("refine imm")
+    shown.finish()
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("[1/2] global imm: compiling...")
+    assert "study ~32 s left" in lines[0]  # (1 + 3) compiles at COMPILE_SECONDS = 8 s
+    assert lines[1].startswith("[1/2] done in") and lines[2].startswith("[2/2] refine imm")
+    assert lines[-1].endswith("~0 s left")
+    quiet = io.StringIO()
+    tuning_study.StageProgress(plan, enabled=False, stream=quiet).start("x")
+    assert quiet.getvalue() == ""
+
+
+def test_duplicate_labels_and_table_width():
+    ukf = UKF()
+    p = ukf.default_params()
+    labelled = {"default": (ukf, p), "ukf": (ukf, ukf.make_params(fudge=5.0)),
+                "ukf window": (ukf, ukf.make_params(fudge=5.0)), "preset": (ukf, p),
+                "other": (UKF(min_on=2), p)}  # fmt: skip
+    assert tuning_study.duplicate_labels(labelled) == {"ukf window": "ukf", "preset": "default"}

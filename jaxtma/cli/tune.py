@@ -45,6 +45,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     options.add_seed_argument(parser, help="seed of the study")
     parser.add_argument("--eval-runs", type=int, default=None, help="held-out trajectories")
     parser.add_argument(
+        "--budget",
+        default=None,
+        metavar="MINUTES|STEPS",
+        help="size the study's stages to a budget: wall minutes ('5m', '90s', '1h'; from "
+        "estimated costs) or trajectory-steps ('2e9'); scales the --study sizes",
+    )
+    parser.add_argument(
         "--nees-outlier-ratio",
         default="1",
         metavar="RATIO|off",
@@ -104,6 +111,10 @@ def main(args) -> int:
             check_int("--samples", args.samples, 320, 100_000)
         if args.eval_runs is not None:
             check_int("--eval-runs", args.eval_runs, 2, 10**7)
+        from jaxtma import tune
+        from jaxtma.experiments import tuning_study
+
+        budget = None if args.budget is None else tune.parse_budget(args.budget)
         outlier_ratio = _ratio(args.nees_outlier_ratio, "--nees-outlier-ratio")
         peak_ratio = _ratio(args.nees_peak_ratio, "--nees-peak-ratio")
         # Every output is checked before the (long) study runs, and no two may be one file.
@@ -129,16 +140,30 @@ def main(args) -> int:
         others = {}
         for name in args.generalise or ():
             others[name] = families.resolve(name)
+        kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
+        n_other = len(others) or len(tuning_study.default_generalisation_families(num_samples))
+        n_other = n_other if args.generalise is not None else 0
+        overrides: dict = {}
+        if budget is not None:
+            overrides = tuning_study.budget_size(budget, kinds, num_samples, args.study, n_other)
+        if args.eval_runs is not None:
+            overrides["eval_runs"] = args.eval_runs
     except (ValueError, OSError) as err:
         print(f"jaxtma tune: error: {err}", file=sys.stderr)
         return 2
 
-    from jaxtma import io, tune
+    from jaxtma import io
     from jaxtma import params as params_lib
-    from jaxtma.experiments import tuning_study
 
-    kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
-    overrides = {} if args.eval_runs is None else {"eval_runs": args.eval_runs}
+    size = {**tuning_study.PROFILES[args.study], **overrides}
+    plan = tuning_study.study_plan(kinds, size, num_samples, args.study, n_other)
+    display = tuning_study.StageProgress(plan, enabled=not args.quiet)
+    if not args.quiet:
+        print(
+            f"jaxtma tune: {len(plan)} stages, {sum(st.steps for st in plan):.3g} trajectory-"
+            f"steps, ~{sum(st.seconds for st in plan) / 60:.1f} min estimated; sizes {size}",
+            file=sys.stderr,
+        )
     constraints = tune.Constraints(nees_outlier_ratio=outlier_ratio, nees_peak_ratio=peak_ratio)
     study = tuning_study.search_study(
         kinds,
@@ -149,8 +174,10 @@ def main(args) -> int:
         num_samples=num_samples,
         constraints=constraints,
         progress=not args.quiet,
+        display=display,
         **overrides,
     )  # fmt: skip
+    display.finish()
     ev = study.evaluation
     best_filter, best_params = study.winners["preset"]
     # search_study's preset is the first kind with the lowest selection objective.
@@ -211,13 +238,16 @@ def main(args) -> int:
         written.append(f"UKF preset: {args.ukf_preset_out}")
     if args.generalise is not None:
         runs = study.report["size"]["eval_runs"]
+        display.start("generalisation")
         gen = tuning_study.generalisation(
             {winner_label: study.winners["preset"]}, families_=others or None, num_runs=runs,
             num_samples=num_samples, seed=args.seed, progress=not args.quiet,
         )  # fmt: skip
+        display.finish()
         study.report["generalisation"] = gen
         print()
         print(tuning_study.format_generalisation(gen, runs))
+    study.report["budget"] = args.budget
     if args.json:
         io.atomic_write_text(args.json, json.dumps(io.to_jsonable(study.report), indent=2) + "\n")
         written.append(f"study: {args.json}")

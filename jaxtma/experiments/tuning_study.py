@@ -48,6 +48,11 @@ __all__ = [
     "duplicate_labels",
     "default_generalisation_families",
     "format_generalisation",
+    "KIND_COST",
+    "Stage",
+    "study_plan",
+    "budget_size",
+    "StageProgress",
     "preset_record",
     "SearchStudy",
     "search_study",
@@ -385,6 +390,194 @@ PROFILES = {
 }  # fmt: skip
 
 
+# --------------------------------------------------------------------------------------------
+# The study's cost model, budget sizing and progress display
+
+#: Estimated cost per trajectory-step of each filter kind's hard runs, relative to the UKF's
+#: batch-last kernel (the EKF and the IMM run the vmapped reference kernels).
+KIND_COST = {"ukf": 1.0, "ekf": 6.0, "imm": 3.0}
+#: Estimated cost of a gradient step per trajectory-step, in hard UKF trajectory-steps
+#: (forward mode through the vmapped reference, several tangents).
+GRAD_COST = 12.0
+#: Estimated wall seconds per (UKF-equivalent) trajectory-step on one core of this machine.
+SECONDS_PER_STEP = 2.0e-6
+#: Estimated seconds of one compilation (per compiled structure and stage; a gradient's
+#: compilation counts three).
+COMPILE_SECONDS = 8.0
+
+
+class Stage(NamedTuple):
+    """One stage of a study's plan: its name, estimated trajectory-steps (UKF-equivalent) and
+    compilations."""
+
+    name: str
+    steps: float
+    compiles: float
+
+    @property
+    def seconds(self) -> float:
+        """Estimated wall seconds (:data:`SECONDS_PER_STEP`, :data:`COMPILE_SECONDS`)."""
+        return self.steps * SECONDS_PER_STEP + self.compiles * COMPILE_SECONDS
+
+
+def study_plan(kinds, size: dict, num_samples: int, profile: str = "quick",
+               generalise: int = 0) -> list[Stage]:  # fmt: skip
+    """The stages of :func:`search_study` with their estimated cost (the progress display's
+    and :func:`budget_size`'s model; estimates, not measurements).
+
+    Args:
+        kinds: filter kinds searched.
+        size: the study's sizes (a :data:`PROFILES` entry).
+        num_samples: run length.
+        profile: the structures' profile (:func:`structures`).
+        generalise: families the winner is evaluated on afterwards.
+    """
+    T = float(num_samples)
+    out = []
+    for kind in kinds:
+        n, w = len(structures(kind, profile)), KIND_COST[kind]
+        out += [
+            Stage(f"global {kind}", ((n * size["points"]) * w + 1) * size["global_runs"] * T,
+                  n + 1),
+            Stage(f"refine {kind}",
+                  n * size["top"] * size["steps"] * size["refine_runs"] * T * GRAD_COST * w,
+                  3 * n),
+            Stage(f"selection {kind}", (2 * n * size["top"] * w + 1) * size["selection_runs"] * T,
+                  n + 1),
+        ]  # fmt: skip
+    out.append(Stage("clairvoyant bound", len(size["margins"]) * 25 * size["bound_runs"] * T,
+                     len(size["margins"])))  # fmt: skip
+    labels = 2 + sum(KIND_COST[k] for k in kinds) + ("imm" in kinds) * KIND_COST["imm"]
+    out.append(Stage("held-out evaluation", labels * size["eval_runs"] * T, 2 + len(kinds)))
+    if generalise:
+        steps = generalise * (1 + max(KIND_COST[k] for k in kinds)) * size["eval_runs"] * T
+        out.append(Stage("generalisation", steps, 2 * generalise))
+    return out
+
+
+def _scaled(size: dict, factor: float) -> dict:
+    root = math.sqrt(factor)
+    out = dict(size)
+    out.update(
+        points=max(8, round(size["points"] * factor)),
+        global_runs=max(8, round(size["global_runs"] * root)),
+        steps=max(3, round(size["steps"] * root)),
+        refine_runs=max(4, round(size["refine_runs"] * root)),
+        selection_runs=max(32, round(size["selection_runs"] * factor)),
+        eval_runs=max(64, round(size["eval_runs"] * factor)),
+        bound_runs=max(64, round(size["bound_runs"] * factor)),
+    )
+    return out
+
+
+def budget_size(budget: tuple[str, float], kinds, num_samples: int, profile: str = "quick",
+                generalise: int = 0) -> dict:  # fmt: skip
+    """The sizes of ``profile`` scaled to a budget (:func:`jaxtma.tune.parse_budget`).
+
+    The global bank, the selection, evaluation and bound runs scale with a factor ``s``; the
+    global runs per setting, the refinement steps and its batch with ``sqrt(s)`` (each with a
+    floor); ``s`` is found by bisection so that the plan (:func:`study_plan`) costs the budget:
+    its trajectory-steps, or its estimated wall minutes.
+
+    Raises:
+        ValueError: a budget below what the smallest study (every size at its floor) costs,
+            naming that cost.
+    """
+    kind, value = budget
+    base = PROFILES[profile]
+
+    def cost(factor):
+        plan = study_plan(kinds, _scaled(base, factor), num_samples, profile, generalise)
+        return sum(st.steps for st in plan) if kind == "steps" else (
+            sum(st.seconds for st in plan) / 60.0)  # fmt: skip
+
+    low, high = 1e-3, 1e3
+    if cost(low) > value:
+        unit = "trajectory-steps" if kind == "steps" else "minutes (estimated)"
+        raise ValueError(
+            f"budget = {value:g} {unit} is below the smallest study, {cost(low):.3g} {unit}"
+        )
+    for _ in range(60):
+        mid = math.sqrt(low * high)
+        low, high = (mid, high) if cost(mid) <= value else (low, mid)
+    return _scaled(base, low)
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
+class StageProgress:
+    """The study's progress display on stderr: a line as each stage starts (``[2/8] refine
+    imm``) with its estimate and the study's estimated time left, heartbeat lines with the
+    elapsed time while it compiles and runs (its own tqdm bar moves once compiled), and a line
+    when it ends. The time left scales the plan's estimates by the measured ratio of the
+    elapsed time to the estimates of the stages done."""
+
+    def __init__(self, plan: list[Stage], enabled: bool = True, stream=None, beat: float = 20.0):
+        import sys
+
+        self.plan = list(plan)
+        self.enabled = enabled
+        self.stream = stream or sys.stderr
+        self.beat = beat
+        self.index = -1
+        self.done_estimate = 0.0
+        self.done_seconds = 0.0
+        self._t0 = 0.0
+        self._stop = None
+
+    def _say(self, text: str) -> None:
+        if self.enabled:
+            print(text, file=self.stream, flush=True)
+
+    def left(self, include_current: bool = True) -> float:
+        """Estimated seconds left (the stages not finished), scaled by the measured ratio of
+        elapsed to estimated time over the stages done."""
+        first = max(self.index, 0) + (0 if include_current else 1)
+        rest = sum(st.seconds for st in self.plan[first:])
+        ratio = self.done_seconds / self.done_estimate if self.done_estimate > 0 else 1.0
+        return rest * ratio
+
+    def start(self, name: str) -> None:
+        """End the running stage and start ``name`` (the next stage of the plan)."""
+        import threading
+
+        self.finish()
+        self.index += 1
+        n = len(self.plan)
+        est = self.plan[self.index].seconds if self.index < n else 0.0
+        self._say(f"[{self.index + 1}/{n}] {name}: compiling... (est. {_duration(est)}; "
+                  f"study ~{_duration(self.left())} left)")  # fmt: skip
+        self._t0 = time.perf_counter()
+        if self.enabled and self.beat > 0:
+            stop = threading.Event()
+            label = f"[{self.index + 1}/{n}] {name}"
+
+            def heartbeat():
+                while not stop.wait(self.beat):
+                    self._say(f"{label}: {time.perf_counter() - self._t0:.0f} s (compiling "
+                              "until its bar moves)")  # fmt: skip
+
+            threading.Thread(target=heartbeat, daemon=True).start()
+            self._stop = stop
+
+    def finish(self) -> None:
+        """End the running stage (if any) and record its time."""
+        if self._stop is not None:
+            self._stop.set()
+            self._stop = None
+        if 0 <= self.index < len(self.plan) and self._t0:
+            took = time.perf_counter() - self._t0
+            self.done_seconds += took
+            self.done_estimate += self.plan[self.index].seconds
+            self._say(
+                f"[{self.index + 1}/{len(self.plan)}] done in {_duration(took)}; study "
+                f"~{_duration(self.left(include_current=False))} left"
+            )
+            self._t0 = 0.0
+
+
 class SearchStudy(NamedTuple):
     """Result of :func:`search_study`.
 
@@ -441,6 +634,7 @@ def search_study(
     constraints: tune.Constraints = tune.DEFAULT_CONSTRAINTS,
     family_name: str = "mixed",
     progress: bool = True,
+    display: StageProgress | None = None,
     **overrides,
 ) -> SearchStudy:
     """Search every filter kind, then evaluate the winners on held-out runs.
@@ -460,6 +654,8 @@ def search_study(
         family: scenario family (default ``families.mixed(0.5, num_samples)``).
         profile: a key of :data:`PROFILES`; ``overrides`` replace its entries.
         family_name: how the report names ``family``.
+        display: a :class:`StageProgress` over :func:`study_plan` (the stage lines; the
+            caller finishes it, so that later stages can follow).
     """
     if profile not in PROFILES:
         raise ValueError(f"profile = {profile!r}: allowed {', '.join(PROFILES)}")
@@ -470,13 +666,18 @@ def search_study(
     t0 = time.perf_counter()
     reference = (UKF(), UKF().default_params())
     searches, winners, compute = {}, {}, {}
+    shown = display or StageProgress([], enabled=False)
+
+    def hook(kind):
+        return lambda st: shown.finish() if st == "done" else shown.start(f"{st} {kind}")
+
     for kind in kinds:
         res = tune.search(
             structures(kind, profile), family, key=jax.random.fold_in(key, _KIND_SALT[kind]),
             num_samples=num_samples, points=size["points"], global_runs=size["global_runs"],
             top=size["top"], steps=size["steps"], refine_runs=size["refine_runs"],
             selection_runs=size["selection_runs"], reference=reference,
-            constraints=constraints, seed=seed, progress=progress,
+            constraints=constraints, seed=seed, progress=progress, on_stage=hook(kind),
         )  # fmt: skip
         searches[kind] = res
         winners[kind] = (res.best.filter, res.best.params)
@@ -490,6 +691,7 @@ def search_study(
     winners["preset"] = (overall.filter, overall.params)
     # The preset is one of the kinds' winners: the compute of the search that found it.
     compute["preset"] = next(compute[k] for k in kinds if searches[k].best is overall)
+    shown.start("clairvoyant bound")
     (bound_f, bound_p), bound_table, bound_steps = clairvoyant_bound(
         held_out, family, num_runs=size["bound_runs"], num_samples=num_samples,
         margins=size["margins"], progress=progress,
@@ -508,6 +710,7 @@ def search_study(
     compute = {**base_compute, "clairvoyant": bound_steps, **compute}
     aliases = duplicate_labels(labelled)
     unique = {k: v for k, v in labelled.items() if k not in aliases}
+    shown.start("held-out evaluation")
     ev = evaluate(held_out, family, unique, num_runs=size["eval_runs"],
                   num_samples=num_samples, progress=progress)  # fmt: skip
     ev = {k: ev[aliases.get(k, k)] for k in labelled}
