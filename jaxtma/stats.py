@@ -9,7 +9,7 @@ counts as ``+inf`` in percentiles, and a percentile that falls among censored ru
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -216,7 +216,7 @@ def _ratio(num, den):
     return n / d if d > 0 else None
 
 
-def _consistency(s, man) -> dict:
+def _consistency(s, man) -> dict[str, Any]:
     """The consistency fields of :class:`MemberMetrics` from a numpy summary."""
     peaks = np.asarray(s.nees_peak, dtype=float)[man]
     peaks = peaks[np.isfinite(peaks)]
@@ -273,7 +273,7 @@ def summary_metrics(s: summary.TrajectorySummary, maneuvering) -> MemberMetrics:
     """
     s = jax.tree_util.tree_map(np.asarray, s)
     man = np.asarray(maneuvering, bool)
-    quantities = {
+    quantities: dict[str, Any] = {
         name: _convergence(
             s.convergence_sample[:, qi], s.converged[:, qi], s.k0, s.soft_convergence[:, qi]
         )

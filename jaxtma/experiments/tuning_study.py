@@ -525,7 +525,7 @@ class StageProgress:
         self.done_estimate = 0.0
         self.done_seconds = 0.0
         self._t0 = 0.0
-        self._stop = None
+        self._stop: Any = None  # the heartbeat's threading.Event while a stage runs
 
     def _say(self, text: str) -> None:
         if self.enabled:
