@@ -1,16 +1,31 @@
-"""``jaxtma tune``: find the best settings of the UKF, the EKF and the IMM, and report them on
-held-out runs.
+"""``jaxtma tune``: find the best settings of the UKF, the EKF and the IMM on an engagement
+family, and report them on held-out runs of it.
 
-A thin layer over :func:`jaxtma.tuning_study.search_study`: for each filter kind, a global
-filter bank over the full parameter ranges and the enumerated static structures, multi-start
-gradient refinement (optax, forward mode) of the best cells, selection on separate runs under
-the constraints (false alarms <= 1 % of straight samples, straight-target p90 within 5 % of the
-paper defaults'); then the held-out evaluation against the paper's defaults, no inflation, the
-IMM's defaults and the clairvoyant bound. Prints the table, writes the winner
-(``--params-out``; the shipped preset with ``--preset-out``) and the study (``--json``).
+A thin layer over :func:`jaxtma.experiments.tuning_study.search_study`: for each filter kind,
+a global filter bank over the full parameter ranges and the enumerated static structures,
+multi-start gradient refinement (optax, forward mode) of the best cells, selection on separate
+runs under the constraints (false alarms <= 1 % of straight samples, straight-target p90
+within 5 % of the paper defaults', the pooled NEES outlier fraction no worse than the
+defaults' (``--nees-outlier-ratio``), optionally the post-onset NEES peak
+(``--nees-peak-ratio``)); then the held-out evaluation against the paper's defaults (and, where
+their kind is searched, no inflation and the IMM's defaults) and the clairvoyant bound.
 
-Sizes: ``--study quick`` (default: a few minutes on 2 cores) and ``--study full`` (the README's
-figures and the shipped presets). ``--filter all`` (default) searches every kind.
+Examples::
+
+    jaxtma tune --family two_leg --preset-out p.json      # search, select, evaluate on two_leg
+    jaxtma tune --family mine.toml --filter imm --generalise zigzag paper --budget 10m
+    jaxtma track log.csv -o t.csv --params p.json
+
+On stdout: the family and the filter, the delay and consistency tables with a legend line per
+column (one row per distinct setting: a label that is the same setting as another, such as
+``preset``, is named in the legend), the winner's values in user units and the paths written.
+Progress (stages, compile heartbeats, time left, tqdm bars) goes to stderr.
+
+Sizes: ``--study quick`` (default) and ``--study full`` (the README's figures and the shipped
+presets); ``--budget`` scales them to wall minutes or trajectory-steps. ``--filter all``
+(default) searches every kind. The preset (``--preset-out``) and the params file record what
+they were tuned on (``tuned_on``: the family's spec and TOML text, the seed, jaxtma's version,
+the study's size, the held-out figures); ``--params FILE`` loads them in every command.
 """
 
 from __future__ import annotations
