@@ -53,11 +53,13 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     stdout = capsys.readouterr().out
     lines = stdout.splitlines()
     assert lines[0].startswith("jaxtma tune: family two_leg, filter imm")
-    assert all(len(line) <= 100 for line in lines), max(lines, key=len)
+    tables = lines[: lines.index("wrote:")]  # the paths written are the user's
+    assert all(len(line) <= 100 for line in tables), max(tables, key=len)
     # One row per setting: 'preset' is the IMM row, named in the legend; no UKF baselines
     # beyond the defaults and the bound.
-    rows = [ln.split()[0] for ln in lines if ln[:1].isalpha() and len(ln.split()) > 8]
-    assert rows.count("imm") == 2 and "preset" not in rows and "no" not in rows  # both tables
+    rows = [ln[:13].strip() for ln in tables if ln[:1].isalpha() and len(ln.split()) >= 7]
+    assert rows.count("imm") == 2 and rows.count("default") == 2  # both tables, once each
+    assert "preset" not in rows and "no inflation" not in rows and "ukf" not in rows
     assert "row 'imm' is also 'preset'" in stdout
     for column in ("mean delay", "vs default", "str p90", "FA %", "compute", "ANEES str",
                    "out %", "peak p99"):  # fmt: skip
@@ -69,8 +71,8 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
 
     user = to_user(filt.schema, params)
     winner = stdout[stdout.index("winner:") :]
-    assert f"sigma_w_high               {user['sigma_w_high']:.6g}  tuned" in winner
-    assert f"preset: {preset}" in stdout and f"winner: {out}" in stdout
+    assert f"  {'sigma_w_high':<26} {user['sigma_w_high']:.6g}  tuned" in winner.splitlines()
+    assert f"  preset      {preset}" in lines and f"  winner      {out}" in lines
     f2, _ = io.load_params(preset)
     data = json.loads(preset.read_text())
     assert f2 == filt and "about" in data

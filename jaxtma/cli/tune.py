@@ -198,13 +198,16 @@ def main(args) -> int:
     # search_study's preset is the first kind with the lowest selection objective.
     winner_label = min(kinds, key=lambda k: study.searches[k].best.objective)
     print(
-        f"jaxtma tune: family {args.family}, filter {args.filter} ({', '.join(kinds)}); study "
-        f"{args.study}, seed {args.seed}, {num_samples} samples; constraints: false alarms <= "
-        f"{100 * constraints.false_alarm_rate:g} %, straight p90 <= "
-        f"{constraints.straight_p90_ratio:g} x default, NEES outliers "
-        + (f"<= {outlier_ratio:g} x default" if outlier_ratio else "off")
+        f"jaxtma tune: family {args.family}, filter {args.filter} ({', '.join(kinds)}); "
+        f"study {args.study}, seed {args.seed}, {num_samples} samples"
+    )
+    print(
+        "constraints (on the selection runs, against the paper defaults): false alarms <= "
+        f"{100 * constraints.false_alarm_rate:g} %,\n  straight p90 <= "
+        f"{constraints.straight_p90_ratio:g} x, NEES outlier fraction "
+        + (f"<= {outlier_ratio:g} x" if outlier_ratio else "off")
         + ", NEES peak p99 "
-        + (f"<= {peak_ratio:g} x default" if peak_ratio else "off")
+        + (f"<= {peak_ratio:g} x" if peak_ratio else "off")
     )
     print()
     print(tuning_study.format_table(ev, study.compute, aliases=study.aliases))
@@ -230,7 +233,7 @@ def main(args) -> int:
         best_params,
         extra={"evaluation": summary, "study": args.study, "tuned_on": record},
     )
-    written.append(f"winner: {args.params_out}")
+    written.append(f"winner      {args.params_out}")
     about = (
         f"jaxtma tune --family {args.family} --study {args.study} --seed {args.seed}: the "
         f"winner of the search over {', '.join(kinds)} on the {args.family} family, selected "
@@ -241,7 +244,7 @@ def main(args) -> int:
         data = tuning_study.preset_dict(best_filter, best_params, about=about,
                                         evaluation=summary, tuned_on=record)  # fmt: skip
         io.atomic_write_text(args.preset_out, json.dumps(data, indent=2) + "\n")
-        written.append(f"preset: {args.preset_out}")
+        written.append(f"preset      {args.preset_out}")
     if args.ukf_preset_out and "ukf" in study.winners:
         f, p = study.winners["ukf"]
         ukf_summary = dict(study.report["evaluation"]["ukf"])
@@ -250,7 +253,7 @@ def main(args) -> int:
             evaluation=ukf_summary, tuned_on={**record, "held_out": ukf_summary},
         )  # fmt: skip
         io.atomic_write_text(args.ukf_preset_out, json.dumps(data, indent=2) + "\n")
-        written.append(f"UKF preset: {args.ukf_preset_out}")
+        written.append(f"UKF preset  {args.ukf_preset_out}")
     if args.generalise is not None:
         runs = study.report["size"]["eval_runs"]
         display.start("generalisation")
@@ -265,6 +268,8 @@ def main(args) -> int:
     study.report["budget"] = args.budget
     if args.json:
         io.atomic_write_text(args.json, json.dumps(io.to_jsonable(study.report), indent=2) + "\n")
-        written.append(f"study: {args.json}")
-    print("\nwrote " + "; ".join(written))
+        written.append(f"study       {args.json}")
+    print("\nwrote:")
+    for line in written:
+        print(f"  {line}")
     return 0
