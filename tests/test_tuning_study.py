@@ -100,7 +100,8 @@ def test_stage_progress_lines_and_time_left():
     shown.finish()
     lines = out.getvalue().splitlines()
     assert lines[0].startswith("[1/2] global imm: compiling...")
-    assert "study ~32 s left" in lines[0]  # (1 + 3) compiles at COMPILE_SECONDS = 8 s
+    left = 4 * tuning_study.COMPILE_SECONDS  # (1 + 3) compiles, no steps
+    assert f"study ~{left:.0f} s left" in lines[0]
     assert lines[1].startswith("[1/2] done in") and lines[2].startswith("[2/2] refine imm")
     assert lines[-1].endswith("~0 s left")
     quiet = io.StringIO()

@@ -399,11 +399,13 @@ KIND_COST = {"ukf": 1.0, "ekf": 6.0, "imm": 3.0}
 #: Estimated cost of a gradient step per trajectory-step, in hard UKF trajectory-steps
 #: (forward mode through the vmapped reference, several tangents).
 GRAD_COST = 12.0
-#: Estimated wall seconds per (UKF-equivalent) trajectory-step on one core of this machine.
-SECONDS_PER_STEP = 2.0e-6
+#: Estimated seconds per (UKF-equivalent) trajectory-step. With :data:`COMPILE_SECONDS`,
+#: calibrated so that the plan of ``jaxtma tune --family two_leg --eval-runs 1000 --generalise
+#: zigzag`` (quick) matches its 606 CPU-seconds on the development machine (2 shared cores).
+SECONDS_PER_STEP = 3.2e-6
 #: Estimated seconds of one compilation (per compiled structure and stage; a gradient's
 #: compilation counts three).
-COMPILE_SECONDS = 8.0
+COMPILE_SECONDS = 13.0
 
 
 class Stage(NamedTuple):
