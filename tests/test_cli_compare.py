@@ -44,6 +44,10 @@ def test_tiny_compare_writes_json(tmp_path, capsys):
     assert set(r["rmse_at"]) == {"10", "20"}  # 600 > samples is dropped
     assert 0.0 <= r["fraction_converged"] <= 1.0
     assert r["throughput_steps_per_s"] > 0 and r["nonfinite"] == 0
+    # Consistency of the row (jaxtma.stats.MemberMetrics): scenario 1 has no manoeuvre.
+    assert r["anees_straight"] > 0 and 0.0 <= r["nees_outlier_fraction"] <= 1.0
+    assert r["nees_outlier_fraction_straight"] == r["nees_outlier_fraction"]
+    assert r["anees_maneuvering"] is None and r["nees_peak_p99"] is None
     assert r["rmse_at"]["20"]["position_ratio"] > 0
     assert len(data["cases"]["matched"]["bound"]["position_m"]) == 30
     assert data["cases"]["matched"]["bound"]["defined"][0] is False
