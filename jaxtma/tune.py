@@ -96,6 +96,8 @@ __all__ = [
     "search_coordinates",
     "Constraints",
     "DEFAULT_CONSTRAINTS",
+    "consistency_excess",
+    "parse_budget",
     "objective",
     "constrained_figures",
     "Candidate",
@@ -639,18 +641,75 @@ class Constraints(NamedTuple):
     """What a tuned setting must respect, judged with the hard metric on the same runs as a
     reference setting (the paper's defaults).
 
+    Consistency (:data:`jaxtma.summary.NEES_OUTLIER`): the constraint reads the NEES outlier
+    fraction **pooled over all the selection runs** (:attr:`jaxtma.stats.MemberMetrics.
+    nees_outlier_fraction`), not the straight and manoeuvring fractions each. Pooled, the
+    family's manoeuvre fraction weighs the two kinds of run as the user's engagements do, and
+    the figure rests on every counted sample: on a few hundred selection runs the straight
+    runs' fraction is often near zero for the defaults (their straight ANEES is about 3), so
+    a per-subset ratio would turn one unlucky run into a violation and exclude settings by
+    noise. Both subsets are reported on every row, so a trade between them stays visible.
+
     Attributes:
         false_alarm_rate: the largest allowed false-alarm rate (gate on, or for the IMM the
             high-noise mode probability above 0.5, over straight-motion samples).
         straight_p90_ratio: the straight targets' 90th percentile of the delay may be at most
             this times the reference's.
+        nees_outlier_ratio: the pooled NEES outlier fraction may be at most this times the
+            reference's (1.0: no worse than the defaults'); ``None``: off.
+        nees_peak_ratio: the 99th percentile over manoeuvring runs of the post-onset NEES peak
+            (``nees_peak_p99``) may be at most this times the reference's; ``None`` (default):
+            off.
         penalty: the objective's cost per unit of violation (samples per relative excess):
             large, so that a violating setting never wins while any feasible one exists.
+            A violated consistency constraint costs ``penalty`` on top (a step), so that a
+            tiny excess still loses against every feasible setting.
     """
 
     false_alarm_rate: float = 0.01
     straight_p90_ratio: float = 1.05
+    nees_outlier_ratio: float | None = 1.0
+    nees_peak_ratio: float | None = None
     penalty: float = 1000.0
+
+    def validate(self) -> Constraints:
+        """Check the fields (``ValueError`` naming the field and the allowed range)."""
+        for name in ("false_alarm_rate", "straight_p90_ratio", "penalty"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} = {v!r} is out of range: allowed [0, inf)")
+        for name in ("nees_outlier_ratio", "nees_peak_ratio"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} = {v!r} is out of range: allowed None or (0, inf)")
+        return self
+
+
+def _ratio_excess(value, reference, ratio) -> float:
+    """Relative excess of ``value`` over ``ratio * reference`` (0 when within; ``None`` values
+    have nothing to exceed). A zero reference makes any positive value a unit excess."""
+    if ratio is None or value is None or reference is None:
+        return 0.0
+    if reference <= 0:
+        return 1.0 if value > 0 else 0.0
+    return max(0.0, value / reference - ratio)
+
+
+def consistency_excess(
+    metrics: stats.MemberMetrics, reference: stats.MemberMetrics, constraints: Constraints
+) -> dict:
+    """Relative excess per consistency constraint (0 when respected or off):
+    ``{"nees_outlier": ..., "nees_peak": ...}``."""
+    return {
+        "nees_outlier": _ratio_excess(
+            metrics.nees_outlier_fraction,
+            reference.nees_outlier_fraction,
+            constraints.nees_outlier_ratio,
+        ),
+        "nees_peak": _ratio_excess(
+            metrics.nees_peak_p99, reference.nees_peak_p99, constraints.nees_peak_ratio
+        ),
+    }
 
 
 def objective(
@@ -662,7 +721,8 @@ def objective(
         metrics, reference: :class:`jaxtma.stats.MemberMetrics` of the setting and of the
             reference on the same runs (:func:`jaxtma.stats.member_metrics`); the straight
             runs' p90 counts censored runs at their bound. A false-alarm rate without counted
-            samples (``None``) has nothing to exceed, nor has a p90 without straight runs.
+            samples (``None``) has nothing to exceed, nor has a p90 without straight runs, nor
+            a NEES figure without counted samples.
         constraints: :class:`Constraints`.
     """
     excess_fa = max(0.0, (metrics.false_alarm_rate or 0.0) - constraints.false_alarm_rate)
@@ -670,16 +730,19 @@ def objective(
     p90 = metrics.straight.p90_at_bound or 0.0
     excess_p90 = max(0.0, p90 / p90_ref - constraints.straight_p90_ratio)
     bad = 1.0 if metrics.nonfinite else 0.0
+    nees = sum((1.0 + e) if e > 0 else 0.0 for e in consistency_excess(
+        metrics, reference, constraints).values())  # fmt: skip
     if metrics.delays.mean is None:
         raise ValueError("metrics.delays.mean is None: the objective needs at least one run")
-    return metrics.delays.mean + constraints.penalty * (100.0 * excess_fa + excess_p90 + bad)
+    return metrics.delays.mean + constraints.penalty * (100.0 * excess_fa + excess_p90 + bad + nees)
 
 
 def constrained_figures(metrics: stats.MemberMetrics) -> dict:
     """The figures of a :class:`jaxtma.stats.MemberMetrics` that :func:`objective` weighs,
     JSON-ready: ``mean`` (total delay, censored runs at their bound), ``maneuvering_mean``,
     ``straight_p90`` (censored runs at their bound), ``false_alarm_rate``, ``converged``
-    (fraction, total), ``nonfinite``; ``None`` where a count is empty."""
+    (fraction, total), ``nonfinite``, ``nees_outlier_fraction`` (pooled) and
+    ``nees_peak_p99``; ``None`` where a count is empty."""
     return {
         "mean": metrics.delays.mean,
         "maneuvering_mean": metrics.maneuvering.mean,
@@ -687,7 +750,38 @@ def constrained_figures(metrics: stats.MemberMetrics) -> dict:
         "false_alarm_rate": metrics.false_alarm_rate,
         "converged": metrics.total.fraction_converged,
         "nonfinite": metrics.nonfinite,
+        "nees_outlier_fraction": metrics.nees_outlier_fraction,
+        "nees_peak_p99": metrics.nees_peak_p99,
     }
+
+
+_TIME_UNITS = {"s": 1.0 / 60.0, "sec": 1.0 / 60.0, "m": 1.0, "min": 1.0, "h": 60.0}
+
+
+def parse_budget(text) -> tuple[str, float]:
+    """A compute budget: ``"5m"``, ``"90s"``, ``"1.5h"`` (wall minutes) or a plain number such
+    as ``"2e9"`` (trajectory-steps).
+
+    Returns:
+        ``("minutes", value)`` or ``("steps", value)``.
+
+    Raises:
+        ValueError: naming the text and the allowed forms, for anything else or a value that
+            is not positive and finite.
+    """
+    raw = str(text).strip().lower()
+    allowed = "allowed minutes ('5m', '90s', '1.5h') or trajectory-steps ('2e9'), positive"
+    unit = next((u for u in sorted(_TIME_UNITS, key=len, reverse=True) if raw.endswith(u)), None)
+    number = raw[: -len(unit)].strip() if unit else raw
+    try:
+        value = float(number)
+    except ValueError:
+        raise ValueError(f"budget = {text!r}: {allowed}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"budget = {text!r} is out of range: {allowed}")
+    if unit is None:
+        return "steps", value
+    return "minutes", value * _TIME_UNITS[unit]
 
 
 class Candidate(NamedTuple):
@@ -734,7 +828,8 @@ class SearchResult(NamedTuple):
     seconds: dict
 
 
-#: The default constraints (1 % false alarms, straight p90 within 5 % of the reference).
+#: The default constraints (1 % false alarms, straight p90 within 5 % of the reference, pooled
+#: NEES outlier fraction no worse than the reference's, no peak constraint).
 DEFAULT_CONSTRAINTS = Constraints()
 
 #: ``fold_in`` constants deriving the stages' trajectory keys from the search key.
@@ -760,6 +855,7 @@ def search(
     budget: float | None = None,
     seed: int = 0,
     progress: bool = True,
+    on_stage=None,
 ) -> SearchResult:
     """Find the best settings of several filter structures: global bank, gradient refinement,
     selection on separate runs.
@@ -797,6 +893,9 @@ def search(
             this many trajectory-steps (the rest goes to refinement and selection).
         seed: the Sobol scrambling seed.
         progress: progress bars.
+        on_stage: ``None`` or a callable ``on_stage(stage)`` called as each stage starts
+            (``"global"``, ``"refine"``, ``"selection"``) and with ``"done"`` at the end (a
+            progress display's hook).
 
     Returns:
         :class:`SearchResult`. ``grid_equivalent``: a plain grid over the same ranges that
@@ -810,6 +909,7 @@ def search(
         raise ValueError("structures is empty: need at least one filter value")
     for s in structures:
         s.validate()
+    constraints = constraints.validate()
     key = jax.random.PRNGKey(0) if key is None else key
     if reference is None:
         reference = (structures[0], structures[0].default_params())
@@ -823,7 +923,9 @@ def search(
     cost = {"global": 0.0, "refine": 0.0, "selection": 0.0}
     seconds = {}
 
+    stage = on_stage or (lambda name: None)
     # ---- global stage
+    stage("global")
     t0 = time.perf_counter()
     gkey = jax.random.fold_in(key, GLOBAL_SALT)
     ref_run = montecarlo.run(gkey, family, reference[0].with_gate("hard"), reference[1],
@@ -849,6 +951,7 @@ def search(
     seconds["global"] = time.perf_counter() - t0
 
     # ---- local stage
+    stage("refine")
     t0 = time.perf_counter()
     refinements, finalists = [], []
     for filt, starts in zip(structures, starts_by_structure, strict=True):
@@ -865,6 +968,7 @@ def search(
     seconds["refine"] = time.perf_counter() - t0
 
     # ---- selection on other runs
+    stage("selection")
     t0 = time.perf_counter()
     skey = jax.random.fold_in(key, SELECTION_SALT)
     block = min(global_runs, selection_runs)  # the reference's global compilation serves
@@ -892,6 +996,7 @@ def search(
     )
     seconds["selection"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_all
+    stage("done")
     best = candidates[0]
 
     # What a plain grid would need to land as close to the winner as the refinement did.

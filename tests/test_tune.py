@@ -243,6 +243,30 @@ def test_objective_penalties_closed_forms():
     assert tune.objective(_metrics(30.0, None, None), _metrics(40.0, None, None), c) == 30.0
 
 
+def test_nees_outlier_constraint_excludes_a_violating_setting():
+    ref = _metrics(40.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.04, nees_peak_p99=100.0)
+    good = _metrics(30.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.04, nees_peak_p99=300.0)
+    # Faster, but 5 % more outliers than the reference: loses against a slower feasible one.
+    bad = _metrics(10.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.042, nees_peak_p99=50.0)
+    c = tune.Constraints()
+    assert tune.objective(good, ref, c) == 30.0
+    assert tune.objective(bad, ref, c) == pytest.approx(10.0 + 1000.0 * (1.0 + 0.05))
+    assert tune.objective(bad, ref, c) > tune.objective(good, ref, c)
+    assert tune.objective(bad, ref, c._replace(nees_outlier_ratio=None)) == 10.0  # off
+    assert tune.objective(bad, ref, c._replace(nees_outlier_ratio=1.1)) == 10.0
+    # The optional peak constraint: 300 / 100 = 3 > 2.
+    peak = c._replace(nees_peak_ratio=2.0)
+    assert tune.objective(good, ref, peak) == pytest.approx(30.0 + 1000.0 * (1.0 + 1.0))
+    assert tune.objective(bad, ref, peak) == pytest.approx(10.0 + 1000.0 * 1.05)
+    # A reference without outliers: any outlier is a (unit) violation; no samples: nothing.
+    clean = ref._replace(nees_outlier_fraction=0.0)
+    assert tune.objective(good, clean, c) == pytest.approx(30.0 + 2000.0)
+    assert tune.objective(good._replace(nees_outlier_fraction=None), ref, c) == 30.0
+    for bad_c in (c._replace(nees_outlier_ratio=0.0), c._replace(nees_peak_ratio=float("nan"))):
+        with pytest.raises(ValueError, match="nees_"):
+            bad_c.validate()
+
+
 def test_ewma_parameters_gradients_match_central_differences():
     names = ("forgetting", "weight_range", "weight_bearing", "threshold")
     filt = Vmapped(UKF(statistic="ewma"))
@@ -266,3 +290,28 @@ def test_search_end_to_end_tiny():
     assert objs == sorted(objs) and res.best is res.candidates[0]
     assert res.cost["global"] == 2 * 6 * 4 * T and res.cost["refine"] > 0
     assert res.grid_equivalent > 0 and res.seconds["total"] > 0
+
+
+def test_parse_budget_forms_and_refusals():
+    assert tune.parse_budget("5m") == ("minutes", 5.0)
+    assert tune.parse_budget(" 90s ") == ("minutes", 1.5)
+    assert tune.parse_budget("1.5h") == ("minutes", 90.0)
+    assert tune.parse_budget("10min") == ("minutes", 10.0)
+    assert tune.parse_budget("2e9") == ("steps", 2e9)
+    for bad in ("", "m", "5x", "-3m", "0", "inf", "nan", "five minutes"):
+        with pytest.raises(ValueError, match="budget"):
+            tune.parse_budget(bad)
+
+
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@given(st.text(max_size=12))
+def test_parse_budget_never_returns_a_non_positive_value(text):
+    try:
+        kind, value = tune.parse_budget(text)
+    except ValueError as err:
+        assert "budget" in str(err)
+        return
+    assert kind in ("minutes", "steps") and math.isfinite(value) and value > 0

@@ -13,7 +13,9 @@ import argparse
 import json
 import sys
 
+from jaxtma import stats
 from jaxtma._checks import short as _short
+from jaxtma._limits import MAX_SAMPLES
 from jaxtma.cli import options
 from jaxtma.cli.families import add_family_argument
 
@@ -22,7 +24,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from jaxtma.experiments import compare
 
     parser.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per case (200)")
-    parser.add_argument("--samples", type=int, default=600, help="run length (default 600)")
+    parser.add_argument(
+        "--samples",
+        type=int,
+        default=600,
+        help="run length, 5 to 100000 (the bound of every command; default 600)",
+    )
     add_family_argument(parser, help="scenario family of the third case")
     options.add_results_json_argument(parser)
     parser.add_argument(
@@ -53,8 +60,8 @@ def _validate(args):
 
     if not 2 <= args.runs <= 100000:
         raise ValueError(f"--runs = {args.runs} is out of range: allowed [2, 100000]")
-    if not 5 <= args.samples <= 100000:
-        raise ValueError(f"--samples = {args.samples} is out of range: allowed [5, 100000]")
+    if not 5 <= args.samples <= MAX_SAMPLES:
+        raise ValueError(f"--samples = {args.samples} is out of range: allowed [5, {MAX_SAMPLES}]")
     try:
         at = sorted({int(s) for s in args.at.split(",") if s.strip()})
     except ValueError:
@@ -206,6 +213,7 @@ def _row_json(r, gaps: bool) -> dict:
         anis_mean=r.anis_mean,
         anis_fraction_outside=r.anis_fraction_outside,
         nonfinite=r.metrics.nonfinite,
+        **{name: getattr(r.metrics, name) for name in stats.CONSISTENCY_FIELDS},
         seconds=r.seconds,
         throughput_steps_per_s=r.throughput_steps_per_s,
     )

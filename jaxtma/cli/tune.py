@@ -1,53 +1,104 @@
-"""``jaxtma tune``: find the best settings of the UKF, the EKF and the IMM, and report them on
-held-out runs.
+"""``jaxtma tune``: find the best settings of the UKF, the EKF and the IMM on an engagement
+family, and report them on held-out runs of it.
 
-A thin layer over :func:`jaxtma.tuning_study.search_study`: for each filter kind, a global
-filter bank over the full parameter ranges and the enumerated static structures, multi-start
-gradient refinement (optax, forward mode) of the best cells, selection on separate runs under
-the constraints (false alarms <= 1 % of straight samples, straight-target p90 within 5 % of the
-paper defaults'); then the held-out evaluation against the paper's defaults, no inflation, the
-IMM's defaults and the clairvoyant bound. Prints the table, writes the winner
-(``--params-out``; the shipped preset with ``--preset-out``) and the study (``--json``).
+A thin layer over :func:`jaxtma.experiments.tuning_study.search_study`: for each filter kind,
+a global filter bank over the full parameter ranges and the enumerated static structures,
+multi-start gradient refinement (optax, forward mode) of the best cells, selection on separate
+runs under the constraints (false alarms <= 1 % of straight samples, straight-target p90
+within 5 % of the paper defaults', the pooled NEES outlier fraction no worse than the
+defaults' (``--nees-outlier-ratio``), optionally the post-onset NEES peak
+(``--nees-peak-ratio``)); then the held-out evaluation against the paper's defaults (and, where
+their kind is searched, no inflation and the IMM's defaults) and the clairvoyant bound.
 
-Sizes: ``--study quick`` (default: a few minutes on 2 cores) and ``--study full`` (the README's
-figures and the shipped presets). ``--filter all`` (default) searches every kind.
+Examples::
+
+    jaxtma tune --family two_leg --preset-out p.json      # search, select, evaluate on two_leg
+    jaxtma tune --family mine.toml --filter imm --generalise zigzag paper --budget 10m
+    jaxtma track log.csv -o t.csv --params p.json
+
+On stdout: the family and the filter, the delay and consistency tables with a legend line per
+column (one row per distinct setting: a label that is the same setting as another, such as
+``preset``, is named in the legend), the winner's values in user units and the paths written.
+Progress (stages, compile heartbeats, time left, tqdm bars) goes to stderr.
+
+Sizes: ``--study quick`` (default) and ``--study full`` (the README's figures and the shipped
+presets); ``--budget`` scales them to wall minutes or trajectory-steps. ``--filter all``
+(default) searches every kind. The preset (``--preset-out``) and the params file record what
+they were tuned on (``tuned_on``: the family's spec and TOML text, the seed, jaxtma's version,
+the study's size, the held-out figures); ``--params FILE`` loads them in every command.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
 from jaxtma.cli import options
+from jaxtma.cli.families import add_family_argument, family_from_args
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    add_family_argument(
+        parser, default="mixed", help="the family to search, select and evaluate on"
+    )
     parser.add_argument(
         "--filter",
         default="all",
         choices=("all", *options.filter_kinds()),
-        help="filter kind to search (default all)",
+        help="filter kind to search (default all); one kind runs only that kind, the paper "
+        "defaults and the clairvoyant bound",
     )
     parser.add_argument(
         "--study", default="quick", choices=("quick", "full", "test"), help="size (quick)"
     )
-    parser.add_argument("--samples", type=int, default=600, help="run length T (600)")
+    parser.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help="run length T, 320 to 100000 (the bound of every command; default: the family's)",
+    )
     options.add_seed_argument(parser, help="seed of the study")
     parser.add_argument("--eval-runs", type=int, default=None, help="held-out trajectories")
+    parser.add_argument(
+        "--budget",
+        default=None,
+        metavar="MINUTES|STEPS",
+        help="size the study's stages to a budget: wall minutes ('5m', '90s', '1h'; from "
+        "estimated costs) or trajectory-steps ('2e9'); scales the --study sizes",
+    )
+    parser.add_argument(
+        "--nees-outlier-ratio",
+        default="1",
+        metavar="RATIO|off",
+        help="constraint: the pooled NEES outlier fraction (chi2(6) 99.5 %%) on the selection "
+        "runs at most RATIO times the paper defaults' (default 1: no worse); 'off'",
+    )
+    parser.add_argument(
+        "--nees-peak-ratio",
+        default="off",
+        metavar="RATIO|off",
+        help="constraint: the p99 over manoeuvring runs of the post-onset NEES peak at most "
+        "RATIO times the defaults' (default off)",
+    )
     parser.add_argument("--params-out", default="tuned.json", help="the winner (params JSON)")
     parser.add_argument(
-        "--preset-out", default=None, help="also write the winner as a preset (with its report)"
+        "--preset-out",
+        default=None,
+        help="also write the winner as a preset (with what it was tuned on and its report)",
     )
     parser.add_argument(
         "--ukf-preset-out", default=None, help="write the best UKF-detector setting as a preset"
     )
     parser.add_argument(
         "--generalise",
-        action="store_true",
-        help="also evaluate the winners on other families (paper, broad, scenarios 1 and 2, "
-        "a mixed variant with other onsets and observer course)",
+        nargs="*",
+        default=None,
+        metavar="NAME|FILE",
+        help="also evaluate the winner on other families (names or files; none given: paper, "
+        "broad, scenarios 1 and 2, a mixed variant with other onsets and observer course)",
     )
     parser.add_argument(
         "--json",
@@ -57,13 +108,34 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
+def _ratio(text: str, flag: str) -> float | None:
+    """A constraint ratio: a positive finite number, or ``off`` (``None``)."""
+    if str(text).strip().lower() == "off":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{flag} = {text!r}: allowed a positive number or 'off'") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{flag} = {text!r} is out of range: allowed (0, inf) or 'off'")
+    return value
+
+
 def main(args) -> int:
     from jaxtma._checks import check_int
+    from jaxtma._limits import MAX_SAMPLES
 
     try:
-        check_int("--samples", args.samples, 320, 100_000)
+        if args.samples is not None:
+            check_int("--samples", args.samples, 320, MAX_SAMPLES)
         if args.eval_runs is not None:
             check_int("--eval-runs", args.eval_runs, 2, 10**7)
+        from jaxtma import tune
+        from jaxtma.experiments import tuning_study
+
+        budget = None if args.budget is None else tune.parse_budget(args.budget)
+        outlier_ratio = _ratio(args.nees_outlier_ratio, "--nees-outlier-ratio")
+        peak_ratio = _ratio(args.nees_peak_ratio, "--nees-peak-ratio")
         # Every output is checked before the (long) study runs, and no two may be one file.
         seen: dict[str, str] = {}
         for flag in ("params_out", "preset_out", "ukf_preset_out", "json"):
@@ -76,71 +148,130 @@ def main(args) -> int:
             if real in seen:
                 raise ValueError(f"{name} {path}: is also {seen[real]}; give separate files")
             seen[real] = name
+        options.select_dtype("float64")
+        family = family_from_args(args, args.samples)
+        num_samples = args.samples or int(getattr(family, "samples", 600) or 600)
+        check_int("--samples (the family's samples)", num_samples, 320, MAX_SAMPLES)
+        from jaxtma import families
+
+        others = {}
+        for name in args.generalise or ():
+            others[name] = families.resolve(name)
+        kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
+        n_other = len(others) or len(tuning_study.default_generalisation_families(num_samples))
+        n_other = n_other if args.generalise is not None else 0
+        overrides: dict = {}
+        if budget is not None:
+            overrides = tuning_study.budget_size(budget, kinds, num_samples, args.study, n_other)
+        if args.eval_runs is not None:
+            overrides["eval_runs"] = args.eval_runs
     except (ValueError, OSError) as err:
         print(f"jaxtma tune: error: {err}", file=sys.stderr)
         return 2
 
-    options.select_dtype("float64")
     from jaxtma import io
-    from jaxtma.experiments import tuning_study
+    from jaxtma import params as params_lib
 
-    kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
-    overrides = {} if args.eval_runs is None else {"eval_runs": args.eval_runs}
+    size = {**tuning_study.PROFILES[args.study], **overrides}
+    plan = tuning_study.study_plan(kinds, size, num_samples, args.study, n_other)
+    display = tuning_study.StageProgress(plan, enabled=not args.quiet)
+    if not args.quiet:
+        print(
+            f"jaxtma tune: {len(plan)} stages, {sum(st.steps for st in plan):.3g} trajectory-"
+            f"steps, ~{sum(st.seconds for st in plan) / 60:.1f} min estimated; sizes {size}",
+            file=sys.stderr,
+        )
+    constraints = tune.Constraints(nees_outlier_ratio=outlier_ratio, nees_peak_ratio=peak_ratio)
     study = tuning_study.search_study(
         kinds,
+        family=family,
+        family_name=args.family,
         profile=args.study,
         seed=args.seed,
-        num_samples=args.samples,
+        num_samples=num_samples,
+        constraints=constraints,
         progress=not args.quiet,
+        display=display,
         **overrides,
-    )
+    )  # fmt: skip
+    display.finish()
     ev = study.evaluation
-    print(tuning_study.format_table(ev, study.compute))
     best_filter, best_params = study.winners["preset"]
-    summary = {k: v for k, v in study.report["evaluation"]["preset"].items()}
+    # search_study's preset is the first kind with the lowest selection objective.
+    winner_label = min(kinds, key=lambda k: study.searches[k].best.objective)
+    print(
+        f"jaxtma tune: family {args.family}, filter {args.filter} ({', '.join(kinds)}); "
+        f"study {args.study}, seed {args.seed}, {num_samples} samples"
+    )
+    print(
+        "constraints (on the selection runs, against the paper defaults): false alarms <= "
+        f"{100 * constraints.false_alarm_rate:g} %,\n  straight p90 <= "
+        f"{constraints.straight_p90_ratio:g} x, NEES outlier fraction "
+        + (f"<= {outlier_ratio:g} x" if outlier_ratio else "off")
+        + ", NEES peak p99 "
+        + (f"<= {peak_ratio:g} x" if peak_ratio else "off")
+    )
+    print()
+    print(tuning_study.format_table(ev, study.compute, aliases=study.aliases))
+    summary = dict(study.report["evaluation"]["preset"])
+    user = params_lib.to_user(best_filter.schema, best_params)
+    tuned = set(best_filter.search_names)
+    print(
+        f"\nwinner: row '{winner_label}', filter {best_filter.kind} "
+        f"{dict(getattr(best_filter, 'filter', best_filter)._asdict())}"
+    )
+    for key, value in user.items():
+        mark = "tuned" if key in {best_filter.schema.field(n).key for n in tuned} else ""
+        print(f"  {key:<26} {value:.6g}  {mark}".rstrip())
+    record = tuning_study.preset_record(
+        family, args.family, seed=args.seed, profile=args.study, size=study.report["size"],
+        kinds=kinds, held_out=summary,
+    )  # fmt: skip
+    study.report["tuned_on"] = record
+    written = []
     io.save_params(
         args.params_out,
         best_filter,
         best_params,
-        extra={"evaluation": summary, "study": args.study},
+        extra={"evaluation": summary, "study": args.study, "tuned_on": record},
     )
-    print(f"winner ({best_filter.kind}) written to {args.params_out}", file=sys.stderr)
+    written.append(f"winner      {args.params_out}")
     about = (
-        f"jaxtma tune --study {args.study} --seed {args.seed}: the winner of the search over "
-        f"{', '.join(kinds)} on the mixed family (half manoeuvring), selected on separate runs "
-        "under the constraints, evaluated on held-out runs (evaluation below)."
+        f"jaxtma tune --family {args.family} --study {args.study} --seed {args.seed}: the "
+        f"winner of the search over {', '.join(kinds)} on the {args.family} family, selected "
+        "on separate runs under the constraints, evaluated on held-out runs (evaluation below;"
+        " tuned_on: the family, seed, version, study size)."
     )
     if args.preset_out:
         data = tuning_study.preset_dict(best_filter, best_params, about=about,
-                                        evaluation=summary)  # fmt: skip
+                                        evaluation=summary, tuned_on=record)  # fmt: skip
         io.atomic_write_text(args.preset_out, json.dumps(data, indent=2) + "\n")
-        print(f"preset written to {args.preset_out}", file=sys.stderr)
+        written.append(f"preset      {args.preset_out}")
     if args.ukf_preset_out and "ukf" in study.winners:
         f, p = study.winners["ukf"]
+        ukf_summary = dict(study.report["evaluation"]["ukf"])
         data = tuning_study.preset_dict(
             f, p, about=about.replace("the winner of", "the best UKF detector of"),
-            evaluation={k: v for k, v in study.report["evaluation"]["ukf"].items()},
+            evaluation=ukf_summary, tuned_on={**record, "held_out": ukf_summary},
         )  # fmt: skip
         io.atomic_write_text(args.ukf_preset_out, json.dumps(data, indent=2) + "\n")
-        print(f"UKF preset written to {args.ukf_preset_out}", file=sys.stderr)
-    if args.generalise:
-        presets = {"preset": study.winners["preset"]}
-        if "ukf" in study.winners:
-            presets["ukf"] = study.winners["ukf"]
+        written.append(f"UKF preset  {args.ukf_preset_out}")
+    if args.generalise is not None:
         runs = study.report["size"]["eval_runs"]
+        display.start("generalisation")
         gen = tuning_study.generalisation(
-            presets, num_runs=runs, num_samples=args.samples, seed=args.seed,
-            progress=not args.quiet,
+            {winner_label: study.winners["preset"]}, families_=others or None, num_runs=runs,
+            num_samples=num_samples, seed=args.seed, progress=not args.quiet,
         )  # fmt: skip
+        display.finish()
         study.report["generalisation"] = gen
-        print(f"\nOther families ({runs} held-out runs each; mean delay ± se, vs the defaults):")
-        for fam, rows in gen.items():
-            cells = [
-                f"{label} {r['mean']:6.1f}±{r['mean_se'] or 0:.1f} ({100 * r['relative']:+.0f}%, "
-                f"conv {r['fraction_converged']:.3f}, nonfinite {r['nonfinite']})"
-                for label, r in rows.items()
-            ]
-            print(f"  {fam:<14} " + "; ".join(cells))
+        print()
+        print(tuning_study.format_generalisation(gen, runs))
+    study.report["budget"] = args.budget
     if args.json:
         io.atomic_write_text(args.json, json.dumps(io.to_jsonable(study.report), indent=2) + "\n")
+        written.append(f"study       {args.json}")
+    print("\nwrote:")
+    for line in written:
+        print(f"  {line}")
     return 0
