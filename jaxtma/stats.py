@@ -80,8 +80,10 @@ def censored_percentile(samples, converged, q):
 
 
 class Convergence(NamedTuple):
-    """Convergence of one quantity over a member's runs (censored runs: ``+inf`` in percentiles,
-    a percentile among them ``None``; at their bound, ``T + 1``, in means).
+    """Convergence of one quantity over a member's runs.
+
+    Censored runs (never converged) count as ``+inf`` in percentiles, so a percentile that falls
+    among them is ``None``; in means they count at their bound, ``T + 1``.
 
     Attributes:
         fraction_converged: share of runs converged by their last sample.
@@ -127,8 +129,10 @@ class Delays(NamedTuple):
 
 
 class MemberMetrics(NamedTuple):
-    """Hard metrics of one filter setting over its runs: the one set that the Monte Carlo
-    summary, the tuning objective, the study's evaluation and the comparison all read.
+    """Hard metrics of one filter setting over its runs.
+
+    This is the one set that the Monte Carlo summary, the tuning objective, the study's
+    evaluation and the comparison all read.
 
     Every field defaults to ``None`` (unknown; the groups to groups of unknowns), so a field
     added here is optional for every consumer until it reads it. Empty counts give ``None``,
@@ -310,8 +314,15 @@ def summary_metrics(s: summary.TrajectorySummary, maneuvering) -> MemberMetrics:
 
 
 def member_metrics(result, member: int) -> MemberMetrics:
-    """:class:`MemberMetrics` of bank member ``member`` of a
-    :class:`jaxtma.montecarlo.BankResult` (:func:`summary_metrics` of its runs)."""
+    """:class:`MemberMetrics` of one member of a :class:`jaxtma.montecarlo.BankResult`.
+
+    Args:
+        result: a :class:`jaxtma.montecarlo.BankResult`.
+        member: index of the bank member.
+
+    Returns:
+        :func:`summary_metrics` of that member's runs.
+    """
     one = jax.tree_util.tree_map(lambda v: np.asarray(v)[member], result.summary)
     return summary_metrics(one, result.maneuvering)
 
@@ -329,8 +340,9 @@ def as_dict(value):
 
 
 def summarise_bank(result) -> list[dict]:
-    """Statistics per bank member, JSON-ready (floats, ints, ``None``): what ``jaxtma mc``
-    prints and writes.
+    """Statistics per bank member, JSON-ready (floats, ints, ``None``).
+
+    This is what ``jaxtma mc`` prints and writes.
 
     Args:
         result: a :class:`jaxtma.montecarlo.BankResult`.
