@@ -138,6 +138,7 @@ class LossSettings(NamedTuple):
     anneal_from: tuple | None = None
 
     def validate(self) -> LossSettings:
+        """Check the fields (``ValueError`` naming the field and the allowed values)."""
         if self.kind not in LOSS_KINDS:
             raise ValueError(f"kind = {self.kind!r}: allowed {LOSS_KINDS}")
         if not 0.0 < float(self.quantile) < 1.0:
@@ -266,8 +267,10 @@ def reduce_delays(delay, maneuvering, settings: LossSettings, span, xp=jnp):
 
 
 def _relaxed_loss(filter, family, names, num_samples, settings):
-    """``loss(theta, base, keys, temperatures, gate_temperature)``: ``base`` traced, so one
-    compiled loss (and its gradient) serves every starting point."""
+    """The relaxed loss ``loss(theta, base, keys, temperatures, gate_temperature)``.
+
+    ``base`` is traced, so one compiled loss (and its gradient) serves every starting point.
+    """
     relaxed = filter.with_gate(settings.gate).validate()
     span = settings.horizon or num_samples
     has_tau = "gate_temperature" in filter.schema.container._fields
@@ -380,8 +383,22 @@ def _geometric(start, end, frac):
 def default_optimizer(
     learning_rate: float = 0.15, steps: int = 30, clip: float = 1.0
 ) -> optax.GradientTransformation:
-    """The default chain: ``clip_by_global_norm(clip)`` then Adam with a cosine decay of the
-    learning rate to 10 % over ``steps``."""
+    """The default optimiser chain: global-norm clipping, then Adam with a cosine decay.
+
+    ``clip_by_global_norm(clip)`` (left out where ``clip <= 0``) then Adam whose learning rate
+    decays along a cosine to 10 % of ``learning_rate`` over ``steps``.
+
+    Args:
+        learning_rate: peak learning rate (unconstrained units), positive and finite.
+        steps: optimiser steps the cosine decay spans.
+        clip: global-norm bound of the gradient; ``<= 0`` for no clipping.
+
+    Returns:
+        An optax ``GradientTransformation``.
+
+    Raises:
+        ValueError: if ``learning_rate`` is not positive and finite.
+    """
     if not (learning_rate > 0 and math.isfinite(learning_rate)):
         raise ValueError(f"learning_rate = {learning_rate!r}: allowed (0, inf)")
     opt = optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=0.1))
@@ -414,6 +431,7 @@ def optimise(
         family: scenario family ``key -> Scenario``.
         base: starting params (also supplies the untuned values); default the filter's.
         names: tuned user keys (default ``filter.tuned_names``).
+        num_samples: run length ``T``.
         runs: trajectories per step (batch).
         steps: optimiser steps.
         key: PRNG key of the training batches (seed 0 if None).
@@ -609,12 +627,21 @@ def search_axes(filter, names=None, ranges=None) -> tuple[Axis, ...]:
 
 
 def sobol_points(axes, n: int, seed: int = 0) -> np.ndarray:
-    """``(n, d)`` user values of a scrambled Sobol design over ``axes`` (log-uniform on log
-    axes): space-filling where a grid of the same size would repeat each axis' few levels.
+    """``(n, d)`` user values of a scrambled Sobol design over ``axes``.
 
-    The sequence is drawn as a power-of-two block (``random_base2``, ``2**ceil(log2 n)``
-    points; no scipy balance warning) and its first ``n`` points kept: the same points as
-    ``random(n)``, and for ``n`` a power of two the balanced design itself."""
+    Log-uniform on log axes; space-filling where a grid of the same size would repeat each
+    axis' few levels. The sequence is drawn as a power-of-two block (``random_base2``,
+    ``2**ceil(log2 n)`` points; no scipy balance warning) and its first ``n`` points kept: the
+    same points as ``random(n)``, and for ``n`` a power of two the balanced design itself.
+
+    Args:
+        axes: the ``d`` :class:`Axis` values (:func:`search_axes`).
+        n: number of points.
+        seed: the scrambling seed.
+
+    Returns:
+        ``(n, d)`` float array of user values, column ``j`` within ``axes[j]``'s range.
+    """
     from scipy.stats import qmc
 
     m = max(int(n) - 1, 0).bit_length()
@@ -638,9 +665,9 @@ def search_coordinates(axes, values) -> np.ndarray:
 
 
 class Constraints(NamedTuple):
-    """What a tuned setting must respect, judged with the hard metric on the same runs as a
-    reference setting (the paper's defaults).
+    """What a tuned setting must respect, relative to a reference setting.
 
+    Judged with the hard metric on the same runs as the reference (the paper's defaults).
     Consistency (:data:`jaxtma.summary.NEES_OUTLIER`): the constraint reads the NEES outlier
     fraction **pooled over all the selection runs** (:attr:`jaxtma.stats.MemberMetrics.
     nees_outlier_fraction`), not the straight and manoeuvring fractions each. Pooled, the
@@ -686,8 +713,11 @@ class Constraints(NamedTuple):
 
 
 def _ratio_excess(value, reference, ratio) -> float:
-    """Relative excess of ``value`` over ``ratio * reference`` (0 when within; ``None`` values
-    have nothing to exceed). A zero reference makes any positive value a unit excess."""
+    """Relative excess of ``value`` over ``ratio * reference`` (0 when within).
+
+    ``None`` values (and a ``None`` ratio) have nothing to exceed. A zero reference makes any
+    positive value a unit excess.
+    """
     if ratio is None or value is None or reference is None:
         return 0.0
     if reference <= 0:
@@ -698,8 +728,17 @@ def _ratio_excess(value, reference, ratio) -> float:
 def consistency_excess(
     metrics: stats.MemberMetrics, reference: stats.MemberMetrics, constraints: Constraints
 ) -> dict:
-    """Relative excess per consistency constraint (0 when respected or off):
-    ``{"nees_outlier": ..., "nees_peak": ...}``."""
+    """Relative excess per consistency constraint (0 when respected or off).
+
+    Args:
+        metrics: :class:`jaxtma.stats.MemberMetrics` of the setting.
+        reference: :class:`jaxtma.stats.MemberMetrics` of the reference on the same runs.
+        constraints: :class:`Constraints` (``nees_outlier_ratio``, ``nees_peak_ratio``).
+
+    Returns:
+        ``{"nees_outlier": ..., "nees_peak": ...}``, each ``value / reference - ratio``
+        clipped at 0.
+    """
     return {
         "nees_outlier": _ratio_excess(
             metrics.nees_outlier_fraction,
@@ -718,12 +757,19 @@ def objective(
     """Mean delay plus exact penalties for violated constraints (and for non-finite runs).
 
     Args:
-        metrics, reference: :class:`jaxtma.stats.MemberMetrics` of the setting and of the
-            reference on the same runs (:func:`jaxtma.stats.member_metrics`); the straight
-            runs' p90 counts censored runs at their bound. A false-alarm rate without counted
-            samples (``None``) has nothing to exceed, nor has a p90 without straight runs, nor
-            a NEES figure without counted samples.
+        metrics: :class:`jaxtma.stats.MemberMetrics` of the setting
+            (:func:`jaxtma.stats.member_metrics`); the straight runs' p90 counts censored
+            runs at their bound. A false-alarm rate without counted samples (``None``) has
+            nothing to exceed, nor has a p90 without straight runs, nor a NEES figure without
+            counted samples.
+        reference: :class:`jaxtma.stats.MemberMetrics` of the reference on the same runs.
         constraints: :class:`Constraints`.
+
+    Returns:
+        The penalised mean delay (samples).
+
+    Raises:
+        ValueError: if ``metrics.delays.mean`` is ``None`` (no runs).
     """
     excess_fa = max(0.0, (metrics.false_alarm_rate or 0.0) - constraints.false_alarm_rate)
     p90_ref = max(reference.straight.p90_at_bound or 0.0, 1.0)
@@ -738,11 +784,13 @@ def objective(
 
 
 def constrained_figures(metrics: stats.MemberMetrics) -> dict:
-    """The figures of a :class:`jaxtma.stats.MemberMetrics` that :func:`objective` weighs,
+    """The figures of a :class:`jaxtma.stats.MemberMetrics` that :func:`objective` weighs.
+
     JSON-ready: ``mean`` (total delay, censored runs at their bound), ``maneuvering_mean``,
     ``straight_p90`` (censored runs at their bound), ``false_alarm_rate``, ``converged``
     (fraction, total), ``nonfinite``, ``nees_outlier_fraction`` (pooled) and
-    ``nees_peak_p99``; ``None`` where a count is empty."""
+    ``nees_peak_p99``; ``None`` where a count is empty.
+    """
     return {
         "mean": metrics.delays.mean,
         "maneuvering_mean": metrics.maneuvering.mean,
@@ -759,8 +807,13 @@ _TIME_UNITS = {"s": 1.0 / 60.0, "sec": 1.0 / 60.0, "m": 1.0, "min": 1.0, "h": 60
 
 
 def parse_budget(text) -> tuple[str, float]:
-    """A compute budget: ``"5m"``, ``"90s"``, ``"1.5h"`` (wall minutes) or a plain number such
-    as ``"2e9"`` (trajectory-steps).
+    """Parse a compute budget: wall time or a number of trajectory-steps.
+
+    ``"5m"``, ``"90s"``, ``"1.5h"`` are wall minutes; a plain number such as ``"2e9"`` counts
+    trajectory-steps.
+
+    Args:
+        text: the budget as given (a string, or anything ``str`` turns into one).
 
     Returns:
         ``("minutes", value)`` or ``("steps", value)``.
@@ -857,8 +910,9 @@ def search(
     progress: bool = True,
     on_stage=None,
 ) -> SearchResult:
-    """Find the best settings of several filter structures: global bank, gradient refinement,
-    selection on separate runs.
+    """Find the best settings of several filter structures.
+
+    Three stages: a global bank, a gradient refinement, a selection on separate runs.
 
     1. **Global stage.** For each structure (a filter value: kind, detector statistic,
        window, ``min_on``...), a scrambled Sobol design of ``points`` settings over the full
@@ -880,8 +934,9 @@ def search(
         key: the search's PRNG key (stages use ``fold_in(key, GLOBAL_SALT)`` etc.).
         num_samples: run length.
         points: global design size per structure.
-        global_runs, refine_runs, selection_runs: trajectories per stage (per setting; per
-            step for the refinement).
+        global_runs: trajectories per setting in the global stage.
+        refine_runs: trajectories per optimiser step in the local refinement.
+        selection_runs: trajectories per setting in the selection stage.
         top: refined starts per structure.
         steps: optimiser steps per start.
         reference: ``(filter, params)`` the constraints are relative to (default: the first
