@@ -137,8 +137,11 @@ def _bootstrap_se(values, converged, q, rng, n=200):
 
 
 def _stats(d: stats.Delays, delay, converged, rng):
-    """The table's figures of a :class:`jaxtma.stats.Delays`, with bootstrap standard errors
-    of its percentiles from the runs' ``delay`` and ``converged``."""
+    """The table's figures of a :class:`jaxtma.stats.Delays`, with bootstrap standard errors.
+
+    The standard errors of its median and p90 are bootstrapped from the runs' ``delay`` and
+    ``converged``.
+    """
     if d.n == 0:
         return {"n": 0}
     return {
@@ -171,6 +174,8 @@ def evaluate(
         family: scenario family.
         settings: ``{label: (filter, params)}`` (scalar leaves).
         num_runs: held-out trajectories.
+        num_samples: run length ``T``.
+        progress: progress bars (tqdm) on stderr.
 
     Returns:
         ``{label: {"all"|"straight"|"maneuvering": stats, "false_alarm_rate",
@@ -256,9 +261,11 @@ def gap_closed(
     bound: str = "clairvoyant",
     min_gap: float = stats.MIN_GAP,
 ):
-    """Fraction of the default-to-clairvoyant gap in mean delay that ``label`` closes
-    (:func:`jaxtma.stats.gap_closed`: ``None`` where the bound is less than ``min_gap``
-    better than the default, relative)."""
+    """Fraction of the default-to-clairvoyant gap in mean delay that ``label`` closes.
+
+    :func:`jaxtma.stats.gap_closed` of the labels' mean delays: ``None`` where the bound is
+    less than ``min_gap`` better than the default, relative.
+    """
     d = evaluation[default]["all"]["mean"]
     b = evaluation[bound]["all"]["mean"]
     x = evaluation[label]["all"]["mean"]
@@ -281,8 +288,9 @@ def format_table(
     aliases: dict | None = None,
     legend: bool = True,
 ) -> str:
-    """Plain-text tables of an :func:`evaluate` result: delays, then consistency, then a legend
-    line per column (each table fits :data:`TABLE_WIDTH` columns).
+    """Plain-text tables of an :func:`evaluate` result: delays, consistency, a legend.
+
+    The legend has a line per column; each table fits :data:`TABLE_WIDTH` columns.
 
     Args:
         evaluation: :func:`evaluate`'s result.
@@ -409,8 +417,13 @@ COMPILE_SECONDS = 13.0
 
 
 class Stage(NamedTuple):
-    """One stage of a study's plan: its name, estimated trajectory-steps (UKF-equivalent) and
-    compilations."""
+    """One stage of a study's plan.
+
+    Attributes:
+        name: the stage's name (``"global ukf"``, ``"held-out evaluation"``...).
+        steps: estimated trajectory-steps (UKF-equivalent).
+        compiles: estimated compilations.
+    """
 
     name: str
     steps: float
@@ -424,8 +437,10 @@ class Stage(NamedTuple):
 
 def study_plan(kinds, size: dict, num_samples: int, profile: str = "quick",
                generalise: int = 0) -> list[Stage]:  # fmt: skip
-    """The stages of :func:`search_study` with their estimated cost (the progress display's
-    and :func:`budget_size`'s model; estimates, not measurements).
+    """The stages of :func:`search_study` with their estimated cost.
+
+    This is the model of the progress display and of :func:`budget_size`: estimates, not
+    measurements.
 
     Args:
         kinds: filter kinds searched.
@@ -510,11 +525,19 @@ def _duration(seconds: float) -> str:
 
 
 class StageProgress:
-    """The study's progress display on stderr: a line as each stage starts (``[2/8] refine
-    imm``) with its estimate and the study's estimated time left, heartbeat lines with the
-    elapsed time while it compiles and runs (its own tqdm bar moves once compiled), and a line
-    when it ends. The time left scales the plan's estimates by the measured ratio of the
-    elapsed time to the estimates of the stages done."""
+    """The study's progress display on stderr.
+
+    A line as each stage starts (``[2/8] refine imm``) with its estimate and the study's
+    estimated time left, heartbeat lines with the elapsed time while it compiles and runs (its
+    own tqdm bar moves once compiled), and a line when it ends. The time left scales the plan's
+    estimates by the measured ratio of the elapsed time to the estimates of the stages done.
+
+    Args:
+        plan: the :class:`Stage` values of :func:`study_plan`, in order.
+        enabled: print anything at all (``False``: a silent display).
+        stream: where the lines go (default ``sys.stderr``).
+        beat: seconds between heartbeat lines (``<= 0``: none).
+    """
 
     def __init__(self, plan: list[Stage], enabled: bool = True, stream=None, beat: float = 20.0):
         import sys
@@ -534,8 +557,17 @@ class StageProgress:
             print(text, file=self.stream, flush=True)
 
     def left(self, include_current: bool = True) -> float:
-        """Estimated seconds left (the stages not finished), scaled by the measured ratio of
-        elapsed to estimated time over the stages done."""
+        """Estimated seconds left in the stages not finished.
+
+        The plan's estimates are scaled by the measured ratio of elapsed to estimated time
+        over the stages done.
+
+        Args:
+            include_current: count the running stage as not finished.
+
+        Returns:
+            The estimate, in seconds.
+        """
         first = max(self.index, 0) + (0 if include_current else 1)
         rest = sum(st.seconds for st in self.plan[first:])
         ratio = self.done_seconds / self.done_estimate if self.done_estimate > 0 else 1.0
@@ -604,8 +636,15 @@ class SearchStudy(NamedTuple):
 
 
 def duplicate_labels(labelled: dict) -> dict:
-    """``{label: primary}`` for each label of ``{label: (filter, params)}`` whose filter and
-    parameter values equal an earlier label's (the first such label is the primary)."""
+    """The labels that repeat an earlier label's setting, each with its primary.
+
+    Args:
+        labelled: ``{label: (filter, params)}``.
+
+    Returns:
+        ``{label: primary}`` for each label whose filter and parameter values equal an earlier
+        label's (the first such label is the primary).
+    """
     seen: list = []
     out = {}
     for label, (filt, p) in labelled.items():
@@ -655,9 +694,22 @@ def search_study(
         kinds: filter kinds to search (``"ukf"``, ``"ekf"``, ``"imm"``).
         family: scenario family (default ``families.mixed(0.5, num_samples)``).
         profile: a key of :data:`PROFILES`; ``overrides`` replace its entries.
+        seed: the study's seed: the search keys and the held-out key derive from
+            ``PRNGKey(seed)``, and it is each search's Sobol scrambling seed.
+        num_samples: run length ``T``.
+        constraints: :class:`jaxtma.tune.Constraints` of every search, relative to the
+            paper's defaults.
         family_name: how the report names ``family``.
+        progress: progress bars (tqdm) on stderr.
         display: a :class:`StageProgress` over :func:`study_plan` (the stage lines; the
             caller finishes it, so that later stages can follow).
+        **overrides: entries of the profile's sizes to replace (``points``, ``eval_runs``...).
+
+    Returns:
+        :class:`SearchStudy`.
+
+    Raises:
+        ValueError: if ``profile`` is not a key of :data:`PROFILES`.
     """
     if profile not in PROFILES:
         raise ValueError(f"profile = {profile!r}: allowed {', '.join(PROFILES)}")
@@ -767,9 +819,15 @@ def search_study(
 
 
 def default_generalisation_families(num_samples: int = 600) -> dict:
-    """The families :func:`generalisation` uses by default: ``paper`` (half manoeuvring),
-    ``broad`` (robustness), ``scenario1``, ``scenario2`` and a ``mixed`` variant with onsets
-    anywhere in 25 %..75 % of the run and the observer heading north."""
+    """The families :func:`generalisation` uses by default, ``{name: family}``.
+
+    ``paper`` (half manoeuvring), ``broad`` (robustness), ``scenario1``, ``scenario2`` and a
+    ``mixed`` variant with onsets anywhere in 25 %..75 % of the run and the observer heading
+    north.
+
+    Args:
+        num_samples: run length ``T`` of every family.
+    """
     return {
         "paper": families.get_family("paper", num_samples),
         "broad": families.get_family("broad", num_samples),
@@ -790,6 +848,10 @@ def generalisation(presets: dict, *, families_: dict | None = None, num_runs: in
             family's own run length is used where it has one (``samples``), else
             ``num_samples``.
         num_runs: held-out runs per family (the study's held-out keys).
+        num_samples: run length of a family that has none of its own.
+        seed: the study's seed (the held-out key is ``fold_in(PRNGKey(seed), HELD_OUT_SALT)``,
+            as in :func:`search_study`).
+        progress: progress bars (tqdm) on stderr.
 
     Returns:
         ``{family: {label: {mean, mean_se, median, fraction_converged, nonfinite, relative,
@@ -855,8 +917,15 @@ def preset_record(family, family_name: str, *, seed: int, profile: str, size: di
         family: the family tuned on (a :class:`jaxtma.families.Spec` is recorded as its
             document and its TOML text; a Python family by name only).
         family_name: the name or path given.
-        seed, profile, size, kinds: the study's seed, profile, sizes and searched kinds.
+        seed: the study's seed.
+        profile: the study's profile (a key of :data:`PROFILES`).
+        size: the study's sizes (the profile's entries with their overrides).
+        kinds: the filter kinds searched.
         held_out: the winner's held-out figures.
+
+    Returns:
+        ``{"family", "family_spec", "family_toml" (for a spec), "seed", "jaxtma_version",
+        "study", "size", "kinds", "held_out"}``.
     """
     from jaxtma import __version__
     from jaxtma.families import spec as spec_lib
@@ -874,8 +943,19 @@ def preset_record(family, family_name: str, *, seed: int, profile: str, size: di
 
 def preset_dict(filter, params, *, about: str, evaluation: dict | None = None,
                 tuned_on: dict | None = None) -> dict:  # fmt: skip
-    """The params JSON of a shipped preset, with how it was made (``tuned_on``:
-    :func:`preset_record`)."""
+    """The params JSON of a shipped preset, with how it was made.
+
+    Args:
+        filter: the preset's filter value.
+        params: its params.
+        about: a sentence saying what the preset is.
+        evaluation: the held-out figures to record, or ``None``.
+        tuned_on: how it was tuned (:func:`preset_record`), or ``None``.
+
+    Returns:
+        The JSON-ready dict (:func:`jaxtma.io.params_to_dict` plus ``about``, ``evaluation``,
+        ``tuned_on``).
+    """
     from jaxtma import io
 
     data = io.params_to_dict(filter, params)
