@@ -207,8 +207,11 @@ class Case(NamedTuple):
 
 
 class MatchedCheck(NamedTuple):
-    """Post-convergence RMSE/sqrt(bound) and ANEES of one row on the matched truth, against
-    :data:`RATIO_TARGET` and :data:`OUTSIDE_TARGET`, counted from ``from_sample``."""
+    """Post-convergence RMSE/sqrt(bound) and ANEES of one row on the matched truth.
+
+    The ratios and the ANEES are counted from ``from_sample`` and judged against
+    :data:`RATIO_TARGET` and :data:`OUTSIDE_TARGET`; ``passed`` says whether the row meets them.
+    """
 
     from_sample: int
     position_ratio_mean: float
@@ -226,9 +229,15 @@ class MatchedCheck(NamedTuple):
 
 
 class PairedDelay(NamedTuple):
-    """A row against the verdict's first: its median delay after the onset, the paired median
-    difference (row - first, over runs both converged) and the share of those runs where the
-    first converged earlier (``None`` where no run converged in both)."""
+    """A row against the verdict's first, paired over the same runs.
+
+    Attributes:
+        median_delay: the row's median delay after the onset (``None``: censored).
+        paired_median_difference: median of row - first over the runs where both converged.
+        fraction_best_earlier: share of those runs where the first converged earlier.
+
+    The paired figures are ``None`` where no run converged in both.
+    """
 
     median_delay: float | None
     paired_median_difference: float | None
@@ -474,13 +483,16 @@ def run(
         cases: subset of :data:`CASES`.
         family: the scenario family of the ``"family"`` case (needed if it is in ``cases``).
         family_name: its name, for the labels.
-        runs, num_samples, seed: Monte Carlo size and seed.
+        runs: Monte Carlo runs per case (the same trajectories for every row).
+        num_samples: run length ``T``.
+        seed: the trajectory keys derive from ``PRNGKey(seed)``.
         at: samples at which RMSE is tabled (those outside ``[3, num_samples]`` are dropped).
-        reference, bound_row: labels of the paper-default row and of the clairvoyant row; when
-            both are present every row gets ``gap_closed``, the fraction of the gap in mean
+        reference: label of the paper-default row. When it and ``bound_row`` are both
+            present every row gets ``gap_closed``, the fraction of the gap in mean
             convergence (sample or delay, censored runs at their bound) that it closes
             (:func:`jaxtma.stats.gap_closed`: ``None``, printed ``-``, where the bound is less
             than 5 % better than the default, as on scenario 1).
+        bound_row: label of the clairvoyant row (the other end of ``gap_closed``'s gap).
         progress: compile and timing lines on stderr.
 
     Returns:
