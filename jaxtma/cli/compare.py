@@ -21,6 +21,7 @@ from jaxtma.cli.families import add_family_argument
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``jaxtma compare`` to ``parser``."""
     from jaxtma.experiments import compare
 
     parser.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per case (200)")
@@ -105,8 +106,15 @@ def _fmt(v, spec=".0f"):
 
 
 def format_case(case, runs: int, samples: int) -> str:
-    """The table of one :class:`jaxtma.experiments.compare.Case` (fits 100 columns for up to
-    two tabled samples; one more row of 28 columns per further sample)."""
+    """The table of one :class:`jaxtma.experiments.compare.Case`, as text.
+
+    It fits 100 columns for up to two tabled samples; each further sample adds 28 columns.
+
+    Args:
+        case: the :class:`jaxtma.experiments.compare.Case`.
+        runs: Monte Carlo runs, for the title.
+        samples: run length, for the title.
+    """
     rows = case.rows
     first = next(iter(rows.values()))
     lines = [
@@ -223,8 +231,16 @@ def _row_json(r, gaps: bool) -> dict:
 
 
 def to_json(comparison, *, params=None, preset=None) -> dict:
-    """The JSON report of a :class:`jaxtma.experiments.compare.Comparison` (with the
-    ``--params``/``--preset`` of the tuned row), before :func:`jaxtma.io.to_jsonable`."""
+    """The JSON report of a :class:`jaxtma.experiments.compare.Comparison`.
+
+    Args:
+        comparison: the :class:`jaxtma.experiments.compare.Comparison`.
+        params: the ``--params`` file of the tuned row, recorded in the settings.
+        preset: the ``--preset`` name of the tuned row, recorded in the settings.
+
+    Returns:
+        The report dict, before :func:`jaxtma.io.to_jsonable`.
+    """
     c = comparison
     report: dict = dict(
         settings=dict(
@@ -271,6 +287,7 @@ def to_json(comparison, *, params=None, preset=None) -> dict:
 
 
 def main(args) -> int:
+    """Run ``jaxtma compare`` on the parsed ``args``; returns the exit code (0, or 2: bad input)."""
     try:
         at, filter_names, cases = _validate(args)
         if args.out is not None:
