@@ -46,6 +46,7 @@ from jaxtma.cli.families import add_family_argument, family_from_args
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``jaxtma mc`` to ``parser``."""
     add_family_argument(parser)
     parser.add_argument("--runs", type=int, default=1000, help="trajectories N (default 1000)")
     parser.add_argument(
@@ -273,6 +274,11 @@ def _on_signal(signum, frame):
 
 
 def main(args) -> int:
+    """Run ``jaxtma mc`` on the parsed ``args``; returns the exit code.
+
+    0 on success, 2 on bad input (or a run that does not fit in memory), and ``128 + signum``
+    (130, 143) when SIGINT or SIGTERM stops the run between blocks.
+    """
     try:
         _validate(args)
         _check_memory(args, _grid_size(args))

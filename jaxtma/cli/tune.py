@@ -1,14 +1,14 @@
-"""``jaxtma tune``: find the best settings of the UKF, the EKF and the IMM on an engagement
-family, and report them on held-out runs of it.
+"""``jaxtma tune``: find the best settings of the UKF, EKF and IMM on an engagement family.
 
-A thin layer over :func:`jaxtma.experiments.tuning_study.search_study`: for each filter kind,
-a global filter bank over the full parameter ranges and the enumerated static structures,
-multi-start gradient refinement (optax, forward mode) of the best cells, selection on separate
-runs under the constraints (false alarms <= 1 % of straight samples, straight-target p90
-within 5 % of the paper defaults', the pooled NEES outlier fraction no worse than the
-defaults' (``--nees-outlier-ratio``), optionally the post-onset NEES peak
-(``--nees-peak-ratio``)); then the held-out evaluation against the paper's defaults (and, where
-their kind is searched, no inflation and the IMM's defaults) and the clairvoyant bound.
+The winners are reported on held-out runs of the same family. A thin layer over
+:func:`jaxtma.experiments.tuning_study.search_study`: for each filter kind, a global filter
+bank over the full parameter ranges and the enumerated static structures, multi-start gradient
+refinement (optax, forward mode) of the best cells, selection on separate runs under the
+constraints (false alarms <= 1 % of straight samples, straight-target p90 within 5 % of the
+paper defaults', the pooled NEES outlier fraction no worse than the defaults'
+(``--nees-outlier-ratio``), optionally the post-onset NEES peak (``--nees-peak-ratio``)); then
+the held-out evaluation against the paper's defaults (and, where their kind is searched, no
+inflation and the IMM's defaults) and the clairvoyant bound.
 
 Examples::
 
@@ -41,6 +41,7 @@ from jaxtma.cli.families import add_family_argument, family_from_args
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``jaxtma tune`` to ``parser``."""
     add_family_argument(
         parser, default="mixed", help="the family to search, select and evaluate on"
     )
@@ -122,6 +123,7 @@ def _ratio(text: str, flag: str) -> float | None:
 
 
 def main(args) -> int:
+    """Run ``jaxtma tune`` on the parsed ``args``; returns the exit code (0, or 2: bad input)."""
     from jaxtma._checks import check_int
     from jaxtma._limits import MAX_SAMPLES
 
