@@ -237,11 +237,13 @@ def _check_track_outcome(rc, err, tb, folder, before, names, log, out, *, expect
         lines = out.read_text().splitlines()
         assert lines[0] == ",".join(io.TRACK_COLUMNS)
         table = [line.split(",") for line in lines[1:]]
-        estimate = list(range(1, 12)) + list(range(16, 22))
+        # Estimate, detector and covariance cells; before the first estimate only time_s and
+        # fused (0) are written (README, "Recorded logs").
+        estimate = list(range(1, 12)) + [13, 14] + list(range(16, len(io.TRACK_COLUMNS)))
         started = False
         for cells in table:
             started = started or cells[1] != ""
-            need = (estimate if started else []) + [13, 14, 15]
+            need = (estimate if started else []) + [15]
             bad = [j for j in need if cells[j] == "" or not math.isfinite(float(cells[j]))]
             if bad:
                 FIGURES["silent NaNs"] += 1
