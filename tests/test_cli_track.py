@@ -194,7 +194,7 @@ def test_params_file_and_flags(tmp_path, sim, monkeypatch):
     class Stop(Exception):
         pass
 
-    def spy(filt, params, chunks, chunk_length):
+    def spy(filt, params, chunks, chunk_length, validated=False):
         seen.update(params=params, config=filt, dtype=next(iter(chunks)).z.dtype)
         raise Stop
         yield  # a generator, as stream_filter
@@ -552,7 +552,7 @@ def test_detector_flag_and_the_files_threshold(tmp_path, sim, monkeypatch, capsy
     class Stop(Exception):
         pass
 
-    def spy(filt, params, chunks, chunk_length):
+    def spy(filt, params, chunks, chunk_length, validated=False):
         seen.update(filt=filt, threshold=float(params.threshold))
         raise Stop
         yield

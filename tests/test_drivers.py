@@ -137,3 +137,22 @@ def test_reference_filter_defaults():
     )
     with pytest.raises(ValueError, match="update = 'kf': allowed"):
         IMM(update="kf").validate()
+
+
+def test_stream_validates_each_chunk_unless_the_caller_has(monkeypatch):
+    # jaxtma.io.tracks.track_log passes validated=True: iter_log has checked every row.
+    meas = _long(20)
+    p = UKF().default_params()
+    calls = []
+    real = drivers.validate_measurements
+
+    def counting(m, **kwargs):
+        calls.append(kwargs.get("name"))
+        return real(m, **kwargs)
+
+    monkeypatch.setattr(drivers, "validate_measurements", counting)
+    list(drivers.stream_filter(UKF(), p, [meas], chunk_length=20))
+    assert calls == ["chunk 0"]
+    calls.clear()
+    list(drivers.stream_filter(UKF(), p, [meas], chunk_length=20, validated=True))
+    assert calls == []

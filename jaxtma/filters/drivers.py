@@ -111,7 +111,7 @@ def _scan_chunk(filter, params, carry, xs):
     return jax.lax.scan(step, carry, xs)
 
 
-def stream_filter(filter, params, chunks, *, chunk_length: int = 4096):
+def stream_filter(filter, params, chunks, *, chunk_length: int = 4096, validated: bool = False):
     """Run ``filter`` over a long sequence given in chunks, the scan carry carried across.
 
     One compiled function serves every chunk (a ``lax.scan`` of ``filter.step`` over
@@ -126,6 +126,9 @@ def stream_filter(filter, params, chunks, *, chunk_length: int = 4096):
         chunks: iterable of :class:`Measurements`, each ``(n, ...)`` with
             ``1 <= n <= chunk_length``, of one dtype.
         chunk_length: the compiled length (static).
+        validated: the caller has already checked every chunk (as
+            :func:`jaxtma.io.logs.iter_log` checks every row it reads), so the per-chunk
+            :func:`validate_measurements` is skipped rather than done twice.
 
     Yields:
         ``(Estimates, StepInfo)`` of each chunk as numpy arrays, leading axis ``n``. Chunk
@@ -140,7 +143,8 @@ def stream_filter(filter, params, chunks, *, chunk_length: int = 4096):
     chunk_length = check_int("chunk_length", chunk_length, 1)
     carry, dtype, short, pending = None, None, None, None
     for index, chunk in enumerate(chunks):
-        validate_measurements(chunk, name=f"chunk {index}")
+        if not validated:
+            validate_measurements(chunk, name=f"chunk {index}")
         n = int(np.shape(chunk.z)[0])
         if n > chunk_length:
             raise ValueError(f"chunk {index} has {n} samples: allowed at most {chunk_length}")

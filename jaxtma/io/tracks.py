@@ -587,7 +587,9 @@ def track_log(
                 chunk_rows=chunk_rows,
             )
             chunks = measurements(reader)
-            for est, info in drivers.stream_filter(filter, params, chunks, chunk_length=chunk_rows):
+            for est, info in drivers.stream_filter(
+                filter, params, chunks, chunk_length=chunk_rows, validated=True
+            ):
                 chunk = held.popleft()
                 # The file's numpy values: track_table only reads them (np.asarray).
                 meas = Measurements(
