@@ -28,6 +28,12 @@ Size: environment variable `JAXTMA_NB_SIZE` = `small` (used by the tests), `medi
     (
         "code",
         """import os
+
+# Before JAX starts its CPU backend: XLA:CPU's concurrency-optimised scheduler can hang large
+# batched programs on a 2-core machine (jaxtma.runtime.avoid_cpu_scheduler_deadlock).
+from jaxtma.runtime import avoid_cpu_scheduler_deadlock
+
+avoid_cpu_scheduler_deadlock()
 import jax
 jax.config.update("jax_enable_x64", True)
 import matplotlib.pyplot as plt
