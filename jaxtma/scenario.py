@@ -344,19 +344,29 @@ def _check_legs(legs, turns):
         if turns:
             raise ValueError("observer_leg_turns given without observer_legs")
         return None
+    if not isinstance(legs, (list, tuple, np.ndarray)):
+        raise ValueError(
+            f"observer_legs = {_short(legs)}: must be a list of (course_deg, speed_mps, "
+            "depth_rate_mps)"
+        )
+    if turns is not None and not isinstance(turns, (list, tuple, np.ndarray)):
+        raise ValueError(
+            f"observer_leg_turns = {_short(turns)}: must be a list of (onset_sample, "
+            "turn_rate_deg_s)"
+        )
     legs = list(legs)
-    turns = list(turns or [])
+    turns = list(turns if turns is not None else [])
     if not 1 <= len(legs) <= MAX_LEGS:
         raise ValueError(f"observer_legs: {len(legs)} legs: allowed 1 to {MAX_LEGS}")
     if len(turns) != len(legs) - 1:
         raise ValueError(
-            f"observer_leg_turns: {len(turns)} turns for {len(legs)} legs: allowed one turn "
-            "per leg change"
+            f"observer_legs: {len(legs)} legs need observer_leg_turns with one turn per leg "
+            f"change ({len(legs) - 1}), got {len(turns)}"
         )
     out = []
     last = 0
     for j, leg in enumerate(legs):
-        if len(leg) != 3:
+        if not isinstance(leg, (list, tuple, np.ndarray)) or len(leg) != 3:
             raise ValueError(
                 f"observer_legs[{j}] = {_short(leg)}: must be (course_deg, speed_mps, "
                 "depth_rate_mps)"
@@ -366,7 +376,8 @@ def _check_legs(legs, turns):
         depth_rate = _check(f"observer_legs[{j}] depth_rate_mps", leg[2], -1e2, 1e2, "m/s")
         onset, rate = 0, 0.0
         if j > 0:
-            if len(turns[j - 1]) != 2:
+            turn = turns[j - 1]
+            if not isinstance(turn, (list, tuple, np.ndarray)) or len(turn) != 2:
                 raise ValueError(
                     f"observer_leg_turns[{j - 1}] = {_short(turns[j - 1])}: must be "
                     "(onset_sample, turn_rate_deg_s)"

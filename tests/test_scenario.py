@@ -452,7 +452,7 @@ def test_observer_legs_closed_form_and_validation():
         y = 5 * a + (5 * np.sin(m * d / 2) / np.sin(d / 2) * np.cos((m + 1) * d / 2) if m else 0)
         ref.append([x + 5 * b, y, float(max(k - 10, 0))])
     np.testing.assert_allclose(np.asarray(truth.observer_position), np.array(ref), atol=1e-9)
-    with pytest.raises(ValueError, match="observer_leg_turns: 0 turns for 2 legs"):
+    with pytest.raises(ValueError, match=r"observer_legs: 2 legs need observer_leg_turns .*got 0"):
         scenario.make_scenario(observer_legs=[(0.0, 5.0, 0.0), (90.0, 5.0, 0.0)])
     with pytest.raises(ValueError, match=r"observer_leg_turns\[0\] turn_rate_deg_s = 0.0"):
         scenario.make_scenario(observer_legs=[(0.0, 5.0, 0.0), (90.0, 5.0, 0.0)],
@@ -471,3 +471,10 @@ def test_ramp_is_the_one_ramp_of_the_simulator():
     change = scenario.ramp(s.target_course, s.next_course, s.turn_rate, s.maneuver_onset, k,
                            s.dt, angular=True, relative=True)  # fmt: skip
     np.testing.assert_allclose(float(change[-1]), np.radians(35.0), rtol=1e-12)
+
+
+@pytest.mark.parametrize("legs", [0.0, "00", [1.0, 2.0], [(90.0, 4.0, 0.0), 5.0]])
+def test_malformed_observer_legs_are_a_message_naming_the_field(legs):
+    # Found by the fuzz suite: a float raised TypeError, a string was split into characters.
+    with pytest.raises(ValueError, match=r"observer_leg"):
+        scenario.make_scenario(observer_legs=legs, observer_leg_turns=[(100, 3.0)])
