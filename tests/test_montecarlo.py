@@ -123,17 +123,7 @@ def sharded(tmp_path_factory):
 @pytest.fixture(scope="module")
 def base(sharded):
     del sharded  # started first so that it compiles while this process does
-    return mc.run(
-        jax.random.PRNGKey(SEED),
-        FAMILY,
-        FILTER,
-        make_bank(FILTER, GRID),
-        num_samples=T,
-        num_runs=N,
-        block_size=BLOCK,
-        progress=False,
-        devices=jax.local_devices()[:1],
-    )
+    return _run_base()
 
 
 @pytest.fixture(scope="module")
