@@ -70,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxtma import metrics, montecarlo, stats
+from jaxtma import metrics, montecarlo, stats, summary
 from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
 from jaxtma._checks import check_int
@@ -684,6 +684,14 @@ class Constraints(NamedTuple):
             this times the reference's.
         nees_outlier_ratio: the pooled NEES outlier fraction may be at most this times the
             reference's (1.0: no worse than the defaults'); ``None``: off.
+        nees_outlier_floor: a pooled outlier fraction at or below this always respects the
+            outlier constraint. The default is the nominal tail, ``1 -``
+            :data:`jaxtma.summary.NEES_OUTLIER_PROBABILITY` (0.5 %): the fraction a perfectly
+            consistent filter shows. Without it, where the reference itself sits at or below
+            the nominal rate (straight-heavy families, where the defaults are slightly
+            conservative), the constraint demands more than consistency and excludes
+            settings by sampling noise: on a few hundred selection runs, 0.49 % against
+            0.42 % is not a difference a user could see. ``None`` or 0: no floor.
         nees_peak_ratio: the 99th percentile over manoeuvring runs of the post-onset NEES peak
             (``nees_peak_p99``) may be at most this times the reference's; ``None`` (default):
             off.
@@ -698,6 +706,7 @@ class Constraints(NamedTuple):
     nees_outlier_ratio: float | None = 1.0
     nees_peak_ratio: float | None = None
     penalty: float = 1000.0
+    nees_outlier_floor: float | None = 1.0 - summary.NEES_OUTLIER_PROBABILITY
 
     def validate(self) -> Constraints:
         """Check the fields (``ValueError`` naming the field and the allowed range)."""
@@ -709,6 +718,9 @@ class Constraints(NamedTuple):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} = {v!r} is out of range: allowed None or (0, inf)")
+        v = self.nees_outlier_floor
+        if v is not None and not (isinstance(v, (int, float)) and 0 <= v < 1):
+            raise ValueError(f"nees_outlier_floor = {v!r} is out of range: allowed None or [0, 1)")
         return self
 
 
@@ -737,13 +749,17 @@ def consistency_excess(
 
     Returns:
         ``{"nees_outlier": ..., "nees_peak": ...}``, each ``value / reference - ratio``
-        clipped at 0.
+        clipped at 0; the outlier excess is 0 where the fraction is at or below
+        ``constraints.nees_outlier_floor``.
     """
+    outliers = metrics.nees_outlier_fraction
+    floor = constraints.nees_outlier_floor
+    within_floor = outliers is not None and floor is not None and outliers <= floor
     return {
-        "nees_outlier": _ratio_excess(
-            metrics.nees_outlier_fraction,
-            reference.nees_outlier_fraction,
-            constraints.nees_outlier_ratio,
+        "nees_outlier": 0.0
+        if within_floor
+        else _ratio_excess(
+            outliers, reference.nees_outlier_fraction, constraints.nees_outlier_ratio
         ),
         "nees_peak": _ratio_excess(
             metrics.nees_peak_p99, reference.nees_peak_p99, constraints.nees_peak_ratio

@@ -31,6 +31,8 @@ def test_cli_tune_refuses_bad_constraints_budget_and_family(tmp_path, capsys):
     for argv, text in (
         (["--nees-outlier-ratio", "0"], "--nees-outlier-ratio"),
         (["--nees-peak-ratio", "two"], "--nees-peak-ratio"),
+        (["--nees-outlier-floor", "1"], "--nees-outlier-floor"),
+        (["--nees-outlier-floor", "x"], "--nees-outlier-floor"),
         (["--budget", "5 parsecs"], "budget"),
         (["--budget", "0.001m"], "smallest study"),
         (["--family", str(tmp_path / "none.toml")], "none.toml"),

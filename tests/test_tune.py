@@ -262,9 +262,34 @@ def test_nees_outlier_constraint_excludes_a_violating_setting():
     clean = ref._replace(nees_outlier_fraction=0.0)
     assert tune.objective(good, clean, c) == pytest.approx(30.0 + 2000.0)
     assert tune.objective(good._replace(nees_outlier_fraction=None), ref, c) == 30.0
-    for bad_c in (c._replace(nees_outlier_ratio=0.0), c._replace(nees_peak_ratio=float("nan"))):
+    for bad_c in (
+        c._replace(nees_outlier_ratio=0.0),
+        c._replace(nees_peak_ratio=float("nan")),
+        c._replace(nees_outlier_floor=1.0),
+        c._replace(nees_outlier_floor=-0.1),
+    ):
         with pytest.raises(ValueError, match="nees_"):
             bad_c.validate()
+
+
+def test_nees_outlier_floor_passes_a_consistent_setting():
+    # The reference below the nominal 0.5 % tail: a setting at 0.49 % is consistent and passes
+    # (the default floor), one at 0.6 % is over both the floor and the reference and fails.
+    assert tune.Constraints().nees_outlier_floor == pytest.approx(0.005)
+    ref = _metrics(40.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.0042)
+    c = tune.Constraints()
+    consistent = _metrics(30.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.0049)
+    over = _metrics(30.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.006)
+    assert tune.objective(consistent, ref, c) == 30.0
+    assert tune.objective(over, ref, c) == pytest.approx(30.0 + 1000.0 * (1.0 + 0.006 / 0.0042 - 1))
+    # Without the floor the consistent setting is a (small) violation, as before.
+    no_floor = c._replace(nees_outlier_floor=None)
+    assert tune.objective(consistent, ref, no_floor) == pytest.approx(
+        30.0 + 1000.0 * (1.0 + 0.0049 / 0.0042 - 1)
+    )
+    # The floor never loosens a reference above it: 4 % against 4.2 % is judged by the ratio.
+    high = ref._replace(nees_outlier_fraction=0.04)
+    assert tune.objective(over._replace(nees_outlier_fraction=0.042), high, c) > 1000.0
 
 
 def test_ewma_parameters_gradients_match_central_differences():

@@ -84,6 +84,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="constraint: the p99 over manoeuvring runs of the post-onset NEES peak at most "
         "RATIO times the defaults' (default off)",
     )
+    parser.add_argument(
+        "--nees-outlier-floor",
+        default="0.005",
+        metavar="FRACTION|off",
+        help="an outlier fraction at or below FRACTION always passes --nees-outlier-ratio "
+        "(default 0.005, what a consistent filter shows; allowed [0, 1)); 'off'",
+    )
     parser.add_argument("--params-out", default="tuned.json", help="the winner (params JSON)")
     parser.add_argument(
         "--preset-out",
@@ -122,6 +129,19 @@ def _ratio(text: str, flag: str) -> float | None:
     return value
 
 
+def _fraction(text: str, flag: str) -> float | None:
+    """A fraction in ``[0, 1)``, or ``off`` (``None``)."""
+    if str(text).strip().lower() == "off":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{flag} = {text!r}: allowed a number in [0, 1) or 'off'") from None
+    if not (math.isfinite(value) and 0 <= value < 1):
+        raise ValueError(f"{flag} = {text!r} is out of range: allowed [0, 1) or 'off'")
+    return value
+
+
 def main(args) -> int:
     """Run ``jaxtma tune`` on the parsed ``args``; returns the exit code (0, or 2: bad input)."""
     from jaxtma._checks import check_int
@@ -138,6 +158,7 @@ def main(args) -> int:
         budget = None if args.budget is None else tune.parse_budget(args.budget)
         outlier_ratio = _ratio(args.nees_outlier_ratio, "--nees-outlier-ratio")
         peak_ratio = _ratio(args.nees_peak_ratio, "--nees-peak-ratio")
+        outlier_floor = _fraction(args.nees_outlier_floor, "--nees-outlier-floor")
         # Every output is checked before the (long) study runs, and no two may be one file.
         seen: dict[str, str] = {}
         for flag in ("params_out", "preset_out", "ukf_preset_out", "json"):
@@ -183,7 +204,11 @@ def main(args) -> int:
             f"steps, ~{sum(st.seconds for st in plan) / 60:.1f} min estimated; sizes {size}",
             file=sys.stderr,
         )
-    constraints = tune.Constraints(nees_outlier_ratio=outlier_ratio, nees_peak_ratio=peak_ratio)
+    constraints = tune.Constraints(
+        nees_outlier_ratio=outlier_ratio,
+        nees_peak_ratio=peak_ratio,
+        nees_outlier_floor=outlier_floor,
+    )
     study = tuning_study.search_study(
         kinds,
         family=family,
