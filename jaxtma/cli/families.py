@@ -31,8 +31,8 @@ def add_family_argument(parser: argparse.ArgumentParser, default: str = "paper",
         "--family",
         default=default,
         metavar="NAME|FILE",
-        help=f"{help}: a name listed by 'jaxtma families' or a .toml/.json family file "
-        f"(default {default})",
+        help=f"{help}: a name listed by 'jaxtma families' or a .toml/.json family file, or "
+        f"several joined by '+' (a mixture, equal shares: two_leg+zigzag) (default {default})",
     )
 
 

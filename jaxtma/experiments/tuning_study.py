@@ -915,7 +915,8 @@ def preset_record(family, family_name: str, *, seed: int, profile: str, size: di
 
     Args:
         family: the family tuned on (a :class:`jaxtma.families.Spec` is recorded as its
-            document and its TOML text; a Python family by name only).
+            document and its TOML text, a :class:`jaxtma.families.Mixture` as its components'
+            and their shares; a Python family by name only).
         family_name: the name or path given.
         seed: the study's seed.
         profile: the study's profile (a key of :data:`PROFILES`).
@@ -934,6 +935,14 @@ def preset_record(family, family_name: str, *, seed: int, profile: str, size: di
     if isinstance(family, families.Spec):
         record["family_spec"] = spec_lib.to_dict(family._replace(dtype=None))
         record["family_toml"] = families.to_toml(family._replace(dtype=None))
+    elif isinstance(family, families.Mixture):
+        record["family_components"] = [
+            {"spec": spec_lib.to_dict(c._replace(dtype=None)),
+             "toml": families.to_toml(c._replace(dtype=None))}
+            if isinstance(c, families.Spec) else {"family": repr(c)}
+            for c in family.components
+        ]  # fmt: skip
+        record["family_weights"] = list(family.probabilities)
     record.update(
         seed=int(seed), jaxtma_version=__version__, study=profile, size=dict(size),
         kinds=list(kinds), held_out=held_out,

@@ -19,6 +19,8 @@ hashable NamedTuple that is itself the family), and the shipped files
 * ``two_leg``, ``zigzag``: examples with observer legs (a 60 deg leg change at sample 150; a
   five-leg zig-zag against a closing target).
 * ``broad`` (Python, :mod:`jaxtma.families.broad_family`): the robustness family.
+* ``a+b`` (:class:`Mixture`, :mod:`jaxtma.families.mixture`): each key draws from one of the
+  named families (equal shares), for a setting that must serve several engagement plans.
 
 They draw exactly (bit for bit, the same keys giving the same Scenario leaves) what the
 historical ``Paper`` and ``Preset`` classes drew: the spec sampler consumes the uniforms in
@@ -78,6 +80,7 @@ from importlib import resources
 from pathlib import Path
 
 from jaxtma.families.broad_family import MAX_RELATIVE_SPEED, RANGE_MARGIN_M, Broad
+from jaxtma.families.mixture import Mixture
 from jaxtma.families.spec import (
     Dist,
     Leg,
@@ -96,6 +99,7 @@ from jaxtma.families.spec import (
 from jaxtma.scenario import closest_ranges, true_min_range
 
 __all__ = [
+    "Mixture",
     "Spec",
     "Dist",
     "Target",
@@ -189,7 +193,8 @@ def resolve(name_or_path, num_samples: int | None = None, dtype=None, *,
     """A family from a name (:func:`names`) or the path of a family file (``.toml``/``.json``).
 
     Args:
-        name_or_path: a shipped name, ``broad``, or a path.
+        name_or_path: a shipped name, ``broad``, a path, or several of them joined by ``+``
+            (``two_leg+zigzag``): a :class:`Mixture` drawing from each with equal weights.
         num_samples: run length (replaces the file's ``samples``; default: the file's, 600
             for ``broad``).
         dtype: floating dtype of the scenario leaves (default: the default float).
@@ -199,6 +204,14 @@ def resolve(name_or_path, num_samples: int | None = None, dtype=None, *,
         ValueError: an unknown name that is no file, or a bad file (naming the key).
     """
     text = str(name_or_path)
+    if "+" in text and not Path(text).exists():
+        parts = [p.strip() for p in text.split("+")]
+        if any(not p for p in parts):
+            raise ValueError(f"family = {text!r}: an empty name in a mixture ('a+b')")
+        components = tuple(
+            resolve(p, num_samples, dtype, maneuver_fraction=maneuver_fraction) for p in parts
+        )
+        return Mixture(components, name=text).validate()
     if text == "broad":
         if maneuver_fraction is not None:
             raise ValueError("maneuver_fraction applies to family files, not to broad")
