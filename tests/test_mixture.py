@@ -16,7 +16,7 @@ def _draw(family, n=512, seed=3):
 
 def _rows_equal(a, b):
     """Per key: every leaf of ``a`` equals ``b``'s, bit for bit."""
-    eq = [np.all((x == y).reshape(len(x), -1), axis=1) for x, y in zip(a, b)]
+    eq = [np.all((x == y).reshape(len(x), -1), axis=1) for x, y in zip(a, b, strict=True)]
     return np.all(eq, axis=0)
 
 

@@ -75,7 +75,7 @@ class Mixture(NamedTuple):
         """One line: the components and their shares."""
         parts = [
             f"{getattr(c, 'name', '') or type(c).__name__} {100 * p:.0f} %"
-            for c, p in zip(self.components, self.probabilities)
+            for c, p in zip(self.components, self.probabilities, strict=True)
         ]
         return "mixture of " + ", ".join(parts)
 
