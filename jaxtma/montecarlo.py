@@ -51,6 +51,7 @@ requested with ``history_indices`` come from the filter's batched ``histories``.
 from __future__ import annotations
 
 import math
+import re
 import time
 import warnings
 from typing import Any, NamedTuple
@@ -276,6 +277,49 @@ def _block_function(family, filt, num_samples, block, temperatures, horizon, dty
 
 # Compiled block functions, keyed on hashable values only (the family, the filter value, ...).
 _COMPILED: dict = {}
+
+
+#: ``(family, filter, ...) -> bool`` answers of :func:`_calls_host_linalg`.
+_LINALG: dict = {}
+
+
+def _calls_host_linalg(family, filt, bank, num_samples, temperatures, horizon, dtype,
+                       devices) -> bool:  # fmt: skip
+    """Whether the block program calls LAPACK/BLAS kernels on several CPU devices of one process.
+
+    jaxlib's CPU LAPACK kernels (Cholesky, LU, triangular solves: the vmapped filters' linear
+    algebra) split their batch over XLA's intra-op thread pool and wait for it. With several
+    host devices, each device's execution occupies a thread of that same pool, and on a
+    machine with as many cores as devices the executions wait for each other for good
+    (jaxlib 0.10.2, 2 cores, 2 devices: the IMM and the EKF hung in ``dpotrf`` every time;
+    ``--xla_cpu_multi_thread_eigen=false`` does not help). Such programs run on one device,
+    where the kernels still use the pool's threads across the batch. The UKF's batch-last
+    kernel has no such call and keeps every device. Answered from the program's lowering on
+    one device (``custom_call`` targets), cached per program; only CPU devices of this process
+    are concerned (a multi-process mesh keeps its devices).
+    """
+    if devices[0].platform != "cpu" or any(
+        getattr(d, "process_index", 0) != jax.process_index() for d in devices
+    ):
+        return False
+    key = (family, filt, type(bank).__name__, params_lib.bank_size(bank), num_samples,
+           temperatures, horizon, jnp.dtype(dtype).name)  # fmt: skip
+    if key not in _LINALG:
+        fn = _block_function(family, filt, num_samples, 1, temperatures, horizon, dtype)
+        mesh = Mesh(np.asarray(devices[:1]), ("batch",))
+        sharded = jax.shard_map(
+            fn, mesh=mesh, check_vma=False,
+            in_specs=(PartitionSpec(), PartitionSpec(), PartitionSpec()),
+            out_specs=(PartitionSpec(None, "batch"), PartitionSpec("batch"),
+                       PartitionSpec("batch")),
+        )  # fmt: skip
+        traces = _TRACES["block"]
+        text = (
+            jax.jit(sharded).lower(jax.random.PRNGKey(0), jnp.zeros((), jnp.uint32), bank).as_text()
+        )
+        _TRACES["block"] = traces  # a probe, not a block trace
+        _LINALG[key] = re.search(r"custom_call @(lapack|blas)_", text) is not None
+    return _LINALG[key]
 
 
 def _compiled_block(base_key, family, filt, bank, num_samples, block, temperatures, horizon,
@@ -553,6 +597,9 @@ def run(
     F = params_lib.check(filter.schema, bank)
     bank = params_lib.stack_broadcast(bank, F, dtype)
 
+    if len(devices) > 1 and _calls_host_linalg(family, filter, bank, num_samples, temperatures,
+                                               horizon, dtype, devices):  # fmt: skip
+        devices = devices[:1]
     if block_size is None:
         platform = devices[0].platform
         block, used = auto_block(num_runs, len(devices), MAX_AUTO_BLOCK.get(platform, 4096))

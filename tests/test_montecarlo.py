@@ -50,6 +50,11 @@ _SHARDED_SCRIPT = textwrap.dedent(
                  make_bank(UKF(), {GRID!r}), num_samples={T}, num_runs={N}, block_size={BLOCK},
                  progress=False)
     assert res.num_devices == 2
+    # The vmapped IMM calls LAPACK kernels, which deadlock across host devices: one device.
+    from jaxtma.filters import IMM
+    imm = mc.run(jax.random.PRNGKey(1), families.Paper(0.5, 40, jnp.float64), IMM(), None,
+                 num_samples=40, num_runs=64, progress=False)
+    assert imm.num_devices == 1, imm.num_devices
     np.savez(sys.argv[1], maneuvering=res.maneuvering,
              **{{f: np.asarray(getattr(res.summary, f)) for f in res.summary._fields}})
     """
@@ -631,3 +636,19 @@ def test_bank_of_the_wrong_type_names_the_argument():
     )
     with pytest.raises(ValueError, match="bank must be IMMParams for IMM()"):
         mc.run(key, FAMILY, IMM(), make_bank(FILTER), num_samples=T, num_runs=2)
+
+
+def test_host_linalg_probe_finds_lapack_in_the_vmapped_filters_only():
+    from jaxtma import params as params_lib
+
+    fam = families.Paper(0.5, 40, jnp.float64)
+    devices = jax.local_devices()[:1]
+
+    def probe(filt):
+        bank = params_lib.stack_broadcast(filt.default_params(jnp.float64), 1, jnp.float64)
+        return mc._calls_host_linalg(
+            fam, filt, bank, 40, summary.DEFAULT_TEMPERATURES, None, jnp.float64, devices
+        )
+
+    assert probe(IMM()) is True  # Cholesky through LAPACK
+    assert probe(UKF()) is False  # the batch-last kernel: elementwise algebra only

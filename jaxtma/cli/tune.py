@@ -22,10 +22,13 @@ column (one row per distinct setting: a label that is the same setting as anothe
 Progress (stages, compile heartbeats, time left, tqdm bars) goes to stderr.
 
 Sizes: ``--study quick`` (default) and ``--study full`` (the README's figures and the shipped
-presets); ``--budget`` scales them to wall minutes or trajectory-steps. ``--filter all``
-(default) searches every kind. The preset (``--preset-out``) and the params file record what
-they were tuned on (``tuned_on``: the family's spec and TOML text, the seed, jaxtma's version,
-the study's size, the held-out figures); ``--params FILE`` loads them in every command.
+presets); ``--budget`` scales them to wall minutes or trajectory-steps. ``--filter auto``
+(default) searches the UKF and the IMM in the quick study (the kinds that won every study so
+far; the EKF runs the vmapped reference, about 6 times the UKF's cost, and never won) and
+every kind in the full one; ``--filter all`` searches every kind. The preset (``--preset-out``)
+and the params file record what they were tuned on (``tuned_on``: the family's spec and TOML
+text, the seed, jaxtma's version, the study's size, the held-out figures); ``--params FILE``
+loads them in every command.
 """
 
 from __future__ import annotations
@@ -47,10 +50,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--filter",
-        default="all",
-        choices=("all", *options.filter_kinds()),
-        help="filter kind to search (default all); one kind runs only that kind, the paper "
-        "defaults and the clairvoyant bound",
+        default="auto",
+        choices=("auto", "all", *options.filter_kinds()),
+        help="filter kind to search: auto (default: ukf and imm for --study quick, every kind "
+        "for full), all, or one kind (only that kind, the paper defaults and the bound)",
     )
     parser.add_argument(
         "--study", default="quick", choices=("quick", "full", "test"), help="size (quick)"
@@ -180,7 +183,11 @@ def main(args) -> int:
         others = {}
         for name in args.generalise or ():
             others[name] = families.resolve(name)
-        kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
+        if args.filter == "auto":
+            kinds: tuple[str, ...] = ("ukf", "imm") if args.study != "full" else (
+                "ukf", "imm", "ekf")  # fmt: skip
+        else:
+            kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
         n_other = len(others) or len(tuning_study.default_generalisation_families(num_samples))
         n_other = n_other if args.generalise is not None else 0
         overrides: dict = {}
