@@ -10,7 +10,11 @@ Definitions (Bar-Shalom, Li & Kirubarajan, ch. 5.4):
   ``[chi2_{0.025}(N n) / N, chi2_{0.975}(N n) / N]``. Runs are counted per sample (only
   initialised samples for NEES, only fused samples for NIS), so the band may vary by sample.
 * Judged by the fraction of counted samples outside the band (about 5 % expected), never by
-  every sample inside.
+  every sample inside. "% outside" has one definition in the project: the share of the samples
+  numbered from :data:`BAND_START` (or the last sample, for a shorter run) with runs counted
+  whose average lies outside its 95 % band. ``jaxtma compare``'s tables, JSON and figures all
+  read :attr:`Consistency.nees_outside`, and the start they used is
+  :attr:`Consistency.first_sample`.
 
 The per-run histories (:func:`nees_history`, :func:`nis_history`) are jnp and jit/vmap
 friendly; the bands and :func:`summarise` are computed outside tracing (the quantiles are pure
@@ -29,6 +33,7 @@ from jaxtma import metrics
 from jaxtma.detect import chi2_quantile
 
 __all__ = [
+    "BAND_START",
     "Consistency",
     "nees_history",
     "nis_history",
@@ -37,6 +42,13 @@ __all__ = [
     "fraction_outside",
     "summarise",
 ]
+
+
+#: First sample counted in the fraction of samples outside the band (and in ``jaxtma compare``'s
+#: ANEES/ANIS averages): the start-up transient of the first samples is not judged. Distinct from
+#: :data:`jaxtma.summary.NEES_START` (10), the start of the per-run NEES outlier counts of the
+#: tuning study, a different quantity (single NEES values above the chi2(6) 99.5 % point).
+BAND_START = 50
 
 
 class Consistency(NamedTuple):
@@ -49,9 +61,11 @@ class Consistency(NamedTuple):
         anis: ``(T,)`` average full NIS (3 dof).
         nis_band: ``(T, 2)``.
         nis_count: ``(T,)``.
-        nees_outside: fraction of counted samples (from ``first_sample``) with ANEES outside.
+        nees_outside: fraction of counted samples (from ``first_sample``) with ANEES outside
+            its band ("% outside").
         nis_outside: same for ANIS.
-        first_sample: first sample number counted in the fractions.
+        first_sample: first sample number counted in the fractions (:data:`BAND_START`, or
+            the run length for a shorter run).
         probability: band probability (0.95).
     """
 
@@ -136,8 +150,18 @@ def chi2_band(count, dof: int, probability: float = 0.95):
     return out
 
 
-def fraction_outside(average, band, count, first_sample: int = 3):
-    """Fraction of samples (numbers from ``first_sample``, with runs counted) outside the band."""
+def fraction_outside(average, band, count, first_sample: int = BAND_START):
+    """Fraction of samples (numbers from ``first_sample``, with runs counted) outside the band.
+
+    Args:
+        average: ``(T,)`` per-sample average (ANEES or ANIS).
+        band: ``(T, 2)`` its lower and upper bounds (:func:`chi2_band`).
+        count: ``(T,)`` runs counted per sample (samples with none are not judged).
+        first_sample: first sample number judged (1-based).
+
+    Returns:
+        The fraction in [0, 1]; NaN when no sample is judged.
+    """
     average, band, count = np.asarray(average), np.asarray(band), np.asarray(count)
     samples = np.arange(1, average.shape[-1] + 1)
     use = (samples >= first_sample) & (count > 0)
@@ -148,7 +172,7 @@ def fraction_outside(average, band, count, first_sample: int = 3):
 
 
 def summarise(
-    nees, nees_mask, nis, nis_mask, first_sample: int = 3, probability: float = 0.95
+    nees, nees_mask, nis, nis_mask, first_sample: int | None = None, probability: float = 0.95
 ) -> Consistency:
     """ANEES and ANIS with their bands from per-run histories.
 
@@ -158,12 +182,15 @@ def summarise(
         nis: ``(N, T)`` per-run full NIS (:func:`nis_history`).
         nis_mask: ``(N, T)`` bool, the NIS entries counted (the samples that fused a
             measurement).
-        first_sample: first sample number counted in the outside fractions.
+        first_sample: first sample number counted in the outside fractions (default
+            :data:`BAND_START`, or the last sample where the run is shorter).
         probability: band probability.
 
     Returns:
         :class:`Consistency`.
     """
+    if first_sample is None:
+        first_sample = min(BAND_START, np.shape(nees)[-1])
     anees, n_count = run_average(nees, nees_mask)
     anis, s_count = run_average(nis, nis_mask)
     nees_band = chi2_band(n_count, 6, probability)

@@ -163,7 +163,11 @@ def _figure(rows, width=8.0, height=2.8):
 
 
 def consistency_figure(result, title: str = "", path=None):
-    """ANEES and ANIS per sample with their 95 % bands.
+    """ANEES and ANIS per sample with their 95 % bands and the share of samples outside.
+
+    Each panel's title states "% outside" as :mod:`jaxtma.consistency` defines it (the share of
+    the samples from ``result.first_sample`` on outside the band: the same number as the
+    tables and JSON of ``jaxtma compare``); a dotted line marks that first counted sample.
 
     Args:
         result: :class:`jaxtma.consistency.Consistency`.
@@ -186,10 +190,16 @@ def consistency_figure(result, title: str = "", path=None):
             samples[use], band[use, 0], band[use, 1], alpha=0.25, color="C1", label=f"{pct} % band"
         )
         ax.axhline(dof, color="k", lw=0.5, ls="--", label=f"expected value ({dof})")
+        first = int(result.first_sample)
+        ax.axvline(first, color="0.3", lw=0.8, ls=":", label=f"counted from sample {first}")
         ax.set_ylabel(f"{name} ({dof} dof)")
         ax.set_yscale("log")
         _plain_log_axis(ax)
-        ax.set_title(f"{name}: {100 * frac:.1f} % of samples outside", fontsize=9)
+        ax.set_title(
+            f"{name}: {100 * frac:.1f} % outside (share of the samples from {first} on outside "
+            f"the {pct} % band)",
+            fontsize=9,
+        )
         ax.legend(fontsize=8, loc="upper right")
     ax2.set_xlabel("sample")
     if title:

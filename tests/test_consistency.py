@@ -123,3 +123,36 @@ def test_float32_histories():
     out = consistency.nees_history(jnp.zeros((4, 6), jnp.float32), est, jnp.ones(4, bool))
     assert out.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(out), 6.0, rtol=1e-6)
+
+
+def _outside_reference(values, mask, dof, first_sample):
+    """"% outside" re-implemented with scipy: per-sample average against its chi2 95 % band."""
+    count = mask.sum(axis=0)
+    avg = np.where(mask, values, 0.0).sum(axis=0) / np.maximum(count, 1)
+    lo = stats.chi2.ppf(0.025, count * dof) / np.maximum(count, 1)
+    hi = stats.chi2.ppf(0.975, count * dof) / np.maximum(count, 1)
+    judged = (np.arange(1, values.shape[1] + 1) >= first_sample) & (count > 0)
+    return np.mean(((avg < lo) | (avg > hi))[judged])
+
+
+def test_outside_counts_from_band_start_by_default():
+    # One definition of "% outside": from BAND_START, or the last sample of a shorter run.
+    rng = np.random.default_rng(4)
+    nees = rng.chisquare(6, size=(4, 80)) * np.linspace(3.0, 1.0, 80)  # overconfident start
+    nis = rng.chisquare(3, size=(4, 80))
+    mask = np.ones_like(nees, dtype=bool)
+    mask[1, 60:] = False  # counts vary by sample
+    c = consistency.summarise(nees, mask, nis, mask)
+    assert c.first_sample == consistency.BAND_START == 50
+    # Independent reference (scipy quantiles); 1e-12: the same float operations in another order.
+    ref = _outside_reference(nees, mask, 6, consistency.BAND_START)
+    assert c.nees_outside == pytest.approx(ref, rel=1e-12)
+    assert c.nis_outside == pytest.approx(_outside_reference(nis, mask, 3, 50), rel=1e-12)
+    # The transient before sample 50 is not judged: counted from 1 it is far more.
+    assert consistency.summarise(nees, mask, nis, mask, first_sample=1).nees_outside > ref
+    short = consistency.summarise(nees[:, :20], mask[:, :20], nis[:, :20], mask[:, :20])
+    assert short.first_sample == 20
+    assert short.nees_outside == pytest.approx(
+        _outside_reference(nees[:, :20], mask[:, :20], 6, 20), rel=1e-12
+    )
+    assert np.isnan(consistency.fraction_outside(np.ones(3), np.ones((3, 2)), np.zeros(3), 1))

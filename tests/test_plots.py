@@ -48,12 +48,19 @@ def _cons():
 
 
 def test_consistency_figure(tmp_path):
-    fig = plots.consistency_figure(_cons(), "chi-square draws", tmp_path / "c.png")
+    cons = _cons()
+    fig = plots.consistency_figure(cons, "chi-square draws", tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 1000
     assert len(fig.axes) == 2
     _check_axes(fig)
-    for ax in fig.axes:
-        assert len(_legend_texts(ax)) == 3  # the average, its band, the expected value
+    for ax, frac in zip(fig.axes, (cons.nees_outside, cons.nis_outside), strict=True):
+        # the average, its band, the expected value, the first counted sample
+        assert len(_legend_texts(ax)) == 4
+        assert f"counted from sample {cons.first_sample}" in _legend_texts(ax)
+        # The title states "% outside" and its definition (from which sample, which band).
+        title = ax.get_title()
+        assert f"{100 * frac:.1f} % outside" in title, title
+        assert f"from {cons.first_sample} on outside the 95 % band" in title, title
         _plain_log_labels(fig, ax)
 
 

@@ -10,8 +10,13 @@ has the settings of ``--params FILE`` or ``--preset NAME``, whatever filter they
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import math
+import os
 import sys
+import textwrap
+from io import StringIO
 
 from jaxtma import stats
 from jaxtma._checks import short as _short
@@ -33,6 +38,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     add_family_argument(parser, help="scenario family of the third case")
     options.add_results_json_argument(parser)
+    parser.add_argument(
+        "--csv",
+        default=None,
+        metavar="FILE",
+        help="write every figure of the tables as CSV, one row per case and filter",
+    )
+    parser.add_argument(
+        "--wide",
+        action="store_true",
+        help="print the full tables (every --at sample, the NIS columns; wider than 100 columns)",
+    )
     parser.add_argument(
         "--out",
         default=None,
@@ -105,52 +121,240 @@ def _fmt(v, spec=".0f"):
     return "n.c." if v is None else format(v, spec)
 
 
-def format_case(case, runs: int, samples: int) -> str:
+#: The widest line of the default (narrow) tables, the legends and the wrapped sentences.
+WIDTH = 100
+
+
+def _num(v, decimals: int, width: int) -> str:
+    """``v`` with up to ``decimals`` decimals in at most ``width`` characters (then ``1e5``)."""
+    if v is None:
+        return "n.c."
+    v = float(v)
+    if not math.isfinite(v):
+        return str(v)
+    for d in range(decimals, -1, -1):
+        text = f"{v:.{d}f}"
+        if len(text) <= width:
+            return text
+    mantissa, exponent = f"{v:.0e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def _conv(r) -> str:
+    c = r.convergence
+    return f"{_num(c['median'], 0, 5)} [{_num(c['p10'], 0, 5)},{_num(c['p90'], 0, 5)}]"
+
+
+def _pct(v, width: int = 5) -> str:
+    return "-" if v is None else _num(100 * v, 1, width)
+
+
+def headline(at) -> tuple:
+    """The tabled samples the narrow table shows: :data:`HEADLINE_SAMPLE` or the last one.
+
+    Args:
+        at: the tabled samples (``Comparison.at``).
+
+    Returns:
+        A tuple of at most one sample (empty when nothing is tabled).
+    """
+    from jaxtma.experiments import compare
+
+    if not at:
+        return ()
+    return (compare.HEADLINE_SAMPLE,) if compare.HEADLINE_SAMPLE in at else (at[-1],)
+
+
+def _columns(case, samples, wide: bool) -> list:
+    """``[(header, cell(row) -> str)]`` of one case's table; the first column is left-aligned."""
+    cols: list = [
+        ("filter", lambda r: r.name),
+        ("conv med [p10,p90]", _conv),
+        ("conv%", lambda r: _num(100 * r.metrics.total.fraction_converged, 0, 4)),
+    ]
+    for k in samples:
+
+        def pos(r, k=k):
+            a = next(a for a in r.rmse_at if a.sample == k)
+            return f"{_num(a.position_m, 1, 6)}({_num(a.position_ratio, 2, 4)})"
+
+        def vel(r, k=k):
+            a = next(a for a in r.rmse_at if a.sample == k)
+            return f"{_num(a.velocity_mps, 2, 5)}({_num(a.velocity_ratio, 2, 4)})"
+
+        cols += [(f"pos@{k}", pos), (f"vel@{k}", vel)]
+    cols += [
+        ("ANEES", lambda r: _num(r.anees_mean, 2, 6)),
+        ("out%", lambda r: _pct(r.anees_fraction_outside)),
+    ]
+    if wide:
+        cols += [
+            ("ANIS", lambda r: _num(r.anis_mean, 2, 6)),
+            ("NIS out%", lambda r: _pct(r.anis_fraction_outside)),
+            ("s", lambda r: _num(r.seconds, 2, 6)),
+        ]
+    cols.append(("steps/s", lambda r: _num(r.throughput_steps_per_s, 0, 8)))
+    if case.gaps:
+        cols.append(
+            ("gap", lambda r: "-" if r.gap_closed is None else _num(100 * r.gap_closed, 0, 4) + "%")
+        )
+    return cols
+
+
+def _table(cols, rows) -> list:
+    """Lines of a table: headers over right-aligned cells (the first column left-aligned)."""
+    cells = [[cell(r) for _, cell in cols] for r in rows]
+    widths = [max([len(h)] + [len(c[j]) for c in cells]) for j, (h, _) in enumerate(cols)]
+
+    def line(items):
+        first = f"{items[0]:<{widths[0]}}"
+        return "  " + " ".join(
+            [first] + [f"{v:>{w}}" for v, w in zip(items[1:], widths[1:], strict=True)]
+        )
+
+    return [line([h for h, _ in cols])] + [line(c) for c in cells]
+
+
+def format_case(case, runs: int, samples: int, *, at=None, wide: bool = False) -> str:
     """The table of one :class:`jaxtma.experiments.compare.Case`, as text.
 
-    It fits 100 columns for up to two tabled samples; each further sample adds 28 columns.
+    The narrow table (the default) fits :data:`WIDTH` columns: RMSE at one sample
+    (:func:`headline`); ``wide`` adds every tabled sample, ANIS, the NIS's "% outside" and the
+    seconds. :func:`legend_lines` explains the columns.
 
     Args:
         case: the :class:`jaxtma.experiments.compare.Case`.
         runs: Monte Carlo runs, for the title.
         samples: run length, for the title.
+        at: the tabled samples (``Comparison.at``; default: those of the case's rows).
+        wide: every column.
+
+    Returns:
+        The title line and the table, newline-separated.
     """
-    rows = case.rows
-    first = next(iter(rows.values()))
-    lines = [
-        f"{case.label} ({runs} runs x {samples} samples; RMSE m, m/s "
-        f"(ratio to sqrt(PCRLB)); convergence "
-        f"{'delay after k0' if first.measure == 'delay' else 'sample'})"
+    rows = list(case.rows.values())
+    first = rows[0]
+    at = tuple(a.sample for a in first.rmse_at) if at is None else tuple(at)
+    shown = at if wide else headline(at)
+    measure = "delay after k0" if first.measure == "delay" else "sample"
+    lines = [f"{case.label}: {runs} runs x {samples} samples; convergence {measure}"]
+    return "\n".join(lines + _table(_columns(case, shown, wide), rows))
+
+
+def legend_lines(comparison, *, wide: bool = False) -> list[str]:
+    """The legend under the case tables: one entry per column, each line within :data:`WIDTH`.
+
+    Args:
+        comparison: the :class:`jaxtma.experiments.compare.Comparison` tabled.
+        wide: whether the tables are the wide ones (their extra columns are explained too).
+
+    Returns:
+        The lines.
+    """
+    from jaxtma.experiments import compare
+
+    c = comparison
+    start = _band_start(c)
+    shown = c.at if wide else headline(c.at)
+    samples = ", ".join(map(str, shown)) or "none tabled"
+    gaps = any(case.gaps for case in c.cases.values())
+    out = [
+        "Legend (every table above; --wide: every --at sample and the NIS columns; --csv, --json:",
+        "every figure):",
+        "  filter      the row: ukf-full (UKF, full-innovation detector; the paper's default),",
+        "              ukf-bearing, ekf, imm, clairvoyant (Q inflated over the true turn), tuned",
+        "  conv med [p10,p90]  total convergence: median, 10th and 90th percentile over runs of",
+        "              the sample (delay after k0 for the family) from which course, speed and",
+        "              elevation stay within their bounds; n.c.: falls on a run never converged",
+        "  conv%       runs converged by the last sample, in %",
+        f"  pos@K       position RMSE over runs (m) at sample K ({samples}), and in brackets its",
+        "              ratio to sqrt(PCRLB), the posterior Cramer-Rao bound with the filters' Q",
+        "  vel@K       velocity RMSE (m/s) at sample K, and its ratio to sqrt(PCRLB)",
+        f"  ANEES       NEES averaged over runs and over samples from {start} on (6 if consistent)",
+        f"  out%        % outside: of the samples from {start} on, the share whose ANEES lies",
+        "              outside its chi2 95 % band (5 % if consistent; a target on the matched",
+        f"              truth: <= {100 * compare.OUTSIDE_TARGET:.0f} %)",
     ]
-    head = f"  {'filter':<12} {'conv med [p10,p90]':>20} {'conv%':>6}"
-    for a in first.rmse_at:
-        head += f" {'pos@' + str(a.sample):>13} {'vel@' + str(a.sample):>13}"
-    head += f" {'ANEES':>7} {'out%':>5} {'steps/s':>9}"
-    if case.gaps:
-        head += f" {'gap':>5}"
-    lines.append(head)
-    for name, r in rows.items():
-        c = r.convergence
-        conv = f"{_fmt(c['median'])} [{_fmt(c['p10'])},{_fmt(c['p90'])}]"
-        row = f"  {name:<12} {conv:>20} {100 * r.metrics.total.fraction_converged:>5.0f}%"
-        for a in r.rmse_at:
-            row += (
-                f" {a.position_m:>6.1f}({a.position_ratio:>4.2f})"
-                f" {a.velocity_mps:>6.2f}({a.velocity_ratio:>4.2f})"
-            )
-        row += (
-            f" {r.anees_mean:>7.2f} {100 * r.anees_fraction_outside:>4.0f}%"
-            f" {r.throughput_steps_per_s:>9.0f}"
-        )
-        if case.gaps:
-            g = r.gap_closed
-            row += f" {100 * g:>4.0f}%" if g is not None else "     -"
-        lines.append(row)
-    return "\n".join(lines)
+    if wide:
+        out += [
+            f"  ANIS        full-innovation NIS averaged over runs and samples from {start} (3 if",
+            "              consistent); NIS out%: % outside its chi2 95 % band, as out%",
+            "  s           wall time of the compiled batch (simulation, filter and metrics)",
+        ]
+    out.append("  steps/s     trajectory-steps per second of that batch (compilation excluded)")
+    if gaps:
+        out += [
+            f"  gap         share of the {compare.REFERENCE_ROW}-to-{compare.BOUND_ROW} gap in "
+            "mean convergence that the row",
+            "              closes; -: the bound is less than 5 % better (no gap to close)",
+        ]
+    return out
+
+
+def _band_start(comparison) -> int:
+    """The first sample of ANEES and "% outside", as the rows computed it."""
+    for case in comparison.cases.values():
+        for r in case.rows.values():
+            return int(r.consistency.first_sample)
+    return int(comparison.settle_sample)
+
+
+def matched_lines(comparison) -> list[str]:
+    """The matched-truth check as a table with its legend (empty without the matched case).
+
+    Args:
+        comparison: the :class:`jaxtma.experiments.compare.Comparison`.
+
+    Returns:
+        The lines, each within :data:`WIDTH`.
+    """
+    from jaxtma.experiments import compare
+
+    c = comparison
+    if c.matched_check is None:
+        return []
+    checks = list(c.matched_check.items())
+    cols = [
+        ("filter", lambda nm: nm[0]),
+        ("RMSE from", lambda nm: str(nm[1].from_sample)),
+        (
+            "pos mean (max)",
+            lambda nm: f"{nm[1].position_ratio_mean:.3f} ({nm[1].position_ratio_max:.3f})",
+        ),
+        (
+            "vel mean (max)",
+            lambda nm: f"{nm[1].velocity_ratio_mean:.3f} ({nm[1].velocity_ratio_max:.3f})",
+        ),
+        ("ANEES", lambda nm: _num(nm[1].anees_mean, 2, 6)),
+        ("band", lambda nm: f"[{nm[1].anees_band[0]:.2f}, {nm[1].anees_band[1]:.2f}]"),
+        ("out%", lambda nm: _pct(nm[1].anees_fraction_outside)),
+        ("check", lambda nm: "PASS" if nm[1].passed else "FAIL"),
+    ]
+    start = checks[0][1].anees_from_sample
+    return [
+        f"Matched-truth check, {c.cases['matched'].label}:",
+        *_table(cols, checks),
+        "Legend:",
+        "  RMSE from   first sample of the RMSE ratios: after convergence, max("
+        f"{compare.SETTLE_SAMPLE}, the row's p90",
+        "              convergence sample on scenario 1)",
+        "  pos/vel mean (max)  position / velocity RMSE over sqrt(PCRLB), averaged over those",
+        f"              samples (and the largest); target: mean <= {compare.RATIO_TARGET}",
+        f"  ANEES, out% as in the tables above (from sample {start}); band: the 95 % band of one",
+        f"              sample's ANEES; target: out% <= {100 * compare.OUTSIDE_TARGET:.0f} %",
+        "  check       PASS where both targets are met",
+    ]
 
 
 def verdict_text(v) -> str:
-    """The sentence of a :class:`jaxtma.experiments.compare.Verdict`."""
+    """The sentence of a :class:`jaxtma.experiments.compare.Verdict`.
+
+    Args:
+        v: the verdict.
+
+    Returns:
+        One line (:func:`format_text` wraps it).
+    """
     parts = []
     for name, o in v.others.items():
         ps = "n/a" if o.paired_median_difference is None else f"{o.paired_median_difference:+.0f}"
@@ -171,30 +375,129 @@ def verdict_text(v) -> str:
     )
 
 
-def format_text(comparison) -> str:
-    """What ``jaxtma compare`` prints: a table per case, the matched-truth check, the verdict."""
-    from jaxtma.experiments import compare
+def verdict_lines(v) -> list[str]:
+    """:func:`verdict_text` as printed: the lead wrapped to :data:`WIDTH`, one line per other row.
 
+    Args:
+        v: the :class:`jaxtma.experiments.compare.Verdict`.
+
+    Returns:
+        The lines.
+    """
+    lead, _, rest = verdict_text(v).partition("; others: ")
+    others = rest.removesuffix(".").split("; ") if rest else []
+    lines = textwrap.wrap(lead + ("; others:" if others else "."), WIDTH)
+    for i, o in enumerate(others):
+        end = "." if i == len(others) - 1 else ";"
+        lines += textwrap.wrap(o + end, WIDTH, initial_indent="  ", subsequent_indent="    ")
+    return lines
+
+
+def format_text(comparison, *, wide: bool = False) -> str:
+    """What ``jaxtma compare`` prints: a table per case, the legend, the matched check, the verdict.
+
+    Args:
+        comparison: the :class:`jaxtma.experiments.compare.Comparison`.
+        wide: the wide tables (every tabled sample and the NIS columns); the default tables,
+            the legends and the wrapped verdict fit :data:`WIDTH` columns.
+
+    Returns:
+        The text, newline-separated.
+    """
     c = comparison
-    text = ["\n\n".join(format_case(case, c.runs, c.samples) for case in c.cases.values())]
-    if c.matched_check is not None:
-        text.append(
-            f"\nMatched-truth check ({c.cases['matched'].label}; targets: RMSE <= "
-            f"{compare.RATIO_TARGET} x sqrt(PCRLB) after convergence, ANEES outside its 95 % "
-            f"band in <= {100 * compare.OUTSIDE_TARGET:.0f} % of samples):"
-        )
-        for n, m in c.matched_check.items():
-            text.append(
-                f"  {n:<12} from sample {m.from_sample}: position RMSE/sqrt(bound) mean "
-                f"{m.position_ratio_mean:.3f} (max {m.position_ratio_max:.3f}), velocity "
-                f"{m.velocity_ratio_mean:.3f} (max {m.velocity_ratio_max:.3f}); ANEES "
-                f"{m.anees_mean:.2f}, band [{m.anees_band[0]:.2f}, {m.anees_band[1]:.2f}], "
-                f"outside {100 * m.anees_fraction_outside:.1f} % -> "
-                f"{'PASS' if m.passed else 'FAIL'}"
-            )
+    text = [
+        "\n\n".join(
+            format_case(case, c.runs, c.samples, at=c.at, wide=wide) for case in c.cases.values()
+        ),
+        "",
+        *legend_lines(c, wide=wide),
+    ]
+    matched = matched_lines(c)
+    if matched:
+        text += ["", *matched]
     if c.scenario2_verdict is not None:
-        text.append("\n" + verdict_text(c.scenario2_verdict))
+        text += ["", *verdict_lines(c.scenario2_verdict)]
     return "\n".join(text)
+
+
+#: Columns of ``--csv`` before the RMSE ones (one row per case and filter).
+CSV_HEAD = (
+    "case",
+    "filter",
+    "kind",
+    "convergence_measure",
+    "convergence_median",
+    "convergence_mean",
+    "convergence_p10",
+    "convergence_p90",
+    "fraction_converged",
+)
+
+
+def csv_rows(comparison) -> tuple[list[str], list[list]]:
+    """The ``--csv`` table: one row per case and filter with every figure of the JSON's rows.
+
+    Columns: :data:`CSV_HEAD`, then per tabled sample ``K`` ``position_m_at_K``,
+    ``position_ratio_at_K``, ``velocity_mps_at_K``, ``velocity_ratio_at_K``, then the rest of
+    the JSON row (ANEES and its band, "% outside" as a fraction and the sample it counts from,
+    ANIS, the consistency metrics, timing, ``gap_closed``); empty where a figure is undefined.
+
+    Args:
+        comparison: the :class:`jaxtma.experiments.compare.Comparison`.
+
+    Returns:
+        ``(header, rows)``.
+    """
+    c = comparison
+    rmse = [
+        f"{q}_at_{k}"
+        for k in c.at
+        for q in ("position_m", "position_ratio", "velocity_mps", "velocity_ratio")
+    ]
+    header: list[str] = [*CSV_HEAD, *rmse]
+    rows = []
+    for name, case in c.cases.items():
+        for n, r in case.rows.items():
+            flat: dict = dict(case=name, filter=n, kind=r.kind)
+            for key, value in _row_json(r, True).items():
+                if key == "rmse_at":
+                    for k, v in value.items():
+                        flat.update({f"{q}_at_{k}": x for q, x in v.items()})
+                elif key == "anees_band_mean":
+                    low, high = value or (None, None)
+                    flat.update(anees_band_mean_low=low, anees_band_mean_high=high)
+                else:
+                    flat[key] = value
+            for key in flat:
+                if key not in header:
+                    header.append(key)
+            rows.append(flat)
+    return header, [[_csv_cell(row.get(h)) for h in header] for row in rows]
+
+
+def _csv_cell(v):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return ""
+    if isinstance(v, float):
+        return f"{v:.10g}"
+    return v
+
+
+def csv_text(comparison) -> str:
+    """:func:`csv_rows` as CSV text (``csv`` module, header first).
+
+    Args:
+        comparison: the :class:`jaxtma.experiments.compare.Comparison`.
+
+    Returns:
+        The CSV text.
+    """
+    header, rows = csv_rows(comparison)
+    buf = StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(rows)
+    return buf.getvalue()
 
 
 def _row_json(r, gaps: bool) -> dict:
@@ -218,6 +521,7 @@ def _row_json(r, gaps: bool) -> dict:
         anees_mean=r.anees_mean,
         anees_band_mean=None if r.anees_band_mean is None else list(r.anees_band_mean),
         anees_fraction_outside=r.anees_fraction_outside,
+        outside_from_sample=int(r.consistency.first_sample),
         anis_mean=r.anis_mean,
         anis_fraction_outside=r.anis_fraction_outside,
         nonfinite=r.metrics.nonfinite,
@@ -296,6 +600,12 @@ def main(args) -> int:
             options.check_output_file(
                 args.json_path, "--json", inputs=[args.params], created_folder=args.out
             )
+        if args.csv:
+            options.check_output_file(
+                args.csv, "--csv", inputs=[args.params], created_folder=args.out
+            )
+            if args.json_path and os.path.abspath(args.csv) == os.path.abspath(args.json_path):
+                raise ValueError(f"--csv {_short(args.csv)}: the same file as --json")
     except (ValueError, OSError) as err:
         print(f"jaxtma compare: {err}", file=sys.stderr)
         return 2
@@ -327,7 +637,7 @@ def main(args) -> int:
         from jaxtma import plots
 
         plots.comparison_figures(comparison, args.out)
-    text = format_text(comparison)
+    text = format_text(comparison, wide=args.wide)
     report = to_json(comparison, params=args.params, preset=args.preset)
     print(text)
     print(f"total {report['seconds_total']:.1f} s", file=sys.stderr)
@@ -343,4 +653,11 @@ def main(args) -> int:
             print(f"jaxtma compare: cannot write {args.json_path}: {err}", file=sys.stderr)
             return 2
         print(f"wrote {args.json_path}", file=sys.stderr)
+    if args.csv:
+        try:
+            io.atomic_write_text(args.csv, csv_text(comparison), inputs=[args.params], flag="--csv")
+        except (ValueError, OSError) as err:
+            print(f"jaxtma compare: cannot write {args.csv}: {err}", file=sys.stderr)
+            return 2
+        print(f"wrote {args.csv}", file=sys.stderr)
     return 0

@@ -30,11 +30,13 @@ Reported per case and filter: total convergence (absolute sample for the fixed s
 delay after ``k0`` for the family; median, p10, p90 with censored runs as +inf - a percentile
 that falls on a censored run is "n.c."), fraction converged, position/velocity RMSE at chosen
 samples and their ratio to ``sqrt`` of the bound (same Q as the filters, not inflated),
-ANEES averaged over samples from :data:`SETTLE_SAMPLE` on and the fraction of samples from
-sample 3 outside its per-sample 95 % band, and throughput. The matched check takes samples
-after convergence as those from ``max(SETTLE_SAMPLE, p90 of the filter's convergence sample on
-scenario 1)`` (the matched truth's own acceptance-based convergence is broken by late, isolated
-violations of the random-walk truth).
+ANEES averaged over samples from :data:`SETTLE_SAMPLE` on and "% outside", the fraction of the
+samples from :data:`SETTLE_SAMPLE` on whose ANEES lies outside its per-sample 95 % chi-square
+band (:data:`jaxtma.consistency.BAND_START`: one definition, the same number in the tables,
+the JSON, the figures and the matched check), and throughput. The matched check takes the
+RMSE ratios after convergence, from ``max(SETTLE_SAMPLE, p90 of the filter's convergence
+sample on scenario 1)`` (the matched truth's own acceptance-based convergence is broken by
+late, isolated violations of the random-walk truth); its ANEES and "% outside" are the row's.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ __all__ = [
     "CASES",
     "SETTLE_SAMPLE",
     "DEFAULT_AT",
+    "HEADLINE_SAMPLE",
     "ROW_NAMES",
     "DEFAULT_ROWS",
     "REFERENCE_ROW",
@@ -75,8 +78,13 @@ __all__ = [
     "run",
 ]
 
-SETTLE_SAMPLE = 50
+#: First sample of the ANEES/ANIS averages and of "% outside" (one constant, in
+#: :mod:`jaxtma.consistency`).
+SETTLE_SAMPLE = consistency.BAND_START
 DEFAULT_AT = (50, 100, 300, 350, 600)
+#: The RMSE sample of the narrow table (just after scenario 2's turn); where it is not tabled,
+#: the last tabled sample.
+HEADLINE_SAMPLE = 350
 CASES = ("scenario1", "scenario2", "family", "matched")
 RATIO_TARGET = 1.2
 OUTSIDE_TARGET = 0.10
@@ -145,10 +153,12 @@ class ComparisonRow(NamedTuple):
         measure: ``"sample"`` (fixed scenarios: absolute convergence sample) or ``"delay"``
             (the family: delay after ``k0``); the ``convergence_*`` properties read it.
         rmse_at: :class:`RmseAt` per tabled sample.
-        anees_mean, anis_mean: averaged over samples from :data:`SETTLE_SAMPLE` on.
+        anees_mean, anis_mean: averaged over samples from ``consistency.first_sample``
+            (:data:`SETTLE_SAMPLE`, or the last sample of a shorter run) on.
         anees_band_mean: 95 % band of ``anees_mean`` (``None`` if no sample is counted).
-        anees_fraction_outside, anis_fraction_outside: of samples from 3 on, outside their
-            per-sample band.
+        anees_fraction_outside, anis_fraction_outside: "% outside": of the samples from
+            ``consistency.first_sample`` on, the fraction outside their per-sample 95 % band
+            (``consistency.nees_outside``, ``consistency.nis_outside``).
         seconds, throughput_steps_per_s: the compiled call's wall time and its
             trajectory-steps per second.
         gap_closed: fraction of the default-to-bound gap in mean convergence it closes
@@ -209,11 +219,14 @@ class Case(NamedTuple):
 class MatchedCheck(NamedTuple):
     """Post-convergence RMSE/sqrt(bound) and ANEES of one row on the matched truth.
 
-    The ratios and the ANEES are counted from ``from_sample`` and judged against
-    :data:`RATIO_TARGET` and :data:`OUTSIDE_TARGET`; ``passed`` says whether the row meets them.
+    The RMSE ratios are counted from ``from_sample`` (after convergence) and judged against
+    :data:`RATIO_TARGET`; the ANEES, its per-sample band at ``anees_from_sample`` and "% outside"
+    are the row's (from ``anees_from_sample``, :data:`SETTLE_SAMPLE`), judged against
+    :data:`OUTSIDE_TARGET`; ``passed`` says whether the row meets both.
     """
 
     from_sample: int
+    anees_from_sample: int
     position_ratio_mean: float
     position_ratio_max: float
     velocity_ratio_mean: float
@@ -364,8 +377,9 @@ def _row(name, kind, out, bound, at, elapsed, num_runs, num_samples, use_delay):
     pos = np.sqrt(np.asarray(out["sq_pos"]).sum(axis=0) / count)
     vel = np.sqrt(np.asarray(out["sq_vel"]).sum(axis=0) / count)
     bpos, bvel = np.asarray(bound.position), np.asarray(bound.velocity)
-    cons = consistency.summarise(out["nees"], init, out["nis"], out["fused"], first_sample=3)
-    settle = np.arange(1, num_samples + 1) >= min(SETTLE_SAMPLE, num_samples)
+    start = min(SETTLE_SAMPLE, num_samples)
+    cons = consistency.summarise(out["nees"], init, out["nis"], out["fused"], first_sample=start)
+    settle = np.arange(1, num_samples + 1) >= start
     band = consistency.chi2_band(num_runs * int(settle.sum()), 6) if settle.any() else None
     return ComparisonRow(
         name=name,
@@ -402,26 +416,28 @@ def _row(name, kind, out, bound, at, elapsed, num_runs, num_samples, use_delay):
 def _matched_check(row: ComparisonRow, bound, num_samples, settled_from) -> MatchedCheck:
     """Post-convergence RMSE/sqrt(bound) and ANEES of one row on the matched truth.
 
-    ``settled_from``: first sample counted as "after convergence". The acceptance-based
+    ``settled_from``: first sample of the RMSE ratios, "after convergence". The acceptance-based
     convergence sample is no use here: the random-walk truth makes late, isolated violations
-    of the 3 deg / 1 m/s bounds, so it is taken from the deterministic scenario 1 instead.
+    of the 3 deg / 1 m/s bounds, so it is taken from the deterministic scenario 1 instead. The
+    ANEES figures are the row's own, from ``row.consistency.first_sample``.
     """
     start = min(settled_from, num_samples)
     sl = slice(start - 1, None)
     pr = row.position_rmse[sl] / np.asarray(bound.position)[sl]
     vr = row.velocity_rmse[sl] / np.asarray(bound.velocity)[sl]
     cons = row.consistency
-    outside = consistency.fraction_outside(cons.anees, cons.nees_band, cons.nees_count, start)
+    outside = row.anees_fraction_outside
     return MatchedCheck(
         from_sample=start,
+        anees_from_sample=cons.first_sample,
         position_ratio_mean=float(pr.mean()),
         position_ratio_max=float(pr.max()),
         velocity_ratio_mean=float(vr.mean()),
         velocity_ratio_max=float(vr.max()),
         position_fraction_above_target=float(np.mean(pr > RATIO_TARGET)),
         velocity_fraction_above_target=float(np.mean(vr > RATIO_TARGET)),
-        anees_mean=float(cons.anees[sl].mean()),
-        anees_band=tuple(float(v) for v in cons.nees_band[start - 1]),
+        anees_mean=row.anees_mean,
+        anees_band=tuple(float(v) for v in cons.nees_band[cons.first_sample - 1]),
         anees_fraction_outside=outside,
         ratio_target=RATIO_TARGET,
         outside_target=OUTSIDE_TARGET,
