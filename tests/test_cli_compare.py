@@ -1,7 +1,13 @@
-"""``jaxtma compare``: tiny end-to-end run writes JSON; verdict and argument checks."""
+"""``jaxtma compare``: tiny end-to-end run writes JSON and CSV, its tables fit 100 columns, one
+"% outside" everywhere; verdict and argument checks."""
 
 import argparse
+import csv
 import json
+
+import numpy as np
+import pytest
+from scipy import stats
 
 from jaxtma import cli
 from jaxtma.cli import compare as cli_compare
@@ -16,23 +22,60 @@ def _args(**kw):
     return p.parse_args(argv)
 
 
-def test_tiny_compare_writes_json(tmp_path, capsys):
-    path = tmp_path / "compare.json"
+def _table(out, title):
+    """``{filter: {column: cell}}`` of the case table whose title starts with ``title``."""
+    lines = out.splitlines()
+    i = next(j for j, line in enumerate(lines) if line.startswith(title))
+    head = lines[i + 1].replace("NIS out%", "NIS-out%").split()
+    assert head[:4] == ["filter", "conv", "med", "[p10,p90]"], head
+    head = ["filter", "conv med [p10,p90]"] + head[4:]
+    rows = {}
+    for line in lines[i + 2 :]:
+        if not line.strip():
+            break
+        cells = line.split()
+        # The convergence cell "m [a,b]" is two words.
+        cells = [cells[0], " ".join(cells[1:3])] + cells[3:]
+        rows[cells[0]] = dict(zip(head, cells, strict=True))
+    return rows
+
+
+def test_tiny_compare_writes_json_csv_and_narrow_tables(tmp_path, capsys, monkeypatch):
+    from jaxtma import plots
+
+    titles = {}
+    captured = {}
+    consistency_figure, format_text = plots.consistency_figure, cli_compare.format_text
+
+    def spy_figure(result, title="", path=None):
+        fig = consistency_figure(result, title, path)
+        titles[title] = fig.axes[0].get_title()
+        return fig
+
+    def spy_text(comparison, **kw):
+        captured["comparison"] = comparison
+        return format_text(comparison, **kw)
+
+    monkeypatch.setattr(plots, "consistency_figure", spy_figure)
+    monkeypatch.setattr(cli_compare, "format_text", spy_text)
+    path, csv_path = tmp_path / "compare.json", tmp_path / "compare.csv"
     rc = cli.main(
         [
             "compare",
             "--runs",
             "3",
             "--samples",
-            "30",
+            "60",
             "--filters",
-            "ukf-full",
+            "ukf-full,clairvoyant",
             "--cases",
             "scenario1,matched",
             "--at",
             "10,20,600",
             "--json",
             str(path),
+            "--csv",
+            str(csv_path),
             "--out",
             str(tmp_path / "figs"),
         ]
@@ -49,16 +92,80 @@ def test_tiny_compare_writes_json(tmp_path, capsys):
     assert r["nees_outlier_fraction_straight"] == r["nees_outlier_fraction"]
     assert r["anees_maneuvering"] is None and r["nees_peak_p99"] is None
     assert r["rmse_at"]["20"]["position_ratio"] > 0
-    assert len(data["cases"]["matched"]["bound"]["position_m"]) == 30
+    assert len(data["cases"]["matched"]["bound"]["position_m"]) == 60
     assert data["cases"]["matched"]["bound"]["defined"][0] is False
-    assert "ukf-full" in data["matched_check"]
-    assert "gap_closed" not in r  # no clairvoyant row: no gap measured
+    assert set(data["matched_check"]) == {"ukf-full", "clairvoyant"}
+    assert "gap_closed" in r  # the reference and the bound rows ran
     assert not [k for k in r if k.startswith("_")]
     assert set(data["matched_check"]["ukf-full"]) >= {"from_sample", "anees_band", "passed"}
     assert (tmp_path / "figs" / "rmse_bound_scenario1.png").exists()
     assert (tmp_path / "figs" / "consistency_matched_ukf-full.png").exists()
     out = capsys.readouterr().out
     assert "scenario 1" in out and "Matched-truth check" in out
+
+    # The default output fits 100 columns; RMSE at one sample (the last tabled: 20).
+    assert max(len(line) for line in out.splitlines()) <= 100
+    table = _table(out, "scenario 1:")
+    assert set(table) == {"ukf-full", "clairvoyant"}
+    cols = list(table["ukf-full"])
+    assert cols == ["filter", "conv med [p10,p90]", "conv%", "pos@20", "vel@20", "ANEES", "out%",
+                    "steps/s", "gap"]  # fmt: skip
+    # Every column has a legend line under the tables.
+    legend = out[out.index("Legend") :]
+    for col in ("filter", "conv med [p10,p90]", "conv%", "pos@K", "vel@K", "ANEES", "out%",
+                "steps/s", "gap"):  # fmt: skip
+        assert f"\n  {col} " in legend, col
+    assert "from 50 on" in legend and "chi2 95 % band" in legend
+
+    # One "% outside": the table's, the figure's, the JSON's and the matched check's agree.
+    matched = _table(out, "matched truth")
+    for name in ("ukf-full", "clairvoyant"):
+        js = data["cases"]["matched"]["filters"][name]
+        assert js["outside_from_sample"] == 50
+        frac = js["anees_fraction_outside"]
+        assert data["matched_check"][name]["anees_fraction_outside"] == frac
+        assert matched[name]["out%"] == f"{100 * frac:.1f}"
+        title = titles[f"{data['cases']['matched']['label']}: {name}"]
+        assert title.startswith(f"ANEES: {100 * frac:.1f} % outside"), title
+        assert "from 50 on" in title
+    # ... and the number is the share of samples 50..60 outside the band (independent count).
+    comp = captured["comparison"]
+    cons = comp.cases["matched"].rows["ukf-full"].consistency
+    band = (
+        stats.chi2.ppf([0.025, 0.975], 6 * cons.nees_count[49:, None]) / cons.nees_count[49:, None]
+    )
+    ref = np.mean((cons.anees[49:] < band[:, 0]) | (cons.anees[49:] > band[:, 1]))
+    # 1e-12: the same count, the quantiles from scipy here and from jaxtma.detect there.
+    assert data["cases"]["matched"]["filters"]["ukf-full"]["anees_fraction_outside"] == (
+        pytest.approx(ref, rel=1e-12)
+    )
+
+    # --wide: every tabled sample and the NIS columns.
+    wide = cli_compare.format_text(comp, wide=True)
+    wcols = list(_table(wide, "scenario 1:")["ukf-full"])
+    assert {"pos@10", "vel@10", "pos@20", "vel@20", "ANIS", "NIS-out%", "s"} <= set(wcols)
+    assert "pos@10" not in cols
+    wlegend = wide[wide.index("Legend") :]
+    for col in ("ANIS", "s"):
+        assert f"\n  {col} " in wlegend, col
+
+    # --csv: a header and one row per case and filter, the JSON's figures.
+    with open(csv_path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(row["case"], row["filter"]) for row in rows] == [
+        (c, f) for c in ("scenario1", "matched") for f in ("ukf-full", "clairvoyant")
+    ]
+    for row in rows:
+        js = data["cases"][row["case"]]["filters"][row["filter"]]
+        # 1e-9: the CSV prints 10 significant digits.
+        assert float(row["anees_fraction_outside"]) == pytest.approx(
+            js["anees_fraction_outside"], rel=1e-9, abs=1e-12
+        )
+        assert float(row["position_m_at_10"]) == pytest.approx(
+            js["rmse_at"]["10"]["position_m"], rel=1e-9
+        )
+        assert row["kind"] == "ukf" and row["outside_from_sample"] == "50"
+    assert "position_m_at_600" not in rows[0]
 
 
 def test_verdict_text():
@@ -105,4 +212,34 @@ def test_seeds_and_output_paths_are_refused_before_running(tmp_path, capsys):
     assert cli.main(["compare", "--out", str(tmp_path / "file")]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
     assert cli.main(["compare", "--at", "0,10"]) == 2
+    # --csv is checked before the run like every output flag; nothing is written.
+    assert cli.main(["compare", "--csv", str(tmp_path / "no_dir" / "c.csv")]) == 2
+    assert "--csv" in capsys.readouterr().err
+    assert cli.main(["compare", "--csv", str(tmp_path)]) == 2
+    assert "--csv" in capsys.readouterr().err
+    same = str(tmp_path / "c.json")
+    assert cli.main(["compare", "--csv", same, "--json", same]) == 2
+    assert "the same file as --json" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_verdict_lines_fit_100_columns():
+    from jaxtma.experiments.compare import PairedDelay, Verdict
+
+    others = {f"ukf-bearing{i}": PairedDelay(None, None, None) for i in range(6)}
+    v = Verdict("clairvoyant", None, others, tuple(others), 300)
+    lines = cli_compare.verdict_lines(v)
+    assert max(len(line) for line in lines) <= 100
+    assert [line[:19] for line in lines if line.startswith("  ")] == [
+        f"  ukf-bearing{i} n.c." for i in range(6)
+    ]  # one line per other row
+    # The same words as the JSON's one-line sentence.
+    assert " ".join(" ".join(lines).split()) == cli_compare.verdict_text(v)
+
+
+def test_num_fits_its_width():
+    assert cli_compare._num(12.345, 2, 6) == "12.35"
+    assert cli_compare._num(12345.6, 1, 6) == "12346"
+    assert cli_compare._num(1.5e9, 0, 6) == "2e9"
+    assert cli_compare._num(None, 1, 4) == "n.c."
+    assert cli_compare._num(float("nan"), 1, 4) == "nan"

@@ -126,7 +126,7 @@ def test_float32_histories():
 
 
 def _outside_reference(values, mask, dof, first_sample):
-    """"% outside" re-implemented with scipy: per-sample average against its chi2 95 % band."""
+    """ "% outside" re-implemented with scipy: per-sample average against its chi2 95 % band."""
     count = mask.sum(axis=0)
     avg = np.where(mask, values, 0.0).sum(axis=0) / np.maximum(count, 1)
     lo = stats.chi2.ppf(0.025, count * dof) / np.maximum(count, 1)

@@ -386,10 +386,12 @@ def verdict_lines(v) -> list[str]:
     """
     lead, _, rest = verdict_text(v).partition("; others: ")
     others = rest.removesuffix(".").split("; ") if rest else []
-    lines = textwrap.wrap(lead + ("; others:" if others else "."), WIDTH)
+    lines = textwrap.wrap(lead + ("; others:" if others else "."), WIDTH, break_on_hyphens=False)
     for i, o in enumerate(others):
         end = "." if i == len(others) - 1 else ";"
-        lines += textwrap.wrap(o + end, WIDTH, initial_indent="  ", subsequent_indent="    ")
+        lines += textwrap.wrap(
+            o + end, WIDTH, initial_indent="  ", subsequent_indent="    ", break_on_hyphens=False
+        )
     return lines
 
 
