@@ -170,7 +170,14 @@ class Driven(Filter, Protocol):
         """
 
     def default_params(self, dtype=None) -> Any:
-        """``make_params(dtype=dtype)``: every parameter at its default."""
+        """``make_params(dtype=dtype)``: every parameter at its default.
+
+        Args:
+            dtype: floating dtype of the leaves (``None``: the default float).
+
+        Returns:
+            The filter's params container (scalar leaves).
+        """
 
     def with_gate(self, gate: str) -> Any:
         """The same filter with gate form ``gate`` (tuning relaxes the hard gate).
@@ -258,6 +265,14 @@ def validate_measurements(measurements: Measurements, *, name: str = "measuremen
     ``time`` strictly increasing along ``T``. A NaN (or infinite) component of ``z`` means
     "not measured" and is allowed. The run entry points (``UKF.run``, ``EKF.run``, ``IMM.run``,
     ``histories``) call this; inside a traced function only the static checks run.
+
+    Args:
+        measurements: :class:`jaxtma.scenario.Measurements` with ``time (..., T)``,
+            ``z (..., T, 3)`` and ``observer_position (..., T, 3)``.
+        name: what the messages call it.
+
+    Returns:
+        ``measurements``, unchanged.
 
     Raises:
         ValueError: naming the field, the sample (1-based, and the batch index if any) and

@@ -48,7 +48,15 @@ REFERENCE_SUB_BATCH = 256
 
 
 def cast_params(params, dtype):
-    """Every leaf of ``params`` as an array of ``dtype``."""
+    """Every leaf of ``params`` as an array of ``dtype``.
+
+    Args:
+        params: a params container (any pytree of scalars or arrays).
+        dtype: the target dtype.
+
+    Returns:
+        The same container with ``dtype`` leaves.
+    """
     return jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
 
 
@@ -181,11 +189,21 @@ def simulate_and_summarise(
 ):  # fmt: skip
     """Simulate one trajectory, run ``filter`` over it and summarise it (reference path).
 
-    ``random_acceleration`` is passed to :func:`jaxtma.scenario.simulate` (static).
+    Args:
+        filter: a filter value (its ``run`` is used).
+        key: the trajectory's PRNG key.
+        scen: :class:`jaxtma.scenario.Scenario` of one trajectory (scalar leaves).
+        params: the filter's params container (scalar leaves).
+        num_samples: ``T``, samples to simulate (static).
+        temperatures: 3 soft-violation temperatures (``None``:
+            :data:`jaxtma.summary.DEFAULT_TEMPERATURES`).
+        horizon: optional bound on the samples counted by the soft convergence.
+        return_history: also return the histories (static).
+        random_acceleration: passed to :func:`jaxtma.scenario.simulate` (static).
 
     Returns:
         :class:`jaxtma.summary.TrajectorySummary`, and with ``return_history`` also
-        ``(truth, measurements, estimates, info)``.
+        ``(truth, measurements, estimates, info)`` with leading axis ``T``.
     """
     temperatures = summary.DEFAULT_TEMPERATURES if temperatures is None else temperatures
     truth, meas = scenario_lib.simulate(
@@ -235,7 +253,16 @@ def vmap_summaries(
 
 
 def vmap_histories(filter, params, measurements: Measurements):
-    """``(Estimates, StepInfo)`` with leading axes ``(B, T)`` from ``vmap(filter.run)``."""
+    """``(Estimates, StepInfo)`` with leading axes ``(B, T)`` from ``vmap(filter.run)``.
+
+    Args:
+        filter: a filter value.
+        params: its params container (scalar leaves, shared by the batch).
+        measurements: :class:`jaxtma.scenario.Measurements` with ``(B, T, ...)`` leaves.
+
+    Returns:
+        ``(Estimates, StepInfo)``, every leaf with leading axes ``(B, T)``.
+    """
     validate_measurements(measurements)
     return jax.vmap(lambda m: filter.run(params, m))(measurements)
 
@@ -267,12 +294,31 @@ class ReferenceFilter:
         return self
 
     def make_params(self, *, dtype=None, prefix: str = "", **values):
-        """Validated params container from user-unit keywords (``schema``)."""
+        """Validated params container from user-unit keywords (``schema``).
+
+        Args:
+            dtype: floating dtype of the leaves (``None``: the default float).
+            prefix: prepended to error messages.
+            **values: user-unit values by key; a key left out (or ``None``) takes its default.
+
+        Returns:
+            The schema's params container (scalar leaves).
+
+        Raises:
+            ValueError: for an unknown key or a value out of range (naming the key).
+        """
         self.validate()
         return params_lib.from_user(self.schema, values, dtype=dtype, prefix=prefix)
 
     def default_params(self, dtype=None):
-        """``make_params()``: every parameter at its default."""
+        """``make_params()``: every parameter at its default.
+
+        Args:
+            dtype: floating dtype of the leaves (``None``: the default float).
+
+        Returns:
+            The schema's params container (scalar leaves).
+        """
         return self.make_params(dtype=dtype)
 
     def with_gate(self, gate: str):
@@ -305,14 +351,35 @@ class ReferenceFilter:
         self, keys, scenarios, params, num_samples: int, temperatures=None, horizon=None, *,
         random_acceleration: bool = True,
     ) -> summary.TrajectorySummary:  # fmt: skip
-        """:func:`vmap_summaries` of this filter."""
+        """:func:`vmap_summaries` of this filter.
+
+        Args:
+            keys: ``(B,)`` trajectory keys.
+            scenarios: :class:`jaxtma.scenario.Scenario` with ``(B, ...)`` leaves.
+            params: params container (scalar leaves, one setting for the batch).
+            num_samples: ``T`` (static).
+            temperatures: 3 soft-violation temperatures (``None``: the default).
+            horizon: optional bound on the samples counted by the soft convergence.
+            random_acceleration: whether the truth's random acceleration is simulated (static).
+
+        Returns:
+            :class:`jaxtma.summary.TrajectorySummary` with leading axis ``B``.
+        """
         return vmap_summaries(
             self, keys, scenarios, params, num_samples, temperatures, horizon,
             random_acceleration=random_acceleration,
         )  # fmt: skip
 
     def histories(self, params, measurements):
-        """:func:`vmap_histories` of this filter."""
+        """:func:`vmap_histories` of this filter.
+
+        Args:
+            params: params container (scalar leaves).
+            measurements: :class:`jaxtma.scenario.Measurements` with ``(B, T, ...)`` leaves.
+
+        Returns:
+            ``(Estimates, StepInfo)`` with leading axes ``(B, T)``.
+        """
         return vmap_histories(self, params, measurements)
 
 
@@ -344,7 +411,14 @@ class Vmapped(_VmappedFields):
         return self
 
     def with_gate(self, gate: str):
-        """``Vmapped`` of the wrapped filter with another gate form."""
+        """``Vmapped`` of the wrapped filter with another gate form.
+
+        Args:
+            gate: a name of :data:`jaxtma.detect.GATES`.
+
+        Returns:
+            :class:`Vmapped`.
+        """
         return Vmapped(self.filter.with_gate(gate))
 
     @property
@@ -356,12 +430,33 @@ class Vmapped(_VmappedFields):
         self, keys, scenarios, params, num_samples, temperatures=None, horizon=None, *,
         random_acceleration: bool = True,
     ):  # fmt: skip
-        """:func:`vmap_summaries` of the wrapped filter."""
+        """:func:`vmap_summaries` of the wrapped filter.
+
+        Args:
+            keys: ``(B,)`` trajectory keys.
+            scenarios: :class:`jaxtma.scenario.Scenario` with ``(B, ...)`` leaves.
+            params: params container (scalar leaves, one setting for the batch).
+            num_samples: ``T`` (static).
+            temperatures: 3 soft-violation temperatures (``None``: the default).
+            horizon: optional bound on the samples counted by the soft convergence.
+            random_acceleration: whether the truth's random acceleration is simulated (static).
+
+        Returns:
+            :class:`jaxtma.summary.TrajectorySummary` with leading axis ``B``.
+        """
         return vmap_summaries(
             self.filter, keys, scenarios, params, num_samples, temperatures, horizon,
             random_acceleration=random_acceleration,
         )  # fmt: skip
 
     def histories(self, params, measurements):
-        """:func:`vmap_histories` of the wrapped filter."""
+        """:func:`vmap_histories` of the wrapped filter.
+
+        Args:
+            params: params container (scalar leaves).
+            measurements: :class:`jaxtma.scenario.Measurements` with ``(B, T, ...)`` leaves.
+
+        Returns:
+            ``(Estimates, StepInfo)`` with leading axes ``(B, T)``.
+        """
         return vmap_histories(self.filter, params, measurements)

@@ -114,7 +114,15 @@ class _IMMState(NamedTuple):
 
 
 def modes_of(params: IMMParams) -> Modes:
-    """The two-model set of :class:`IMMParams` (quiet first)."""
+    """The two-model set of :class:`IMMParams` (quiet first).
+
+    Args:
+        params: :class:`jaxtma.params.IMMParams` (scalar leaves).
+
+    Returns:
+        :class:`Modes` with ``M = 2``: ``sigma_w (2,)``, ``rates (2, 2)``,
+        ``initial_probabilities (2,)``.
+    """
     zero = jnp.zeros_like(params.rate_up)
     p = params.initial_high_probability
     return Modes(
@@ -125,7 +133,15 @@ def modes_of(params: IMMParams) -> Modes:
 
 
 def transition_matrix(rates, dt):
-    """``Pi(dt) = expm(Lambda dt)``, ``Lambda`` the generator of ``rates`` ``(M, M)``."""
+    """``Pi(dt) = expm(Lambda dt)``, ``Lambda`` the generator of ``rates``.
+
+    Args:
+        rates: ``(M, M)`` switching rates per second (the diagonal is ignored).
+        dt: interval (s), scalar.
+
+    Returns:
+        ``(M, M)`` transition probabilities, ``[i, j]`` from ``i`` to ``j`` (rows sum to 1).
+    """
     M = rates.shape[0]
     off = rates * (1.0 - jnp.eye(M, dtype=rates.dtype))
     generator = off - jnp.diag(jnp.sum(off, axis=1))
@@ -317,11 +333,29 @@ class IMM(IMMConfig, drivers.ReferenceFilter):
     search_names = ("sigma_w", "sigma_w_high", "rate_up", "rate_down", "initial_high_probability")
 
     def init(self, params: IMMParams, dtype):
-        """The scan carry before the first sample."""
+        """The scan carry before the first sample.
+
+        Args:
+            params: :class:`jaxtma.params.IMMParams` (scalar leaves).
+            dtype: floating dtype of the carry (that of the measurements).
+
+        Returns:
+            The IMM's scan carry (placeholder estimates, initial mode probabilities).
+        """
         return _initial_state(drivers.cast_params(modes_of(params), dtype), self.window, dtype)
 
     def step(self, params: IMMParams, state, inputs):
-        """One sample: ``(state, (Estimates, StepInfo))``."""
+        """One sample: ``(state, (Estimates, StepInfo))``.
+
+        Args:
+            params: :class:`jaxtma.params.IMMParams` (scalar leaves, the measurements' dtype).
+            state: the carry (:meth:`init`).
+            inputs: ``(time, z (3,), observer (3,))`` of this sample.
+
+        Returns:
+            ``(state, (Estimates, StepInfo))``; ``StepInfo.gate`` is the high-noise mode
+            probability.
+        """
         state, out, _ = self._step(params, state, inputs)
         return state, out
 
@@ -334,8 +368,19 @@ class IMM(IMMConfig, drivers.ReferenceFilter):
     def run(self, params: IMMParams, measurements: Measurements, gates=None):
         """One trajectory: ``(Estimates, StepInfo)``.
 
+        Args:
+            params: :class:`jaxtma.params.IMMParams` (scalar leaves; :meth:`make_params`).
+            measurements: :class:`jaxtma.scenario.Measurements` of one trajectory: ``time (T,)``,
+                ``z (T, 3)`` (NaN = missing: predicted through) and ``observer_position (T, 3)``.
+            gates: must be ``None``.
+
+        Returns:
+            ``(Estimates, StepInfo)`` with leading axis ``T``; ``StepInfo.gate`` is the high-noise
+            mode probability.
+
         Raises:
-            ValueError: for ``gates`` other than ``None``: the IMM has no gate to replace.
+            ValueError: for ``gates`` other than ``None`` (the IMM has no gate to replace), params
+                of another filter or bad measurements.
         """
         if gates is not None:
             raise ValueError(
@@ -347,7 +392,15 @@ class IMM(IMMConfig, drivers.ReferenceFilter):
         return est, info
 
     def run_with_modes(self, params: IMMParams, measurements: Measurements):
-        """``run`` with the :class:`ModeInfo` diagnostics."""
+        """``run`` with the :class:`ModeInfo` diagnostics.
+
+        Args:
+            params: :class:`jaxtma.params.IMMParams` (scalar leaves).
+            measurements: :class:`jaxtma.scenario.Measurements` of one trajectory (``(T, ...)``).
+
+        Returns:
+            ``(Estimates, StepInfo, ModeInfo)`` with leading axis ``T``.
+        """
         dtype = measurements.z.dtype
         params = drivers.cast_params(params, dtype)
         return run_modes(params, modes_of(params), measurements, self)

@@ -89,12 +89,26 @@ PLACEHOLDER_MEASUREMENT = (1.0, 0.0, 1.0)
 
 
 def symmetrise(A):
-    """``(A + A^T) / 2`` on the last two axes."""
+    """``(A + A^T) / 2`` on the last two axes.
+
+    Args:
+        A: ``(..., n, n)`` matrix.
+
+    Returns:
+        ``(..., n, n)`` symmetric matrix.
+    """
     return 0.5 * (A + jnp.swapaxes(A, -1, -2))
 
 
 def is_positive_definite(A):
-    """Whether LAPACK's Cholesky factor of ``A`` is finite (numerically positive definite)."""
+    """Whether LAPACK's Cholesky factor of ``A`` is finite (numerically positive definite).
+
+    Args:
+        A: ``(..., n, n)`` symmetric matrix.
+
+    Returns:
+        ``(...)`` bool.
+    """
     return jnp.all(jnp.isfinite(jnp.linalg.cholesky(A)))
 
 
@@ -170,7 +184,19 @@ def vertical_floor(P, z, R):
 
 
 def two_point(r1, P1, r2, P2, observer_displacement, dt):
-    """Two-point initial state ``[(r2 - r1 + d_obs) / dt, r2]`` and its covariance."""
+    """Two-point initial state ``[(r2 - r1 + d_obs) / dt, r2]`` and its covariance.
+
+    Args:
+        r1: ``(3,)`` relative position at the first valid sample (m).
+        P1: ``(3, 3)`` its covariance.
+        r2: ``(3,)`` relative position at the second valid sample (m).
+        P2: ``(3, 3)`` its covariance.
+        observer_displacement: ``(3,)`` observer displacement between the two samples (m).
+        dt: interval between them (s).
+
+    Returns:
+        ``(x (6,), P (6, 6))``: velocity first, then position; ``P`` symmetrised.
+    """
     v = (r2 - r1 + observer_displacement) / dt
     x = jnp.concatenate([v, r2])
     P = jnp.block([[(P1 + P2) / dt**2, P2 / dt], [P2 / dt, P2]])
@@ -200,7 +226,14 @@ class TrackState(NamedTuple):
 
 
 def initial_track(dtype) -> TrackState:
-    """Bookkeeping before the first sample."""
+    """Bookkeeping before the first sample.
+
+    Args:
+        dtype: floating dtype of the time and position leaves.
+
+    Returns:
+        :class:`TrackState` at stage 0 (finite placeholders).
+    """
     zero = jnp.zeros((), dtype)
     return TrackState(
         stage=jnp.zeros((), jnp.int32),
@@ -284,7 +317,17 @@ def begin_track(track: TrackState, time, z, observer, R) -> TrackStep:
 
 
 def advance_track(track: TrackState, step: TrackStep, time, observer) -> TrackState:
-    """Bookkeeping after the sample."""
+    """Bookkeeping after the sample.
+
+    Args:
+        track: :class:`TrackState` before the sample.
+        step: :class:`TrackStep` of the sample (:func:`begin_track`).
+        time: the sample's time (s), scalar.
+        observer: ``(3,)`` observer position at the sample (m).
+
+    Returns:
+        :class:`TrackState` after the sample.
+    """
     keep = step.running | step.initialising
     return TrackState(
         stage=track.stage + (step.valid & (track.stage < 2)).astype(jnp.int32),
@@ -317,7 +360,15 @@ class DetectorFilterState(NamedTuple):
 
 
 def initial_detector_state(config: FilterConfig, dtype) -> DetectorFilterState:
-    """Scan carry before the first sample: placeholder estimate, empty detector and track."""
+    """Scan carry before the first sample: placeholder estimate, empty detector and track.
+
+    Args:
+        config: :class:`jaxtma.detect.FilterConfig` (sizes the detector's window).
+        dtype: floating dtype of the carry.
+
+    Returns:
+        :class:`DetectorFilterState`.
+    """
     return DetectorFilterState(
         x=jnp.array(PLACEHOLDER_STATE, dtype),
         P=jnp.eye(N, dtype=dtype),
@@ -330,6 +381,17 @@ def predict(x, P, dt, observer_displacement, sigma_w, q_multiplier):
     """Closed-form prediction over ``dt`` with process noise ``q_multiplier * Q``.
 
     The dynamics are linear, so this equals the unscented prediction exactly.
+
+    Args:
+        x: ``(6,)`` state (velocity, then relative position).
+        P: ``(6, 6)`` covariance.
+        dt: interval (s), scalar.
+        observer_displacement: ``(3,)`` observer displacement over ``dt`` (m).
+        sigma_w: white-acceleration standard deviation (m/s^2), scalar.
+        q_multiplier: scalar factor on ``Q`` (the manoeuvre inflation, 1 when off).
+
+    Returns:
+        ``(x_pred (6,), P_pred (6, 6))``, ``P_pred`` symmetrised.
     """
     Phi = models.transition_matrix(dt)
     Q = models.process_noise(dt, sigma_w) * q_multiplier
@@ -338,7 +400,14 @@ def predict(x, P, dt, observer_displacement, sigma_w, q_multiplier):
 
 
 def measurement_noise(params):
-    """``R`` of a params container with ``sigma_range``, ``sigma_bearing``, ``sigma_elevation``."""
+    """``R`` of a params container with ``sigma_range``, ``sigma_bearing``, ``sigma_elevation``.
+
+    Args:
+        params: any params container with those three scalar leaves (m, rad, rad).
+
+    Returns:
+        ``(3, 3)`` diagonal measurement noise covariance.
+    """
     return models.measurement_noise(
         params.sigma_range, params.sigma_bearing, params.sigma_elevation
     )
@@ -397,7 +466,23 @@ def detector_filter_step(
 
 
 def step_outputs(initialised, fused, x, P, nu, S, nis, statistic, gate, repaired):
-    """``(Estimates, StepInfo)`` of one sample, zeroed where not initialised / not fused."""
+    """``(Estimates, StepInfo)`` of one sample, zeroed where not initialised / not fused.
+
+    Args:
+        initialised: bool, an estimate exists after this sample.
+        fused: bool, this sample's measurement was fused.
+        x: ``(6,)`` estimate after the sample.
+        P: ``(6, 6)`` its covariance.
+        nu: ``(3,)`` innovation (bearing wrapped).
+        S: ``(3, 3)`` innovation covariance (R included).
+        nis: the detector's NIS of this sample, scalar.
+        statistic: the detector's window statistic, scalar.
+        gate: the manoeuvre gate (0 or 1, or in between for a soft gate), scalar.
+        repaired: bool, the Joseph form replaced the standard covariance update.
+
+    Returns:
+        ``(Estimates, StepInfo)`` of one sample (no leading axis).
+    """
     dtype = x.dtype
     info = StepInfo(
         innovation=jnp.where(fused, nu, jnp.zeros_like(nu)),
@@ -488,7 +573,15 @@ class DetectorFilter(FilterConfig, drivers.ReferenceFilter):
         return self
 
     def with_gate(self, gate: str):
-        """The same filter with another gate form (checked by :meth:`validate`)."""
+        """The same filter with another gate form (checked by :meth:`validate`).
+
+        Args:
+            gate: a name of :data:`jaxtma.detect.GATES` (``"hard"``, ``"soft"``,
+                ``"straight_through"``).
+
+        Returns:
+            A filter value of the same class.
+        """
         return self._replace(gate=gate)
 
     @property
@@ -538,19 +631,68 @@ class DetectorFilter(FilterConfig, drivers.ReferenceFilter):
         )
 
     def init(self, params, dtype) -> DetectorFilterState:
-        """The scan carry before the first sample (``params`` unused)."""
+        """The scan carry before the first sample (``params`` unused).
+
+        Args:
+            params: :class:`jaxtma.params.FilterParams` (unused; the signature of every filter).
+            dtype: floating dtype of the carry (that of the measurements).
+
+        Returns:
+            :class:`DetectorFilterState`.
+        """
         del params
         return initial_detector_state(self, dtype)
 
     def step(self, params, state, inputs):
-        """One sample (:func:`detector_filter_step` with this filter's ``update``)."""
+        """One sample (:func:`detector_filter_step` with this filter's ``update``).
+
+        Args:
+            params: :class:`jaxtma.params.FilterParams` (scalar leaves, the measurements' dtype).
+            state: :class:`DetectorFilterState` carry.
+            inputs: ``(time, z (3,), observer (3,))``, optionally with the sample's external gate
+                as a fourth entry.
+
+        Returns:
+            ``(state, (Estimates, StepInfo))`` of this sample.
+        """
         return detector_filter_step(self.update, self, params, state, inputs)
 
     def run(self, params, measurements, gates=None) -> tuple[Estimates, StepInfo]:
-        """One trajectory (:func:`run_detector_filter` with this filter's ``update``)."""
+        """One trajectory (:func:`run_detector_filter` with this filter's ``update``).
+
+        This is ``UKF.run`` and ``EKF.run``: the measurements are validated before tracing
+        (:func:`jaxtma.filters.base.validate_measurements`), the params cast to the dtype of
+        ``measurements.z``, and :meth:`step` scanned over time from :meth:`init`. A sample with a
+        missing (NaN) component is predicted through.
+
+        Args:
+            params: :class:`jaxtma.params.FilterParams` (scalar leaves; :meth:`make_params`).
+            measurements: :class:`jaxtma.scenario.Measurements` of one trajectory: ``time (T,)``,
+                ``z (T, 3)`` (range m, bearing and elevation rad; NaN = missing) and
+                ``observer_position (T, 3)``.
+            gates: optional ``(T,)`` gate sequence replacing the detector's decisions; required
+                with ``gate_source = "truth"`` (:func:`jaxtma.filters.drivers.truth_gates`).
+
+        Returns:
+            ``(Estimates, StepInfo)``, every leaf with leading axis ``T``.
+
+        Raises:
+            ValueError: for bad params, measurements or configuration, or a missing ``gates``.
+        """
         return run_detector_filter(self.update, params, measurements, self, gates)
 
     @staticmethod
     def update(x, P, z, params):
-        """The measurement update ``(x_new, P_new, innovation, Pyy, repaired)``; a subclass's."""
+        """The measurement update ``(x_new, P_new, innovation, Pyy, repaired)``; a subclass's.
+
+        Args:
+            x: ``(6,)`` predicted state.
+            P: ``(6, 6)`` predicted covariance.
+            z: ``(3,)`` measurement ``[R, B, E]`` (finite: a missing one is replaced by the
+            placeholder).
+            params: :class:`jaxtma.params.FilterParams`.
+
+        Returns:
+            ``(x_new (6,), P_new (6, 6), innovation (3,), Pyy (3, 3), repaired)``.
+        """
         raise NotImplementedError

@@ -74,6 +74,10 @@ predict = scaffold.predict
 def sigma_weights(params: FilterParams, n: int = N):
     """Scaled-UT spread and weights.
 
+    Args:
+        params: :class:`jaxtma.params.FilterParams` (``alpha``, ``beta``, ``kappa``).
+        n: state dimension.
+
     Returns:
         ``(scale, w, wc0, wm0)``: ``scale = sqrt(n + lambda)``, ``w = 1 / (2 (n + lambda))`` the
         weight of every non-central point, and the central weights ``Wc_0``, ``Wm_0``.
@@ -85,7 +89,16 @@ def sigma_weights(params: FilterParams, n: int = N):
 
 
 def sigma_points(x, P, scale):
-    """Closed-form sigma points ``[x, x + scale L, x - scale L]`` -> ``(2n + 1, n)``."""
+    """Closed-form sigma points ``[x, x + scale L, x - scale L]``.
+
+    Args:
+        x: ``(n,)`` mean.
+        P: ``(n, n)`` covariance (positive definite; ``L`` its Cholesky factor).
+        scale: the spread ``sqrt(n + lambda)`` (:func:`sigma_weights`).
+
+    Returns:
+        ``(2n + 1, n)`` sigma points, the central one first.
+    """
     L = jnp.linalg.cholesky(P)
     offsets = scale * L.T  # rows are the columns of L
     return jnp.concatenate([x[None], x[None] + offsets, x[None] - offsets], axis=0)
@@ -145,7 +158,19 @@ def update(x, P, z, params: FilterParams, measure=models.measure):
 
 
 def initial_state(z1, z2, observer1, observer2, dt, params: FilterParams):
-    """Two-point initialisation. Returns ``(x, P)`` at the second sample."""
+    """Two-point initialisation.
+
+    Args:
+        z1: ``(3,)`` first valid measurement ``[R, B, E]``.
+        z2: ``(3,)`` second valid measurement.
+        observer1: ``(3,)`` observer position at the first (m).
+        observer2: ``(3,)`` observer position at the second (m).
+        dt: interval between them (s).
+        params: :class:`jaxtma.params.FilterParams` (the measurement noise).
+
+    Returns:
+        ``(x (6,), P (6, 6))`` at the second sample.
+    """
     R = scaffold.measurement_noise(params)
     r1, P1 = scaffold.polar_to_cartesian_with_cov(z1, R)
     r2, P2 = scaffold.polar_to_cartesian_with_cov(z2, R)
@@ -208,7 +233,20 @@ class UKF(scaffold.DetectorFilter):
         temperatures=summary.DEFAULT_TEMPERATURES, horizon=None, *,
         random_acceleration: bool = True,
     ) -> summary.TrajectorySummary:  # fmt: skip
-        """Simulate and summarise a batch with the batch-last kernel (one compiled scan)."""
+        """Simulate and summarise a batch with the batch-last kernel (one compiled scan).
+
+        Args:
+            keys: ``(B,)`` trajectory keys.
+            scenarios: :class:`jaxtma.scenario.Scenario` with ``(B, ...)`` leaves.
+            params: :class:`jaxtma.params.FilterParams` (scalar leaves, one setting for the batch).
+            num_samples: ``T``, samples per trajectory (static).
+            temperatures: 3 soft-violation temperatures (course rad, speed m/s, elevation rad).
+            horizon: optional bound on the samples counted by the soft convergence.
+            random_acceleration: whether the truth's random acceleration is simulated (static).
+
+        Returns:
+            :class:`jaxtma.summary.TrajectorySummary` with leading axis ``B``.
+        """
         from jaxtma.filters import fast_ukf
 
         return fast_ukf.run_summaries(
@@ -217,7 +255,16 @@ class UKF(scaffold.DetectorFilter):
         )  # fmt: skip
 
     def histories(self, params, measurements, gates=None):
-        """``(Estimates, StepInfo)`` ``(B, T, ...)`` of a batch, by the batch-last kernel."""
+        """``(Estimates, StepInfo)`` ``(B, T, ...)`` of a batch, by the batch-last kernel.
+
+        Args:
+            params: :class:`jaxtma.params.FilterParams` (scalar leaves).
+            measurements: :class:`jaxtma.scenario.Measurements` with ``(B, T, ...)`` leaves.
+            gates: optional ``(B, T)`` external gates (needed with ``gate_source = "truth"``).
+
+        Returns:
+            ``(Estimates, StepInfo)``, every leaf with leading axes ``(B, T)``.
+        """
         from jaxtma.filters import fast_ukf
 
         return fast_ukf.filter_batch(params, measurements, self, gates)
