@@ -103,6 +103,11 @@ def auto_block(num_runs: int, num_devices: int, max_block: int = 4096) -> tuple[
     trajectory per device and step. If that is still more than :data:`MAX_PADDING` of the
     computed trajectories (``num_runs`` below about 20 per device), fewer devices are used.
 
+    Args:
+        num_runs: trajectories to run, ``N >= 1``.
+        num_devices: devices available.
+        max_block: largest block of trajectories per device and compiled call.
+
     Returns:
         ``(block, devices_used)``.
     """
@@ -122,13 +127,29 @@ def auto_block(num_runs: int, num_devices: int, max_block: int = 4096) -> tuple[
 
 
 def trajectory_keys(base_key, start: int, count: int):
-    """Keys ``fold_in(base_key, i)`` for ``i in [start, start + count)``."""
+    """Keys ``fold_in(base_key, i)`` for ``i in [start, start + count)``.
+
+    Args:
+        base_key: the run's PRNG key (``PRNGKey(seed)``).
+        start: global index of the first trajectory.
+        count: number of trajectories ``B``.
+
+    Returns:
+        ``(B,)`` keys (``(B, 2)`` uint32 for raw keys).
+    """
     idx = jnp.arange(start, start + count, dtype=jnp.uint32)
     return jax.vmap(lambda i: jax.random.fold_in(base_key, i))(idx)
 
 
 def scenario_keys(keys):
-    """Scenario keys ``fold_in(key_i, SCENARIO_SALT)`` of trajectory keys ``(B,)``."""
+    """Scenario keys ``fold_in(key_i, SCENARIO_SALT)`` of trajectory keys.
+
+    Args:
+        keys: ``(B,)`` trajectory keys (:func:`trajectory_keys`).
+
+    Returns:
+        ``(B,)`` keys from which a scenario family draws each trajectory's scenario.
+    """
     return jax.vmap(lambda k: jax.random.fold_in(k, SCENARIO_SALT))(keys)
 
 
@@ -139,10 +160,18 @@ def _cast_floats(tree, dtype):
 
 
 def simulate_vmapped(keys, scenarios, num_samples: int):
-    """``vmap`` of :func:`jaxtma.scenario.simulate` over keys ``(B,)``, scenarios ``(B, ...)``.
+    """``vmap`` of :func:`jaxtma.scenario.simulate` over a batch of keys and scenarios.
 
     Batch axis first (leaves ``(B, T, ...)``); :func:`jaxtma.batch_sim.simulate_batch` is the
     same simulation, bit for bit, with the batch axis last.
+
+    Args:
+        keys: ``(B,)`` trajectory keys.
+        scenarios: :class:`jaxtma.scenario.Scenario` with ``(B, ...)`` leaves.
+        num_samples: ``T``, samples per trajectory (static).
+
+    Returns:
+        ``(Truth, Measurements)`` with leaves ``(B, T, ...)``.
     """
     return jax.vmap(scenario_lib.simulate, in_axes=(0, 0, None))(keys, scenarios, num_samples)
 
@@ -362,7 +391,20 @@ class MemoryNote(UserWarning):
 
 def memory_estimate(num_runs, num_samples, bank_size, block, num_devices, dtype,
                     num_histories=0) -> dict:  # fmt: skip
-    """Peak memory of a :func:`run`, by part, in bytes (:func:`jaxtma._limits.mc_memory`)."""
+    """Peak memory of a :func:`run`, by part, in bytes (:func:`jaxtma._limits.mc_memory`).
+
+    Args:
+        num_runs: ``N``, Monte Carlo trajectories.
+        num_samples: ``T``, samples per trajectory.
+        bank_size: ``F``, filter settings in the bank.
+        block: trajectories per device per compiled call.
+        num_devices: devices used.
+        dtype: the float dtype of the run (float32 or float64).
+        num_histories: trajectories whose full per-sample histories are kept.
+
+    Returns:
+        ``{"summaries", "block", "histories", "total"}`` in bytes.
+    """
     itemsize = np.dtype(jnp.dtype(dtype).name).itemsize
     return _limits.mc_memory(
         num_runs, num_samples, bank_size, block, num_devices, itemsize, num_histories
@@ -416,6 +458,21 @@ def manifest_fields(base_key, family, filt, bank, num_samples, block, n_dev, tem
 
     ``num_runs`` and ``first_index`` are not part of it: block files are named by the global
     index of their first trajectory, so a resumed run may be longer or another share.
+
+    Args:
+        base_key: the run's PRNG key (raw or typed).
+        family: the scenario family (recorded by ``repr``).
+        filt: the filter value (recorded by ``repr``).
+        bank: the params bank, ``(F,)`` or scalar leaves.
+        num_samples: ``T``.
+        block: trajectories per device per call.
+        n_dev: devices used.
+        temperatures: the 3 soft-violation temperatures.
+        horizon: the soft convergence's horizon (or ``None``).
+        dtype: the run's float dtype.
+
+    Returns:
+        A JSON-ready dict (engine, filter, params, family, seed, sizes, dtype and versions).
     """
     import jaxtma
 

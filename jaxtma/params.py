@@ -215,11 +215,25 @@ class Field(NamedTuple):
         return v
 
     def to_internal(self, user: float) -> float:
-        """The leaf value of user value ``user`` (degrees to radians where ``degrees``)."""
+        """The leaf value of user value ``user`` (degrees to radians where ``degrees``).
+
+        Args:
+            user: the value in user units.
+
+        Returns:
+            The leaf value (radians for an angle).
+        """
         return math.radians(user) if self.degrees else user
 
     def to_user(self, internal: float) -> float:
-        """The user value of leaf value ``internal`` (radians to degrees where ``degrees``)."""
+        """The user value of leaf value ``internal`` (radians to degrees where ``degrees``).
+
+        Args:
+            internal: the leaf value.
+
+        Returns:
+            The value in user units (degrees for an angle).
+        """
         return math.degrees(internal) if self.degrees else internal
 
 
@@ -234,7 +248,17 @@ class Schema(NamedTuple):
         return tuple(f.key for f in self.fields)
 
     def field(self, key: str) -> Field:
-        """The field with user key (or leaf name) ``key``; ``ValueError`` naming the allowed."""
+        """The field with user key (or leaf name) ``key``.
+
+        Args:
+            key: a user key (``sigma_bearing_deg``) or a leaf name (``sigma_bearing``).
+
+        Returns:
+            The :class:`Field`.
+
+        Raises:
+            ValueError: for an unknown key, naming the allowed ones.
+        """
         for f in self.fields:
             if key in (f.key, f.name):
                 return f
@@ -414,6 +438,14 @@ def check(schema: Schema, params, prefix: str = "") -> int:
     Values are checked numerically, vectorised over the members, in user units; nothing is
     rebuilt. The message names the first bad member.
 
+    Args:
+        schema: the filter's :class:`Schema`.
+        params: its container, scalar or ``(F,)`` leaves.
+        prefix: prepended to error messages.
+
+    Returns:
+        ``F``, the number of members (1 for scalar leaves).
+
     Raises:
         ValueError: naming the member, the key and the allowed range.
     """
@@ -437,6 +469,12 @@ def check(schema: Schema, params, prefix: str = "") -> int:
 def bank_size(params) -> int:
     """Number of members ``F`` of a bank (1 for scalar leaves).
 
+    Args:
+        params: a params container, scalar or ``(F,)`` leaves.
+
+    Returns:
+        ``F``.
+
     Raises:
         ValueError: if leaves are not scalars or ``(F,)`` of one common ``F``.
     """
@@ -456,17 +494,41 @@ def bank_size(params) -> int:
 
 
 def stack_broadcast(params, F: int, dtype=None):
-    """Bank with every leaf broadcast to ``(F,)`` (and cast to ``dtype`` if given)."""
+    """Bank with every leaf broadcast to ``(F,)`` (and cast to ``dtype`` if given).
+
+    Args:
+        params: a params container (scalar or ``(F,)`` leaves).
+        F: the bank size.
+        dtype: optional leaf dtype.
+
+    Returns:
+        The container with ``(F,)`` leaves.
+    """
     return jax.tree_util.tree_map(lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (F,)), params)
 
 
 def member(bank, index: int):
-    """Member ``index`` of a bank, as scalar leaves."""
+    """Member ``index`` of a bank, as scalar leaves.
+
+    Args:
+        bank: a params container with ``(F,)`` leaves (scalar leaves are kept).
+        index: the member, in ``[0, F)``.
+
+    Returns:
+        The container with scalar leaves.
+    """
     return jax.tree_util.tree_map(lambda v: jnp.asarray(v)[index] if jnp.ndim(v) else v, bank)
 
 
 def stack(members: Sequence):
-    """Bank (``(F,)`` leaves) from settings with scalar leaves."""
+    """Bank (``(F,)`` leaves) from settings with scalar leaves.
+
+    Args:
+        members: ``F >= 1`` containers of one type with scalar leaves.
+
+    Returns:
+        The container with ``(F,)`` leaves, in the given order.
+    """
     if not members:
         raise ValueError("bank is empty: need at least one filter setting")
     return jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *members)
@@ -481,7 +543,16 @@ class Parametrised(Protocol):
         """Check the filter's static fields; returns the filter."""
 
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> Any:
-        """A validated params container from user-unit keywords (keys of ``schema``)."""
+        """A validated params container from user-unit keywords (keys of ``schema``).
+
+        Args:
+            dtype: floating dtype of the leaves (``None``: the default float).
+            prefix: prepended to error messages.
+            **values: user-unit values by key; a key left out takes its default.
+
+        Returns:
+            The filter's params container (scalar leaves).
+        """
 
 
 def check_pairing(filter, params, *, name: str = "params", hint: str | None = None) -> None:
@@ -512,7 +583,15 @@ def check_pairing(filter, params, *, name: str = "params", hint: str | None = No
 
 
 def check_filter(filter, name: str = "filter") -> None:
-    """``ValueError`` unless ``filter`` is a filter value (it has a parameter ``schema``)."""
+    """``ValueError`` unless ``filter`` is a filter value (it has a parameter ``schema``).
+
+    Args:
+        filter: the object to check.
+        name: what the message calls it.
+
+    Raises:
+        ValueError: naming ``name`` and the type given.
+    """
     if not isinstance(getattr(filter, "schema", None), Schema):
         raise ValueError(
             f"{name} must be a filter value (jaxtma.filters.UKF(), EKF(), IMM()), got "
@@ -632,6 +711,18 @@ def make_params(
     result: params built for one detector and run with another keep it, so build them for the
     filter that runs them (``make_params(filter=f)``, or ``f.make_params(...)``, whose
     threshold follows ``f``).
+
+    Args:
+        threshold_probability: chi-square probability of the default threshold.
+        detector: ``"full"``, ``"bearing"`` or ``"off"`` (without ``filter``).
+        window: the detector's window in samples (without ``filter``).
+        dtype: floating dtype of the leaves (``None``: the default float).
+        filter: a UKF/EKF value or :class:`jaxtma.detect.FilterConfig` whose detector sets
+            the default threshold.
+        **values: user-unit values by key of :data:`UKF_SCHEMA`.
+
+    Returns:
+        :class:`FilterParams` with scalar leaves.
 
     Raises:
         ValueError: naming the field and its allowed range (unknown keys too); or if

@@ -274,10 +274,15 @@ def comparison_figures(comparison, out_dir) -> list:
 
     ``out_dir`` is created if missing and files are replaced: per case
     ``rmse_bound_<case>.png`` (every row's RMSE against ``sqrt`` of the bound), per row of the
-    matched case ``consistency_matched_<row>.png``, and for scenario 2 ``gate_scenario2.png``.
+    matched case ``consistency_matched_<row>.png`` (its title states "% outside", the same
+    number as the tables), and for scenario 2 ``gate_scenario2.png``.
+
+    Args:
+        comparison: the :class:`jaxtma.experiments.compare.Comparison`.
+        out_dir: the folder (path-like).
 
     Returns:
-        The paths written.
+        The paths written (``pathlib.Path``).
     """
     from pathlib import Path
 
@@ -360,7 +365,15 @@ def _write(fig, path, dpi, fmt=None):
 
 
 def save(fig, path):
-    """Write ``fig`` to ``path`` as PNG (atomically) and close it."""
+    """Write ``fig`` to ``path`` as PNG (atomically) and close it.
+
+    Args:
+        fig: a pyplot ``Figure``.
+        path: the PNG file to write.
+
+    Returns:
+        ``path``.
+    """
     try:
         _write(fig, path, 110, "png")
     finally:

@@ -240,6 +240,39 @@ def make_scenario(
     ``observer_leg_turns`` one ``(onset_sample, turn_rate_deg_s)`` per leg change (increasing
     onsets); the observer's other motion arguments are then ignored.
 
+    Args:
+        range_m: initial target range (m, > 0).
+        bearing_deg: initial bearing (deg, clockwise from north).
+        elevation_deg: initial elevation from the vertical (deg, [0, 180]).
+        course_deg: initial target course (deg).
+        speed_mps: initial target speed (m/s).
+        pitch_deg: initial target pitch from the vertical (deg; 90 horizontal).
+        maneuver_onset: sample at which the target manoeuvre starts (``None``: none).
+        next_course_deg: target course after the manoeuvre (``None``: unchanged).
+        turn_rate_deg_s: target turn rate (deg/s).
+        next_speed_mps: target speed after the manoeuvre (``None``: unchanged).
+        speed_rate_mps2: rate of the speed change (m/s^2).
+        next_pitch_deg: target pitch after the manoeuvre (``None``: unchanged).
+        pitch_rate_deg_s: rate of the pitch change (deg/s).
+        observer_position_m: ``(3,)`` initial observer position (m, x east, y north, z down).
+        observer_speed_mps: observer speed (m/s).
+        observer_course_deg: observer course (deg).
+        observer_pitch_deg: observer pitch from the vertical (deg).
+        observer_turn_onset: sample at which the observer turns (``None``: never).
+        observer_next_course_deg: observer course after its turn (deg).
+        observer_turn_rate_deg_s: observer turn rate (deg/s).
+        sigma_range_m: range noise standard deviation (m).
+        sigma_bearing_deg: bearing noise standard deviation (deg).
+        sigma_elevation_deg: elevation noise standard deviation (deg).
+        dt_s: measurement interval (s).
+        sigma_accel_mps2: random target acceleration standard deviation (m/s^2; 0: none).
+        observer_legs: optional legs, as above.
+        observer_leg_turns: the turns between the legs, as above.
+        dtype: floating dtype of the leaves (``None``: the default float).
+
+    Returns:
+        :class:`Scenario` with scalar leaves (``(MAX_LEGS,)`` for the leg fields).
+
     Raises:
         ValueError: naming the field and its allowed range, before anything is traced.
     """
@@ -415,12 +448,28 @@ def leg_fields(legs, dtype) -> dict:
 
 
 def scenario1(dtype=None, **overrides) -> Scenario:
-    """The paper's Table 2 (non-manoeuvring target)."""
+    """The paper's Table 2 (non-manoeuvring target).
+
+    Args:
+        dtype: floating dtype of the leaves (``None``: the default float).
+        **overrides: :func:`make_scenario` keywords replacing the table's values.
+
+    Returns:
+        :class:`Scenario` (scalar leaves).
+    """
     return make_scenario(dtype=dtype, **overrides)
 
 
 def scenario2(dtype=None, **overrides) -> Scenario:
-    """The paper's Table 4: scenario 1 turning at 3 deg/s from 255 to 290 deg at sample 300."""
+    """The paper's Table 4: scenario 1 turning at 3 deg/s from 255 to 290 deg at sample 300.
+
+    Args:
+        dtype: floating dtype of the leaves (``None``: the default float).
+        **overrides: :func:`make_scenario` keywords replacing the table's values.
+
+    Returns:
+        :class:`Scenario` (scalar leaves).
+    """
     kwargs: dict[str, Any] = dict(maneuver_onset=300, next_course_deg=290.0, turn_rate_deg_s=3.0)
     kwargs.update(overrides)
     return make_scenario(dtype=dtype, **kwargs)
@@ -459,7 +508,14 @@ def ramp(start, end, rate, onset, samples, dt, *, angular, relative=False):
 
 
 def observer_legs(scenario: Scenario):
-    """Whether the observer follows its legs (``observer_leg_onset[..., 0] == 0``; bool)."""
+    """Whether the observer follows its legs (``observer_leg_onset[..., 0] == 0``).
+
+    Args:
+        scenario: :class:`Scenario`, any leading batch axes.
+
+    Returns:
+        Bool array of the batch shape.
+    """
     return scenario.observer_leg_onset[..., 0] == 0
 
 
@@ -519,7 +575,14 @@ def _velocity_profile(
 
 
 def has_maneuver(scenario: Scenario):
-    """Whether the target changes course, speed or pitch during the run (boolean array)."""
+    """Whether the target changes course, speed or pitch during the run.
+
+    Args:
+        scenario: :class:`Scenario`, any leading batch axes.
+
+    Returns:
+        Bool array of the batch shape.
+    """
     dc = jnp.abs(geometry.wrap_angle(scenario.next_course - scenario.target_course))
     ds = jnp.abs(scenario.next_speed - scenario.target_speed)
     dp = jnp.abs(scenario.next_pitch - scenario.target_pitch)
@@ -533,6 +596,9 @@ def has_maneuver(scenario: Scenario):
 
 def maneuver_window(scenario: Scenario):
     """First and last sample numbers of the target manoeuvre.
+
+    Args:
+        scenario: :class:`Scenario`, any leading batch axes.
 
     Returns:
         ``(onset, end)`` int32 arrays; ``end`` is the first sample at which every ramping
@@ -769,11 +835,26 @@ def closest_ranges(scen: Scenario, initial_positions, num_samples: int):
 
 
 def true_min_range(scen: Scenario, num_samples: int):
-    """Smallest noiseless true range of ``scen`` over samples ``1..num_samples`` (m)."""
+    """Smallest noiseless true range of ``scen`` over samples ``1..num_samples`` (m).
+
+    Args:
+        scen: :class:`Scenario` of one trajectory (scalar leaves).
+        num_samples: ``T`` (static).
+
+    Returns:
+        Scalar range (m).
+    """
     r0 = geometry.polar_to_cartesian(scen.target_range, scen.target_bearing, scen.target_elevation)
     return closest_ranges(scen, r0[None], num_samples)[0][0]
 
 
 def min_range(truth: Truth):
-    """Smallest true range over the run (m)."""
+    """Smallest true range over the run (m).
+
+    Args:
+        truth: :class:`Truth` with ``polar (..., T, 3)`` (range first).
+
+    Returns:
+        ``(...)`` range (m).
+    """
     return jnp.min(truth.polar[..., 0], axis=-1)

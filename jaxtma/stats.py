@@ -328,12 +328,26 @@ def member_metrics(result, member: int) -> MemberMetrics:
 
 
 def bank_metrics(result) -> list[MemberMetrics]:
-    """:func:`member_metrics` of every member of a :class:`jaxtma.montecarlo.BankResult`."""
+    """:func:`member_metrics` of every member of a :class:`jaxtma.montecarlo.BankResult`.
+
+    Args:
+        result: the :class:`jaxtma.montecarlo.BankResult` (summaries with leaves ``(F, N, ...)``).
+
+    Returns:
+        One :class:`MemberMetrics` per member, in bank order.
+    """
     return [member_metrics(result, f) for f in range(params_lib.bank_size(result.bank))]
 
 
 def as_dict(value):
-    """A NamedTuple (nested ones too) as plain dicts, JSON-ready where its leaves are."""
+    """A NamedTuple (nested ones too) as plain dicts, JSON-ready where its leaves are.
+
+    Args:
+        value: a NamedTuple, list, tuple, dict or leaf.
+
+    Returns:
+        The same structure with every NamedTuple replaced by a dict of its fields.
+    """
     if isinstance(value, tuple) and hasattr(value, "_asdict"):
         return {k: as_dict(v) for k, v in value._asdict().items()}
     return value
@@ -379,6 +393,10 @@ def compare_summaries(a: summary.TrajectorySummary, b: summary.TrajectorySummary
     fields can then legitimately differ by much more than rounding, so the relative
     difference is taken over the other trajectories only.
 
+    Args:
+        a: :class:`jaxtma.summary.TrajectorySummary` of one path (e.g. the fast kernel).
+        b: :class:`jaxtma.summary.TrajectorySummary` of the other, same shapes.
+
     Returns:
         dict: ``gate_differences`` (count of member-trajectory pairs), ``discrete_differences``
         (pairs with any integer/bool field different, gate differences excluded),
@@ -418,8 +436,18 @@ def gap_closed(default: float, bound: float, value: float, min_gap: float = MIN_
     """Fraction of the gap from ``default`` to ``bound`` (mean delays) that ``value`` closes.
 
     ``(default - value) / (default - bound)``: 0 at the default, 1 at the bound, negative when
-    worse than the default. ``None`` when the bound is less than ``min_gap`` (relative) better
-    than the default: there is then no gap to close.
+    worse than the default.
+
+    Args:
+        default: the default setting's mean convergence (sample or delay).
+        bound: the clairvoyant bound's mean.
+        value: the row's mean.
+        min_gap: smallest relative improvement of the bound over the default that counts as
+            a gap.
+
+    Returns:
+        The fraction, or ``None`` when the bound is less than ``min_gap`` (relative) better
+        than the default: there is then no gap to close.
     """
     if any(v is None or not math.isfinite(v) for v in (default, bound, value)):
         return None
