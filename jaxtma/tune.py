@@ -165,7 +165,18 @@ DEFAULT_LOSS = LossSettings()
 
 
 def check_names(schema: Schema, names) -> tuple[Field, ...]:
-    """The schema fields of the tuned ``names`` (user keys), validated."""
+    """The schema fields of the tuned ``names`` (user keys), validated.
+
+    Args:
+        schema: the filter's :class:`jaxtma.params.Schema`.
+        names: a non-empty sequence of distinct user keys of ``schema``.
+
+    Returns:
+        The :class:`jaxtma.params.Field` of each name, in the given order.
+
+    Raises:
+        ValueError: for an empty, repeated or unknown name, naming the allowed keys.
+    """
     names = tuple(names)
     if not names or len(set(names)) != len(names):
         raise ValueError(f"tuned names = {names!r}: allowed a non-empty subset of {schema.keys()}")
@@ -206,13 +217,32 @@ def _inverse(field: Field, u, base):
 
 
 def to_unconstrained(schema: Schema, params, names) -> jax.Array:
-    """``(n,)`` unconstrained ``theta`` of the tuned ``names`` (see the module docstring)."""
+    """``(n,)`` unconstrained ``theta`` of the tuned ``names`` (see the module docstring).
+
+    Args:
+        schema: the filter's :class:`jaxtma.params.Schema`.
+        params: its params container (scalar leaves).
+        names: the ``n`` tuned user keys.
+
+    Returns:
+        ``(n,)`` array of the unconstrained coordinates, in ``names`` order.
+    """
     fields = check_names(schema, names)
     return jnp.stack([_forward(f, getattr(params, f.name), params) for f in fields])
 
 
 def from_unconstrained(schema: Schema, theta, base, names):
-    """``base`` with the tuned ``names`` replaced from ``theta`` ``(n,)``."""
+    """``base`` with the tuned ``names`` replaced from ``theta`` ``(n,)``.
+
+    Args:
+        schema: the filter's :class:`jaxtma.params.Schema`.
+        theta: ``(n,)`` unconstrained coordinates (:func:`to_unconstrained`).
+        base: params container supplying the untuned values (scalar leaves).
+        names: the ``n`` tuned user keys.
+
+    Returns:
+        The params container, leaves in ``base``'s dtype.
+    """
     fields = check_names(schema, names)
     dtype = jnp.asarray(getattr(base, schema.fields[0].name)).dtype
     return base._replace(
@@ -221,7 +251,15 @@ def from_unconstrained(schema: Schema, theta, base, names):
 
 
 def violation_temperatures(scale, dtype=None):
-    """``(3,)`` soft-violation temperatures ``metrics.BOUNDS / scale``."""
+    """``(3,)`` soft-violation temperatures ``metrics.BOUNDS / scale``.
+
+    Args:
+        scale: the divisor of the acceptance bounds (50: a fiftieth of each bound).
+        dtype: floating dtype (``None``: the default float).
+
+    Returns:
+        ``(3,)`` temperatures: course (rad), speed (m/s), elevation (rad).
+    """
     return jnp.asarray(metrics.BOUNDS, dtype or jnp.result_type(float)) / scale
 
 
@@ -251,7 +289,19 @@ def batch_summaries(filter, keys, family, params, num_samples: int, temperatures
 
 
 def reduce_delays(delay, maneuvering, settings: LossSettings, span, xp=jnp):
-    """The loss of soft delays ``(B,)`` (``xp`` = ``jnp`` or ``numpy``)."""
+    """The loss of soft delays ``(B,)`` (``xp`` = ``jnp`` or ``numpy``).
+
+    Args:
+        delay: ``(B,)`` soft convergence delays (samples).
+        maneuvering: ``(B,)`` bool, the runs whose target manoeuvres.
+        settings: :class:`LossSettings` (``kind``: mean, quantile or manoeuvring mean, and
+            the censoring penalty).
+        span: the samples counted (the horizon, or ``T``), for the censoring penalty.
+        xp: the array module, ``jax.numpy`` or ``numpy``.
+
+    Returns:
+        The scalar loss.
+    """
     if settings.kind == "mean":
         value = xp.mean(delay)
     elif settings.kind == "quantile":
@@ -328,6 +378,13 @@ def value_and_grad(loss, mode: str = "forward"):
     Forward mode maps ``jax.jvp`` over the identity basis with ``vmap``: the primal is not
     batched (computed once), the ``n`` tangents ride along the scan and nothing is stored per
     step. Reverse mode is ``jax.value_and_grad`` (stores the scan's history).
+
+    Args:
+        loss: ``(theta (n,), *args) -> scalar``.
+        mode: ``"forward"`` or ``"reverse"``.
+
+    Returns:
+        The function ``(theta, *args) -> (value, grad (n,))``.
     """
     if mode not in MODES:
         raise ValueError(f"mode = {mode!r}: allowed {MODES}")
@@ -481,7 +538,32 @@ def multistart(
     """:func:`optimise` from several starting points, with one compiled step for all.
 
     Every start sees the same training batches (the keys depend on the step only), so their
-    results are comparable. Arguments as :func:`optimise`; ``starts`` is a list of params.
+    results are comparable.
+
+    Args:
+        filter: the filter value to tune (e.g. ``Vmapped(UKF())``, ``IMM()``).
+        family: scenario family ``key -> Scenario``.
+        starts: starting params containers (scalar leaves; they supply the untuned values).
+        names: tuned user keys (default ``filter.tuned_names``).
+        num_samples: run length ``T``.
+        runs: trajectories per step (batch).
+        steps: optimiser steps.
+        key: PRNG key of the training batches (seed 0 if None).
+        optimizer: an optax ``GradientTransformation`` on ``theta``; default
+            :func:`default_optimizer` ``(learning_rate, steps)``.
+        learning_rate: peak learning rate of the default optimizer (unconstrained units).
+        fresh_batches: new trajectories every step (True) or one fixed batch.
+        settings: :class:`LossSettings`.
+        mode: ``"forward"`` or ``"reverse"`` gradients.
+        average_last: return the mean of the last this many iterates (default: a quarter).
+        grad_cost: cost of a gradient in forward passes; measured on the second step if None.
+        progress: a progress bar (tqdm) on stderr.
+
+    Returns:
+        One :class:`TuneResult` per start, in order.
+
+    Raises:
+        ValueError: on bad settings, before anything is traced.
     """
     filter.validate()
     names = tuple(names or filter.tuned_names)
@@ -586,7 +668,15 @@ def multistart(
 
 
 def base_cast(params, dtype):
-    """Every leaf of ``params`` as a scalar array of ``dtype``."""
+    """Every leaf of ``params`` as a scalar array of ``dtype``.
+
+    Args:
+        params: a params container with scalar leaves.
+        dtype: the target dtype.
+
+    Returns:
+        The container with ``dtype`` scalar leaves.
+    """
     return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), params)
 
 
@@ -656,7 +746,15 @@ def sobol_points(axes, n: int, seed: int = 0) -> np.ndarray:
 
 
 def search_coordinates(axes, values) -> np.ndarray:
-    """User values ``(..., d)`` as search coordinates (log10 on log axes)."""
+    """User values ``(..., d)`` as search coordinates (log10 on log axes).
+
+    Args:
+        axes: the ``d`` search axes (each with ``log``).
+        values: ``(..., d)`` user values.
+
+    Returns:
+        ``(..., d)`` float array.
+    """
     values = np.asarray(values, float)
     return np.stack(
         [np.log10(values[..., j]) if a.log else values[..., j] for j, a in enumerate(axes)],
@@ -786,10 +884,15 @@ def objective(
 def constrained_figures(metrics: stats.MemberMetrics) -> dict:
     """The figures of a :class:`jaxtma.stats.MemberMetrics` that :func:`objective` weighs.
 
-    JSON-ready: ``mean`` (total delay, censored runs at their bound), ``maneuvering_mean``,
-    ``straight_p90`` (censored runs at their bound), ``false_alarm_rate``, ``converged``
-    (fraction, total), ``nonfinite``, ``nees_outlier_fraction`` (pooled) and
-    ``nees_peak_p99``; ``None`` where a count is empty.
+    Args:
+        metrics: the :class:`jaxtma.stats.MemberMetrics` of one setting.
+
+    Returns:
+        JSON-ready dict: ``mean`` (total delay, censored runs at their bound),
+        ``maneuvering_mean``, ``straight_p90`` (censored runs at their bound),
+        ``false_alarm_rate``, ``converged`` (fraction, total), ``nonfinite``,
+        ``nees_outlier_fraction`` (pooled) and ``nees_peak_p99``; ``None`` where a count is
+        empty.
     """
     return {
         "mean": metrics.delays.mean,
