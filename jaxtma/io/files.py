@@ -56,6 +56,14 @@ def check_output_path(path, *, inputs=(), flag: str = "output") -> Path:
       so hard links and symlinks count) is refused: an output never overwrites an input;
     * the folder must exist and be writable.
 
+    Args:
+        path: the file to write (str or path-like).
+        inputs: files the command reads (``None`` entries are skipped).
+        flag: the option that named it, for the messages (``"--json"``).
+
+    Returns:
+        The resolved ``Path`` that will be replaced.
+
     Raises:
         ValueError: for a refused path (the message names ``flag`` and why).
         OSError: (``FileNotFoundError``, ``PermissionError``) for a missing or read-only

@@ -139,7 +139,14 @@ LIMITS_FLOAT32 = LogLimits(range_m=(10.0, 1e6), time_step_s=(0.01, 300.0), obser
 
 
 def log_limits(dtype=None) -> LogLimits:
-    """:data:`LIMITS_FLOAT32` for a float32 ``dtype``, else :data:`LIMITS_FLOAT64`."""
+    """:data:`LIMITS_FLOAT32` for a float32 ``dtype``, else :data:`LIMITS_FLOAT64`.
+
+    Args:
+        dtype: the dtype the log will be read as (``None``: float64 limits).
+
+    Returns:
+        :class:`LogLimits`.
+    """
     if dtype is not None and np.dtype(dtype) == np.float32:
         return LIMITS_FLOAT32
     return LIMITS_FLOAT64
@@ -271,6 +278,13 @@ def iter_log(
     a temporary file and keep it only once the iteration has finished (``jaxtma track`` does).
     With ``dtype`` float32, times shifted to the first row's must also stay strictly
     increasing once cast to float32.
+
+    Args:
+        path: the log file (CSV).
+        elevation_from_horizontal: the file's elevation is from the horizontal, positive
+            deeper (else the paper's convention, from the vertical).
+        dtype: dtype of the chunks' arrays (``None``: the default float).
+        chunk_rows: most rows per chunk.
 
     Yields:
         :class:`LogChunk` of at most ``chunk_rows`` rows.
@@ -585,6 +599,12 @@ def write_log(path, measurements: Measurements, *, elevation_from_horizontal: bo
     Bearing is written in [0, 360), elevation in the paper's convention (or from the
     horizontal, positive deeper, with ``elevation_from_horizontal``); NaN components become
     empty cells. Atomic.
+
+    Args:
+        path: the CSV file to write.
+        measurements: :class:`jaxtma.scenario.Measurements` of one trajectory (``time (T,)``,
+            ``z (T, 3)``, ``observer_position (T, 3)``).
+        elevation_from_horizontal: write the elevation from the horizontal.
     """
     z = np.asarray(measurements.z, dtype=np.float64)
     t = np.asarray(measurements.time, dtype=np.float64)

@@ -77,13 +77,27 @@ def filter_kind(data: dict, source: str = "") -> str:
 
 
 def filter_to_dict(filter) -> dict:
-    """``{"filter": kind, "config": {...static fields...}}`` of a filter value."""
+    """``{"filter": kind, "config": {...static fields...}}`` of a filter value.
+
+    Args:
+        filter: a filter value (UKF, EKF, IMM, ...).
+
+    Returns:
+        The JSON-ready dict.
+    """
     inner = getattr(filter, "filter", filter)  # a Vmapped wrapper is saved as its filter
     return {"filter": inner.kind, "config": dict(inner._asdict())}
 
 
 def filter_from_dict(data: dict, source: str = ""):
     """The filter value of ``{"filter": kind, "config": {...}}`` (kind default ``"ukf"``).
+
+    Args:
+        data: the settings dict (other keys are ignored).
+        source: prefix for error messages (e.g. the file name).
+
+    Returns:
+        The filter value.
 
     Raises:
         ValueError: naming the key, for an unknown kind or config field or a bad value.
@@ -111,7 +125,15 @@ def filter_from_dict(data: dict, source: str = ""):
 
 
 def params_to_dict(filter, params) -> dict:
-    """``{"filter": ..., "params": {...user units, degrees...}, "config": {...}}``."""
+    """``{"filter": ..., "params": {...user units, degrees...}, "config": {...}}``.
+
+    Args:
+        filter: the filter value.
+        params: its params container (scalar leaves).
+
+    Returns:
+        The JSON-ready dict (the parameter file format).
+    """
     out = filter_to_dict(filter)
     return {
         "filter": out["filter"],
@@ -281,6 +303,16 @@ def read_preset(name: str, *, label: str = "preset =") -> dict:
 
 def load_preset(name: str, *, expect=None, overrides: dict | None = None, dtype=None):
     """``(filter, params)`` of a shipped preset by name (e.g. ``"tuned-mixed"``).
+
+    Args:
+        name: the preset's name.
+        expect: a filter class or value; if given, the preset must hold that kind of filter.
+        overrides: flat ``{field: value}`` over the preset's settings (``None`` values
+            ignored).
+        dtype: dtype of the parameter leaves (default: the JAX default float).
+
+    Returns:
+        ``(filter, params)``.
 
     Raises:
         ValueError: for an unknown name (the allowed names listed) or a bad override.

@@ -141,6 +141,14 @@ def track_table(measurements: Measurements, estimates: Estimates, info: StepInfo
     """Per-sample track table ``(T, len(TRACK_COLUMNS))`` float64, NaN = empty cell.
 
     Degrees for angles (course and bearing in [0, 360), elevation from the vertical).
+
+    Args:
+        measurements: :class:`jaxtma.scenario.Measurements` of one trajectory (``(T, ...)``).
+        estimates: :class:`jaxtma.filters.Estimates` ``x (T, 6)``, ``P (T, 6, 6)``.
+        info: :class:`jaxtma.filters.StepInfo` ``(T, ...)``.
+
+    Returns:
+        ``(T, len(TRACK_COLUMNS))`` float64 array.
     """
     x = np.asarray(estimates.x)
     # The angles in the filter's dtype (dtype follows the inputs), the table in float64.
@@ -197,6 +205,15 @@ def format_track_rows(time, table, dtype, time_dtype=np.float64) -> str:
     float32); ``time`` so that it reads back exactly (``repr``; 9 significant digits if
     ``time_dtype`` is float32); non-finite cells empty; the fused flag and a hard gate as
     integers.
+
+    Args:
+        time: ``(n,)`` times of the rows (s).
+        table: ``(n, 28)`` rows of :func:`track_table`.
+        dtype: the run's float dtype (sets the printed digits).
+        time_dtype: dtype of the times as read.
+
+    Returns:
+        The rows, newline-terminated ("" for no rows).
     """
 
     def column(values, kind, exact=False):
