@@ -201,14 +201,36 @@ def chi2_quantile(probability: float, dof: int) -> float:
 
 
 def detector_dof(detector: str) -> int:
-    """Degrees of freedom of one sample's NIS for a detector."""
+    """Degrees of freedom of one sample's NIS for a detector.
+
+    Args:
+        detector: a name of :data:`DETECTORS`: ``"bearing"`` has 1, the others 3.
+
+    Returns:
+        The dof.
+
+    Raises:
+        ValueError: for an unknown detector.
+    """
     if detector not in DETECTORS:
         raise ValueError(f"detector = {detector!r}: allowed {DETECTORS}")
     return 1 if detector == "bearing" else 3
 
 
 def default_threshold(detector: str = "full", probability: float = 0.99, window: int = 5):
-    """Threshold ``c``: the chi-square quantile of ``window * m`` dof (30.578 full, 99 %)."""
+    """Threshold ``c``: the chi-square quantile of ``window * m`` dof (30.578 full, 99 %).
+
+    Args:
+        detector: ``"full"`` or ``"bearing"`` (sets ``m``).
+        probability: the quantile's probability.
+        window: the detector's window in samples, [1, 1000].
+
+    Returns:
+        The threshold (float).
+
+    Raises:
+        ValueError: for an unknown detector or a window out of range.
+    """
     window = check_int("window", window, 1, 1000)
     return chi2_quantile(probability, window * detector_dof(detector))
 
@@ -222,6 +244,16 @@ def clairvoyant_gates(
     prediction into k + 1, so Q is inflated for the predictions into samples
     ``onset + 1 .. end + margin`` (scenario 2: 301 .. 312 + margin). All off without a
     manoeuvre (``onset`` = ``NO_MANEUVER``).
+
+    Args:
+        onset: the manoeuvre's first sample (scalar int).
+        end: its end sample (:func:`jaxtma.scenario.maneuver_window`).
+        num_samples: ``T`` (static).
+        margin: samples the gate stays on after ``end``.
+        dtype: floating dtype of the gates (``None``: the default float).
+
+    Returns:
+        ``(T,)`` gates, 1 on and 0 off.
     """
     k = jnp.arange(1, num_samples + 1, dtype=jnp.int32)
     on = (k >= onset) & (k < end + margin)
@@ -266,7 +298,14 @@ def push_window(window, value, fused):
 
 
 def window_sum(window):
-    """The window statistic: the sum of the window (a ``(W,)`` array or a tuple)."""
+    """The window statistic: the sum of the window (a ``(W,)`` array or a tuple).
+
+    Args:
+        window: the detector's window (:attr:`DetectorState.window`).
+
+    Returns:
+        The sum (scalar, or the batch shape of the tuple's arrays).
+    """
     if isinstance(window, tuple):
         total = window[0]
         for v in window[1:]:
@@ -305,7 +344,15 @@ def gate_value(
 def process_noise_multiplier(
     gate: Float[Array, "*shape"], fudge: Float[ArrayLike, ""]
 ) -> Float[Array, "*shape"]:
-    """``1 + (f - 1) g``: Q is multiplied by the fudge factor while the gate is on."""
+    """``1 + (f - 1) g``: Q is multiplied by the fudge factor while the gate is on.
+
+    Args:
+        gate: gates in [0, 1], any shape.
+        fudge: the fudge factor ``f`` (scalar).
+
+    Returns:
+        The multipliers, the shape of ``gate``.
+    """
     return jnp.asarray(1.0 + (fudge - 1.0) * gate)
 
 
@@ -330,7 +377,16 @@ class DetectorState(NamedTuple):
 
 
 def initial_detector(config: FilterConfig, dtype, batch_shape: tuple = ()) -> DetectorState:
-    """Detector carry before the first sample (``batch_shape`` () for the reference)."""
+    """Detector carry before the first sample (``batch_shape`` () for the reference).
+
+    Args:
+        config: :class:`FilterConfig` (window length, statistic).
+        dtype: floating dtype of the carry.
+        batch_shape: leading shape of every leaf (the batch-last kernel's ``(B,)``).
+
+    Returns:
+        :class:`DetectorState`.
+    """
     zero = jnp.zeros(batch_shape, dtype)
     izero = jnp.zeros(batch_shape, jnp.int32)
     window = (zero,) * config.window if batch_shape else jnp.zeros((config.window,), dtype)

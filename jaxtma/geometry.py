@@ -62,7 +62,14 @@ def wrap_angle(angle: ArrayLike) -> Float[Array, "*shape"]:
 
 
 def wrap_to_2pi(angle: ArrayLike) -> Float[Array, "*shape"]:
-    """Wrap angles to [0, 2*pi) (for reporting bearings and courses)."""
+    """Wrap angles to [0, 2*pi) (for reporting bearings and courses).
+
+    Args:
+        angle: angles (rad), any shape.
+
+    Returns:
+        The wrapped angles, same shape.
+    """
     angle = jnp.asarray(angle)
     wrapped = angle - _TWO_PI * jnp.floor(angle / _TWO_PI)
     return jnp.where(wrapped >= _TWO_PI, wrapped - _TWO_PI, wrapped)
@@ -117,6 +124,11 @@ def polar_to_cartesian_jacobian(
 
     Used to propagate the measurement noise into the initial covariance.
 
+    Args:
+        range_: ranges (m), shape ``(...)``.
+        bearing_: bearings (rad, clockwise from north), same shape.
+        elevation_: elevations from the vertical (rad), same shape.
+
     Returns:
         ``(..., 3, 3)``: rows x, y, z; columns d/dR, d/dB, d/dE.
     """
@@ -133,30 +145,65 @@ def polar_to_cartesian_jacobian(
 
 
 def bearing(vector: Float[ArrayLike, "*shape d"]) -> Float[Array, "*shape"]:
-    """Bearing ``atan2(x, y)`` of ``(..., 3)`` (or ``(..., 2)``) vectors, in (-pi, pi]."""
+    """Bearing ``atan2(x, y)`` of ``(..., 3)`` (or ``(..., 2)``) vectors, in (-pi, pi].
+
+    Args:
+        vector: ``(..., d)`` vectors, ``d`` = 2 or 3 (x east, y north first).
+
+    Returns:
+        ``(...)`` bearings (rad, clockwise from north).
+    """
     vector = jnp.asarray(vector)
     return jnp.arctan2(vector[..., 0], vector[..., 1])
 
 
 def elevation(vector: Float[ArrayLike, "*shape 3"]) -> Float[Array, "*shape"]:
-    """Elevation from the vertical (down) axis of ``(..., 3)`` vectors, in [0, pi]."""
+    """Elevation from the vertical (down) axis of ``(..., 3)`` vectors, in [0, pi].
+
+    Args:
+        vector: ``(..., 3)`` vectors (x east, y north, z down).
+
+    Returns:
+        ``(...)`` elevations (rad).
+    """
     vector = jnp.asarray(vector)
     return jnp.arctan2(jnp.hypot(vector[..., 0], vector[..., 1]), vector[..., 2])
 
 
 def course(velocity: Float[ArrayLike, "*shape 3"]) -> Float[Array, "*shape"]:
-    """Course ``atan2(vx, vy)`` of ``(..., 3)`` velocities, clockwise from north, (-pi, pi]."""
+    """Course ``atan2(vx, vy)`` of ``(..., 3)`` velocities, clockwise from north, (-pi, pi].
+
+    Args:
+        velocity: ``(..., 3)`` velocities.
+
+    Returns:
+        ``(...)`` courses (rad).
+    """
     velocity = jnp.asarray(velocity)
     return jnp.arctan2(velocity[..., 0], velocity[..., 1])
 
 
 def speed(velocity: Float[ArrayLike, "*shape 3"]) -> Float[Array, "*shape"]:
-    """3-D speed ``|v|`` of ``(..., 3)`` velocities."""
+    """3-D speed ``|v|`` of ``(..., 3)`` velocities.
+
+    Args:
+        velocity: ``(..., 3)`` velocities (m/s).
+
+    Returns:
+        ``(...)`` speeds (m/s).
+    """
     return jnp.sqrt(jnp.sum(jnp.asarray(velocity) ** 2, axis=-1))
 
 
 def pitch(velocity: Float[ArrayLike, "*shape 3"]) -> Float[Array, "*shape"]:
-    """Pitch from the vertical of ``(..., 3)`` velocities (pi/2 = horizontal), in [0, pi]."""
+    """Pitch from the vertical of ``(..., 3)`` velocities (pi/2 = horizontal), in [0, pi].
+
+    Args:
+        velocity: ``(..., 3)`` velocities (z down).
+
+    Returns:
+        ``(...)`` pitches (rad).
+    """
     return elevation(velocity)
 
 
@@ -164,6 +211,11 @@ def velocity_from_course(
     speed_: ArrayLike, course_: ArrayLike, pitch_: ArrayLike
 ) -> Float[Array, "*shape 3"]:
     """Velocity vector from speed, course and pitch (paper eqs. 23-24, 34-36, eq. 35 fixed).
+
+    Args:
+        speed_: speeds (m/s), shape ``(...)``.
+        course_: courses (rad, clockwise from north), same shape.
+        pitch_: pitches from the vertical (rad; pi/2 horizontal), same shape.
 
     Returns:
         ``(..., 3)`` velocity ``[v sin(c) sin(p), v cos(c) sin(p), v cos(p)]``.

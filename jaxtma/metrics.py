@@ -73,7 +73,16 @@ class Convergence(NamedTuple):
 
 
 def errors(true_state, estimated_state) -> Errors:
-    """Per-sample errors from true and estimated ``(T, 6)`` states."""
+    """Per-sample errors from true and estimated states.
+
+    Args:
+        true_state: ``(T, 6)`` true states (velocity, then relative position).
+        estimated_state: ``(T, 6)`` estimates.
+
+    Returns:
+        :class:`Errors` of ``(T,)`` absolute errors: course (rad, wrapped), speed (m/s),
+        elevation (rad).
+    """
     v_true, v_est = true_state[..., :3], estimated_state[..., :3]
     course_err = jnp.abs(geometry.wrap_angle(geometry.course(v_est) - geometry.course(v_true)))
     speed_err = jnp.abs(geometry.speed(v_est) - geometry.speed(v_true))
@@ -84,7 +93,15 @@ def errors(true_state, estimated_state) -> Errors:
 
 
 def violations(err: Errors, bounds=BOUNDS):
-    """``(T, 3)`` bool: the error of each quantity exceeds its bound, or is not finite."""
+    """``(T, 3)`` bool: the error of each quantity exceeds its bound, or is not finite.
+
+    Args:
+        err: :class:`Errors` ``(T,)``.
+        bounds: the 3 acceptance bounds (course rad, speed m/s, elevation rad).
+
+    Returns:
+        ``(T, 3)`` bool, columns course, speed, elevation.
+    """
     # ``not (e <= b)`` rather than ``e > b``: a NaN error must count as a violation.
     return jnp.stack(
         [~(err.course <= bounds[0]), ~(err.speed <= bounds[1]), ~(err.elevation <= bounds[2])],
@@ -112,7 +129,16 @@ def convergence_sample(violated, k0):
 
 
 def convergence(err: Errors, k0, bounds=BOUNDS) -> Convergence:
-    """Convergence per quantity and total (union of violations) -> :class:`Convergence`."""
+    """Convergence per quantity and total (union of violations).
+
+    Args:
+        err: :class:`Errors` ``(T,)``.
+        k0: first counted sample number (scalar int; traced is fine).
+        bounds: the 3 acceptance bounds (course rad, speed m/s, elevation rad).
+
+    Returns:
+        :class:`Convergence` of ``(4,)`` arrays: course, speed, elevation, total.
+    """
     v = violations(err, bounds)
     v = jnp.concatenate([v, jnp.any(v, axis=-1, keepdims=True)], axis=-1)
     sample, conv = jax.vmap(convergence_sample, in_axes=(-1, None), out_axes=-1)(v, k0)
@@ -168,6 +194,16 @@ def soft_convergence(err: Errors, k0, temperatures, bounds=BOUNDS, horizon=None)
 
     Each per-quantity violation probability is ``sigmoid(logit)``; the total's survival is the
     product of the three survivals, ``log(1 - p) = log_sigmoid(-logit)`` summed.
+
+    Args:
+        err: :class:`Errors` ``(T,)``.
+        k0: first counted sample number (scalar).
+        temperatures: 3 violation temperatures (course rad, speed m/s, elevation rad).
+        bounds: the 3 acceptance bounds.
+        horizon: optional number of samples counted from ``k0`` (static); ``None``: all.
+
+    Returns:
+        ``(4,)`` float soft convergence samples.
     """
     logits = violation_logits(err, temperatures, bounds)
     log_surv = jax.nn.log_sigmoid(-logits)  # log(1 - sigmoid(logit)), stable
@@ -180,8 +216,14 @@ def soft_convergence(err: Errors, k0, temperatures, bounds=BOUNDS, horizon=None)
 def rmse(true_state, estimated_state, mask=None, axis=0):
     """Position and velocity RMSE over ``axis`` (``mask`` selects counted entries).
 
+    Args:
+        true_state: ``(..., 6)`` true states (velocity, then position).
+        estimated_state: ``(..., 6)`` estimates, same shape.
+        mask: optional bool of the leading shape ``(...)``; ``None`` counts every entry.
+        axis: the axis (or axes) of the leading shape averaged over.
+
     Returns:
-        ``(position_rmse, velocity_rmse)``.
+        ``(position_rmse, velocity_rmse)`` (m, m/s), the leading shape without ``axis``.
     """
     dv = jnp.sum((estimated_state[..., :3] - true_state[..., :3]) ** 2, axis=-1)
     dr = jnp.sum((estimated_state[..., 3:] - true_state[..., 3:]) ** 2, axis=-1)
@@ -194,7 +236,16 @@ def rmse(true_state, estimated_state, mask=None, axis=0):
 
 
 def nees(true_state, estimated_state, P):
-    """Normalised estimation error squared ``e^T P^-1 e`` per sample (``(..., 6)`` inputs)."""
+    """Normalised estimation error squared ``e^T P^-1 e`` per sample.
+
+    Args:
+        true_state: ``(..., 6)`` true states.
+        estimated_state: ``(..., 6)`` estimates.
+        P: ``(..., 6, 6)`` covariances (positive definite; Cholesky solve, no inverse).
+
+    Returns:
+        ``(...)`` NEES.
+    """
     e = estimated_state - true_state
     chol = jnp.linalg.cholesky(P)
     white = jax.scipy.linalg.solve_triangular(chol, e[..., None], lower=True)[..., 0]

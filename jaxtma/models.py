@@ -45,7 +45,14 @@ MEAS_DIM = 3
 
 
 def transition_matrix(dt: Float[ArrayLike, ""]) -> Float[Array, "6 6"]:
-    """Transition ``Phi`` of eq. 2 for an interval ``dt`` (scalar) -> ``(6, 6)``."""
+    """Transition ``Phi`` of eq. 2 for an interval ``dt``.
+
+    Args:
+        dt: the interval (s), scalar.
+
+    Returns:
+        ``(6, 6)`` transition matrix (state: velocity, then relative position).
+    """
     dt = jnp.asarray(dt)
     eye3 = jnp.eye(3, dtype=dt.dtype)
     zero3 = jnp.zeros((3, 3), dtype=dt.dtype)
@@ -53,7 +60,14 @@ def transition_matrix(dt: Float[ArrayLike, ""]) -> Float[Array, "6 6"]:
 
 
 def noise_gain(dt: Float[ArrayLike, ""]) -> Float[Array, "6 3"]:
-    """White-acceleration noise gain ``Gamma = [dt I3; dt^2/2 I3]`` -> ``(6, 3)``."""
+    """White-acceleration noise gain ``Gamma = [dt I3; dt^2/2 I3]``.
+
+    Args:
+        dt: the interval (s), scalar.
+
+    Returns:
+        ``(6, 3)`` gain.
+    """
     dt = jnp.asarray(dt)
     eye3 = jnp.eye(3, dtype=dt.dtype)
     return jnp.concatenate([dt * eye3, 0.5 * dt**2 * eye3], axis=0)
@@ -71,7 +85,14 @@ def process_noise(dt: Float[ArrayLike, ""], sigma_w: Float[ArrayLike, ""]) -> Fl
 
 
 def observer_input(observer_displacement: Float[ArrayLike, " 3"]) -> Float[Array, " 6"]:
-    """Own-ship input ``b = [0, 0, 0, -d_obs]`` -> ``(6,)`` from a ``(3,)`` displacement."""
+    """Own-ship input ``b = [0, 0, 0, -d_obs]`` of an observer displacement.
+
+    Args:
+        observer_displacement: ``(3,)`` observer displacement over the interval (m).
+
+    Returns:
+        ``(6,)`` input added to the predicted relative state.
+    """
     d = jnp.asarray(observer_displacement)
     return jnp.concatenate([jnp.zeros_like(d), -d])
 
@@ -94,17 +115,30 @@ def predict_state(
 
 
 def measure(x: Float[Array, "*shape 6"]) -> Float[Array, "*shape 3"]:
-    """Measurement function ``h(x) = [R, B, E]`` (eqs. 3-5, 40-42) of a ``(6,)`` state."""
+    """Measurement function ``h(x) = [R, B, E]`` (eqs. 3-5, 40-42).
+
+    Args:
+        x: ``(..., 6)`` relative states (velocity, then position; m, m/s).
+
+    Returns:
+        ``(..., 3)`` range (m), bearing and elevation from the vertical (rad).
+    """
     range_, bearing_, elevation_ = geometry.cartesian_to_polar(x[..., 3:6])
     return jnp.stack([range_, bearing_, elevation_], axis=-1)
 
 
 def measurement_jacobian(x: Float[Array, " 6"]) -> Float[Array, "3 6"]:
-    """Jacobian of :func:`measure` (paper eq. 7, in radians) -> ``(3, 6)``.
+    """Jacobian of :func:`measure` (paper eq. 7, in radians).
 
     Singular at zero range, and where the horizontal range is zero (straight below or above
     the observer), where the bearing is undefined: there its row is zero (the bearing says
     nothing about the position to first order) instead of infinite.
+
+    Args:
+        x: ``(6,)`` relative state.
+
+    Returns:
+        ``(3, 6)`` Jacobian, rows range, bearing, elevation.
     """
     range_, b, e = geometry.cartesian_to_polar(x[3:6])
     horizontal = jnp.hypot(x[3], x[4])
@@ -135,5 +169,14 @@ def measurement_noise(
     sigma_bearing: Float[ArrayLike, ""],
     sigma_elevation: Float[ArrayLike, ""],
 ) -> Float[Array, "3 3"]:
-    """Measurement-noise covariance ``R = diag(sR^2, sB^2, sE^2)`` -> ``(3, 3)`` (radians)."""
+    """Measurement-noise covariance ``R = diag(sR^2, sB^2, sE^2)`` (radians).
+
+    Args:
+        sigma_range: range noise standard deviation (m), scalar.
+        sigma_bearing: bearing noise standard deviation (rad), scalar.
+        sigma_elevation: elevation noise standard deviation (rad), scalar.
+
+    Returns:
+        ``(3, 3)`` diagonal covariance.
+    """
     return jnp.diag(jnp.stack([sigma_range, sigma_bearing, sigma_elevation]) ** 2)
