@@ -18,13 +18,34 @@ __all__ = ["short", "check_int", "float_dtype", "Option", "Options"]
 
 
 def short(value, limit: int = 40) -> str:
-    """``repr`` capped at ``limit`` characters (a 400-digit integer stays readable)."""
+    """``repr`` capped at ``limit`` characters (a 400-digit integer stays readable).
+
+    Args:
+        value: anything.
+        limit: the most characters kept (then ``...(N chars)``).
+
+    Returns:
+        The shortened ``repr``.
+    """
     text = repr(value)
     return text if len(text) <= limit else f"{text[: limit - 12]}...({len(text)} chars)"
 
 
 def check_int(name: str, value, low: int, high: int | None = None) -> int:
-    """``value`` as an int if it is an integer (not a bool) in ``[low, high]``; else raise."""
+    """``value`` as an int if it is an integer (not a bool) in ``[low, high]``; else raise.
+
+    Args:
+        name: the field, for the message.
+        value: the value given.
+        low: the smallest allowed.
+        high: the largest allowed (``None``: no upper bound).
+
+    Returns:
+        ``int(value)``.
+
+    Raises:
+        ValueError: naming ``name``, the value and the allowed range.
+    """
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
     if not ok or value < low or (high is not None and value > high):
         allowed = f"integer >= {low}" if high is None else f"integer [{low}, {high}]"
@@ -34,6 +55,12 @@ def check_int(name: str, value, low: int, high: int | None = None) -> int:
 
 def float_dtype(dtype=None):
     """``dtype`` as a floating numpy dtype (default: the JAX default float).
+
+    Args:
+        dtype: a dtype-like, or ``None``.
+
+    Returns:
+        ``numpy.dtype`` (float32 or float64).
 
     Raises:
         ValueError: for a non-floating dtype (an integer dtype would truncate every value).
@@ -67,7 +94,17 @@ class Option(NamedTuple):
     help: str = ""
 
     def check(self, value):
-        """``value`` if allowed, else ``ValueError`` naming the field and what is allowed."""
+        """``value`` if allowed, else ``ValueError`` naming the field and what is allowed.
+
+        Args:
+            value: the field's value (a name of ``choices``, or an integer in ``[low, high]``).
+
+        Returns:
+            The value (an int for an integer option).
+
+        Raises:
+            ValueError: naming the field and what is allowed.
+        """
         if self.choices is None:
             return check_int(self.name, value, self.low, self.high)
         if not isinstance(value, str) or value not in self.choices:
@@ -85,13 +122,30 @@ class Options(NamedTuple):
         return tuple(o.name for o in self.options)
 
     def option(self, name: str) -> Option:
-        """The option called ``name``; ``ValueError`` naming the allowed."""
+        """The option called ``name``; ``ValueError`` naming the allowed.
+
+        Args:
+            name: a field name.
+
+        Returns:
+            The :class:`Option`.
+
+        Raises:
+            ValueError: for an unknown name, listing the allowed ones.
+        """
         for o in self.options:
             if o.name == name:
                 return o
         raise ValueError(f"unknown option {short(name)}; allowed: {', '.join(self.names())}")
 
     def check(self, config) -> None:
-        """Check every field of ``config`` (a filter value), in order; raise on the first bad."""
+        """Check every field of ``config`` (a filter value), in order; raise on the first bad.
+
+        Args:
+            config: a filter value (or any object with the options as attributes).
+
+        Raises:
+            ValueError: naming the first bad field and what is allowed.
+        """
         for o in self.options:
             o.check(getattr(config, o.name))

@@ -110,7 +110,14 @@ def mc_memory(num_runs: int, num_samples: int, bank_size: int, block: int, num_d
 
 
 def format_bytes(n: float) -> str:
-    """``n`` bytes as ``'1.5 GiB'``."""
+    """``n`` bytes as ``'1.5 GiB'``.
+
+    Args:
+        n: a byte count.
+
+    Returns:
+        The size with a binary unit (B, KiB, MiB, GiB, TiB).
+    """
     for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
         if n < 1024 or unit == "TiB":
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"

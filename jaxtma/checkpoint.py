@@ -49,7 +49,14 @@ def _canonical(fields: dict) -> bytes:
 
 
 def manifest_hash(fields: dict) -> str:
-    """SHA-256 (hex) of the canonical JSON of ``fields``."""
+    """SHA-256 (hex) of the canonical JSON of ``fields``.
+
+    Args:
+        fields: the JSON-ready manifest (:func:`jaxtma.montecarlo.manifest_fields`).
+
+    Returns:
+        64 hex digits.
+    """
     return hashlib.sha256(_canonical(fields)).hexdigest()
 
 
@@ -138,11 +145,23 @@ class Checkpoint:
     # ----------------------------------------------------------------------------------------
 
     def path(self, name: str) -> Path:
-        """The file of block ``name``."""
+        """The file of block ``name``.
+
+        Args:
+            name: the block's name (from the global index of its first trajectory).
+
+        Returns:
+            Its path in the checkpoint folder.
+        """
         return self.folder / f"{name}.blk"
 
     def save(self, name: str, arrays: dict) -> None:
-        """Write block ``name`` (``{key: array}``) atomically, with its checksum."""
+        """Write block ``name`` (``{key: array}``) atomically, with its checksum.
+
+        Args:
+            name: the block's name.
+            arrays: ``{key: numpy array}`` of the block's results.
+        """
         buf = io.BytesIO()
         np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]
         payload = buf.getvalue()
@@ -155,6 +174,12 @@ class Checkpoint:
 
         A corrupt file (bad header, wrong length or checksum, another manifest's hash) is
         deleted and counted in :attr:`corrupt`, so its work is recomputed.
+
+        Args:
+            name: the block's name.
+
+        Returns:
+            ``{key: numpy array}``, or ``None``.
         """
         path = self.path(name)
         try:

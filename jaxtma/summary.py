@@ -118,14 +118,29 @@ class TrajectorySummary(NamedTuple):
 
 
 def first_counted_sample(scen: scenario_lib.Scenario):
-    """``k0``: the manoeuvre onset for a manoeuvring run, else 3 (the first update)."""
+    """``k0``: the manoeuvre onset for a manoeuvring run, else 3 (the first update).
+
+    Args:
+        scen: :class:`jaxtma.scenario.Scenario` (any batch shape).
+
+    Returns:
+        int32 ``k0``, the batch shape.
+    """
     return jnp.where(
         scenario_lib.has_maneuver(scen), scen.maneuver_onset, FIRST_UPDATE_SAMPLE
     ).astype(jnp.int32)
 
 
 def false_alarm_mask(scen: scenario_lib.Scenario, num_samples: int):
-    """``(T,)`` bool: samples counted for the false-alarm rate."""
+    """``(T,)`` bool: samples counted for the false-alarm rate.
+
+    Args:
+        scen: :class:`jaxtma.scenario.Scenario` of one trajectory.
+        num_samples: ``T`` (static).
+
+    Returns:
+        ``(T,)`` bool mask (see the module docstring, "False alarms").
+    """
     onset, end = scenario_lib.maneuver_window(scen)
     samples = jnp.arange(1, num_samples + 1, dtype=jnp.int32)
     straight = (samples < onset) | (samples >= end + FALSE_ALARM_SETTLE)
