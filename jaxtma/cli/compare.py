@@ -26,7 +26,11 @@ from jaxtma.cli.families import add_family_argument
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the options of ``jaxtma compare`` to ``parser``."""
+    """Add the options of ``jaxtma compare`` to ``parser``.
+
+    Args:
+        parser: the subcommand's ``argparse.ArgumentParser``.
+    """
     from jaxtma.experiments import compare
 
     parser.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per case (200)")
@@ -593,7 +597,17 @@ def to_json(comparison, *, params=None, preset=None) -> dict:
 
 
 def main(args) -> int:
-    """Run ``jaxtma compare`` on the parsed ``args``; returns the exit code (0, or 2: bad input)."""
+    """Run ``jaxtma compare`` on the parsed ``args``; returns the exit code (0, or 2: bad input).
+
+    Every output (``--out``, ``--json``, ``--csv``) is checked before the run; bad input is a
+    message on stderr and exit code 2, with nothing written.
+
+    Args:
+        args: the ``argparse.Namespace`` of :func:`configure`'s options.
+
+    Returns:
+        The exit code.
+    """
     try:
         at, filter_names, cases = _validate(args)
         if args.out is not None:

@@ -147,12 +147,24 @@ def random_acceleration(family) -> bool:
 
     ``False`` only where the family states ``random_acceleration = False``: the simulator then
     skips the acceleration draw (:func:`jaxtma.batch_sim.simulate_batch`).
+
+    Args:
+        family: a scenario family (``key -> Scenario``; a :class:`Spec` or any callable).
+
+    Returns:
+        The flag (Python bool).
     """
     return bool(getattr(family, "random_acceleration", True))
 
 
 def shipped(name: str) -> Spec:
     """The spec of a shipped family file (or alias), as the file states it.
+
+    Args:
+        name: a shipped family's name or alias (``"paper"``, ``"broad"``, ...).
+
+    Returns:
+        Its :class:`Spec`.
 
     Raises:
         ValueError: naming the shipped families.
@@ -231,6 +243,16 @@ def Paper(
     Kept for the historical ``Paper(...)`` constructor: ``onset_window`` ``(low, high)``
     fractions of the run replace the default 5/12..7/12 window, ``observer_course_deg`` the
     observer's course. Call ``.validate()`` (as before) to check the values.
+
+    Args:
+        maneuver_fraction: share of manoeuvring targets, [0, 1].
+        num_samples: the run length ``T`` the onsets are drawn for.
+        dtype: floating dtype of the drawn scenarios (``None``: the default float).
+        onset_window: ``(low, high)`` fractions of the run for the manoeuvre onset.
+        observer_course_deg: the observer's course (deg).
+
+    Returns:
+        The :class:`Spec` (not yet validated).
     """
     spec = shipped("paper")
     m = spec.maneuver._replace(fraction=maneuver_fraction)
@@ -242,7 +264,15 @@ def Paper(
 
 
 def Preset(name: str = "scenario1", dtype=None) -> Spec:
-    """A fixed paper preset (``"scenario1"`` or ``"scenario2"``), the shipped file's spec."""
+    """A fixed paper preset (``"scenario1"`` or ``"scenario2"``), the shipped file's spec.
+
+    Args:
+        name: ``"scenario1"`` or ``"scenario2"``.
+        dtype: floating dtype of the scenario (``None``: the default float).
+
+    Returns:
+        The :class:`Spec` of the fixed scenario.
+    """
     if name not in ("scenario1", "scenario2"):
         raise ValueError(f"Preset name = {name!r}: allowed 'scenario1', 'scenario2'")
     return shipped(name)._replace(dtype=dtype)
@@ -250,6 +280,14 @@ def Preset(name: str = "scenario1", dtype=None) -> Spec:
 
 def mixed(maneuver_fraction: float = 0.5, num_samples: int = 600, dtype=None) -> Spec:
     """Paper-like geometry with ``maneuver_fraction`` of manoeuvring targets (for tuning).
+
+    Args:
+        maneuver_fraction: share of manoeuvring targets, [0, 1].
+        num_samples: the run length ``T``.
+        dtype: floating dtype of the drawn scenarios (``None``: the default float).
+
+    Returns:
+        The :class:`Spec`.
 
     Raises:
         ValueError: if ``maneuver_fraction`` is outside [0, 1].

@@ -114,7 +114,14 @@ class Dist(NamedTuple):
 
 
 def fixed(value) -> Dist:
-    """A fixed value."""
+    """A fixed value.
+
+    Args:
+        value: the value every draw takes (a number, or a tuple for a vector field).
+
+    Returns:
+        The :class:`Dist`.
+    """
     return Dist("fixed", (value,))
 
 
@@ -679,6 +686,14 @@ def _observer(o, source: str) -> Observer:
 def loads(text: str, source: str = "family", fmt: str = "toml") -> Spec:
     """A :class:`Spec` from the text of a family file (``fmt``: ``"toml"`` or ``"json"``).
 
+    Args:
+        text: the file's text.
+        source: what the messages call it (the file's path).
+        fmt: ``"toml"`` or ``"json"``.
+
+    Returns:
+        The validated :class:`Spec`.
+
     Raises:
         ValueError: a syntax error (with its position) or a bad value (:func:`parse`).
     """
@@ -691,6 +706,12 @@ def loads(text: str, source: str = "family", fmt: str = "toml") -> Spec:
 
 def load(path) -> Spec:
     """The :class:`Spec` of a family file (``.json``: JSON, anything else: TOML).
+
+    Args:
+        path: the file.
+
+    Returns:
+        The validated :class:`Spec`.
 
     Raises:
         ValueError: unreadable file, syntax error or bad value, naming the path and the key.
@@ -720,7 +741,14 @@ def _plain(d: Dist | None):
 
 
 def to_dict(spec: Spec) -> dict:
-    """The document of ``spec`` (what :func:`parse` reads back to an equal spec)."""
+    """The document of ``spec`` (what :func:`parse` reads back to an equal spec).
+
+    Args:
+        spec: the :class:`Spec`.
+
+    Returns:
+        The JSON/TOML-ready dict.
+    """
     doc: dict[str, Any] = {"name": spec.name, "description": spec.description,
                            "samples": spec.samples, "dt": _plain(spec.dt)}  # fmt: skip
     doc["target"] = {k: _plain(v) for k, v in spec.target._asdict().items()}
@@ -794,7 +822,14 @@ def _toml_lines(table: dict, units: bool) -> list[str]:
 
 
 def to_toml(spec: Spec) -> str:
-    """``spec`` as a TOML family file (comments give the units) that loads to an equal spec."""
+    """``spec`` as a TOML family file (comments give the units) that loads to an equal spec.
+
+    Args:
+        spec: the :class:`Spec`.
+
+    Returns:
+        The TOML text.
+    """
     doc = to_dict(spec)
     lines = [f"# jaxtma engagement family {spec.name!r} (README: family files)"]
     top = {k: doc[k] for k in ("name", "description", "samples", "dt")}
