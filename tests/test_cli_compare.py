@@ -237,6 +237,15 @@ def test_verdict_lines_fit_100_columns():
     assert " ".join(" ".join(lines).split()) == cli_compare.verdict_text(v)
 
 
+def test_wide_and_csv_flags_parse():
+    assert _args().wide is False and _args().csv is None
+    args = _args(csv="out.csv")
+    assert args.csv == "out.csv"
+    p = argparse.ArgumentParser()
+    cli_compare.configure(p)
+    assert p.parse_args(["--wide"]).wide is True
+
+
 def test_num_fits_its_width():
     assert cli_compare._num(12.345, 2, 6) == "12.35"
     assert cli_compare._num(12345.6, 1, 6) == "12346"

@@ -240,9 +240,10 @@ def format_case(case, runs: int, samples: int, *, at=None, wide: bool = False) -
     first = rows[0]
     at = tuple(a.sample for a in first.rmse_at) if at is None else tuple(at)
     shown = at if wide else headline(at)
-    measure = "delay after k0" if first.measure == "delay" else "sample"
-    lines = [f"{case.label}: {runs} runs x {samples} samples; convergence {measure}"]
-    return "\n".join(lines + _table(_columns(case, shown, wide), rows))
+    measure = "; convergence: delay after k0" if first.measure == "delay" else ""
+    # A family given by its file's path can make the title long: wrapped, never cut.
+    title = textwrap.wrap(f"{case.label}: {runs} runs x {samples} samples{measure}", WIDTH)
+    return "\n".join(title + _table(_columns(case, shown, wide), rows))
 
 
 def legend_lines(comparison, *, wide: bool = False) -> list[str]:
@@ -336,7 +337,7 @@ def matched_lines(comparison) -> list[str]:
     ]
     start = checks[0][1].anees_from_sample
     return [
-        f"Matched-truth check, {c.cases['matched'].label}:",
+        *textwrap.wrap(f"Matched-truth check, {c.cases['matched'].label}:", WIDTH),
         *_table(cols, checks),
         "Legend:",
         "  RMSE from   first sample of the RMSE ratios: after convergence, max("
