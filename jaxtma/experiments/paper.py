@@ -74,7 +74,16 @@ class ScenarioResult(NamedTuple):
 
 
 def sample_percentile(samples, converged, q):
-    """:func:`jaxtma.stats.censored_percentile`, as an ``int`` where it is integral."""
+    """:func:`jaxtma.stats.censored_percentile`, as an ``int`` where it is integral.
+
+    Args:
+        samples: ``(N,)`` convergence samples.
+        converged: ``(N,)`` bool, the runs that converged (the others are censored).
+        q: the percentile, [0, 100].
+
+    Returns:
+        The percentile (``int`` where integral), or ``None`` where it falls on a censored run.
+    """
     value = stats.censored_percentile(samples, converged, q)
     return int(value) if value is not None and float(value).is_integer() else value
 
@@ -208,7 +217,14 @@ def reproduce_scenario(
 
 
 def table_row(result: ScenarioResult) -> dict:
-    """The JSON record of one scenario (shape fixed by the issue)."""
+    """The JSON record of one scenario (shape fixed by the issue).
+
+    Args:
+        result: the :class:`ScenarioResult` of one scenario.
+
+    Returns:
+        The JSON-ready dict.
+    """
 
     def by_key(values):
         return {k: values[i] for i, k in enumerate(stats.QUANTITIES)}
@@ -248,7 +264,20 @@ def reproduce(
     dtype=jnp.float64,
     progress=None,
 ):
-    """Both scenarios; returns a list of :class:`ScenarioResult`."""
+    """Both scenarios; returns a list of :class:`ScenarioResult`.
+
+    Args:
+        filter: the filter value (the paper's: ``UKF()``).
+        params: its params container (scalar leaves).
+        seed: the trajectory keys derive from ``PRNGKey(seed)``.
+        runs: Monte Carlo runs per scenario.
+        num_samples: ``T``.
+        dtype: the float dtype of the run.
+        progress: optional callback ``(scenario, done, total)``.
+
+    Returns:
+        ``[result of scenario 1, result of scenario 2]``.
+    """
     results = []
     for sid in (1, 2):
         cb = None if progress is None else (lambda d, n, s=sid: progress(s, d, n))
