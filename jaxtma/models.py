@@ -13,6 +13,25 @@ Glossary:
 * ``H`` - Jacobian of ``h`` (eq. 7), in radians, for the EKF baseline and the CRLB.
 * ``R`` - measurement-noise covariance ``diag(sigma_R^2, sigma_B^2, sigma_E^2)``.
 
+The coordinated-turn (CT) model (issue 16) extends the state with the horizontal turn rate:
+
+* ``x = [vx, vy, vz, rx, ry, rz, omega]`` (7 states), ``omega`` in rad/s, the rate of change
+  of the *course* (the scenarios' convention: course measured from north, ``vx = s sin c``,
+  ``vy = s cos c``), so ``omega > 0`` turns clockwise seen from above (a starboard turn, as
+  scenario 2's 255 -> 290 deg).
+* Continuous dynamics ``dvx/dt = omega vy``, ``dvy/dt = -omega vx``, ``dvz/dt = 0``,
+  ``dr/dt = v``, ``domega/dt = 0``; over ``dt``, with ``a = omega dt``, exactly
+  ``vx' = vx cos a + vy sin a``, ``vy' = -vx sin a + vy cos a``,
+  ``rx' = rx + S vx + C vy``, ``ry' = ry - C vx + S vy``, ``S = sin(a) / omega``,
+  ``C = (1 - cos a) / omega`` (:func:`turn_factors`), vertical motion as in the CV model, and
+  the own-ship input ``b`` subtracted from the relative position. At ``omega = 0`` it is the CV
+  transition exactly.
+* Process noise (:func:`ct_process_noise`): the CV model's white acceleration ``sigma_w``
+  (m/s^2) on the Cartesian velocity and position, ``sigma_w^2 Gamma Gamma^T``, and a white
+  turn acceleration ``sigma_omega`` (rad/s^2) on ``omega``, ``omega' = omega + dt w_omega``,
+  variance ``(sigma_omega dt)^2``, uncorrelated with the rest (the piecewise-constant
+  discretisation of the CV model, applied to ``omega``).
+
 Everything is written for one step and one trajectory; shapes are given without batch axes.
 """
 
@@ -38,10 +57,18 @@ __all__ = [
     "measure",
     "measurement_jacobian",
     "measurement_noise",
+    "CT_STATE_DIM",
+    "turn_factors",
+    "ct_predict_state",
+    "ct_process_noise",
 ]
 
 STATE_DIM = 6
 MEAS_DIM = 3
+#: State dimension of the coordinated-turn model: the CV state and the turn rate ``omega``.
+CT_STATE_DIM = 7
+#: ``|omega dt|`` below which :func:`turn_factors` uses its Taylor series (radians).
+_SERIES_BELOW = 0.2
 
 
 def transition_matrix(dt: Float[ArrayLike, ""]) -> Float[Array, "6 6"]:
@@ -137,3 +164,86 @@ def measurement_noise(
 ) -> Float[Array, "3 3"]:
     """Measurement-noise covariance ``R = diag(sR^2, sB^2, sE^2)`` -> ``(3, 3)`` (radians)."""
     return jnp.diag(jnp.stack([sigma_range, sigma_bearing, sigma_elevation]) ** 2)
+
+
+# --------------------------------------------------------------------------------------------
+# Coordinated turn
+
+
+def turn_factors(omega: Float[ArrayLike, ""], dt: Float[ArrayLike, ""]):
+    """``(cos a, sin a, S, C)`` of the CT transition, ``a = omega dt``.
+
+    ``S = sin(a) / omega = dt sin(a) / a`` and ``C = (1 - cos a) / omega = dt 2 sin^2(a/2) / a``
+    (no cancellation). For ``|a| < 0.2`` both are Taylor series in ``a`` through ``a^8`` /
+    ``a^9`` (truncation below 3e-15 relative at 0.2, and exact-branch derivatives there lose
+    ``eps / a^2``, about 6e-15 in float64): smooth, with finite derivatives at ``omega = 0``,
+    where they are ``S = dt``, ``C = 0`` (the CV model). The "double where": the exact branch
+    is evaluated at a safe ``a`` (1) where the series is taken, so its gradient is never
+    ``0/0`` there.
+
+    Args:
+        omega: scalar turn rate (rad/s).
+        dt: scalar interval (s).
+
+    Returns:
+        Four scalars ``(cos a, sin a, S, C)`` (``S``, ``C`` in seconds).
+    """
+    a = omega * dt
+    small = jnp.abs(a) < _SERIES_BELOW
+    safe = jnp.where(small, jnp.ones_like(a), a)
+    sinc_exact = jnp.sin(safe) / safe
+    versin_exact = 2.0 * jnp.sin(0.5 * safe) ** 2 / safe
+    a2 = a * a
+    # sin(a)/a and (1 - cos a)/a, nested Horner forms of their series.
+    sinc_series = 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0 * (1.0 - a2 / 42.0 * (1.0 - a2 / 72.0)))
+    versin_series = (
+        a / 2.0 * (1.0 - a2 / 12.0 * (1.0 - a2 / 30.0 * (1.0 - a2 / 56.0 * (1.0 - a2 / 90.0))))
+    )
+    sinc = jnp.where(small, sinc_series, sinc_exact)
+    versin = jnp.where(small, versin_series, versin_exact)
+    return jnp.cos(a), jnp.sin(a), dt * sinc, dt * versin
+
+
+def ct_predict_state(
+    x: Float[Array, " 7"], dt: Float[ArrayLike, ""], observer_displacement: Float[Array, " 3"]
+) -> Float[Array, " 7"]:
+    """Deterministic CT transition over ``dt`` with the own-ship input (module docstring).
+
+    Args:
+        x: ``(7,)`` state ``[v, r, omega]``.
+        dt: scalar interval (s).
+        observer_displacement: ``(3,)`` observer displacement over the interval.
+
+    Returns:
+        ``(7,)`` predicted state; ``omega`` unchanged.
+    """
+    vx, vy, vz, rx, ry, rz, omega = (x[i] for i in range(7))
+    cos_a, sin_a, S, C = turn_factors(omega, dt)
+    d = observer_displacement
+    return jnp.stack(
+        [
+            vx * cos_a + vy * sin_a,
+            -vx * sin_a + vy * cos_a,
+            vz,
+            rx + S * vx + C * vy - d[0],
+            ry - C * vx + S * vy - d[1],
+            rz + dt * vz - d[2],
+            omega,
+        ]
+    )
+
+
+def ct_process_noise(
+    dt: Float[ArrayLike, ""], sigma_w: Float[ArrayLike, ""], sigma_omega: Float[ArrayLike, ""]
+) -> Float[Array, "7 7"]:
+    """CT process noise ``blockdiag(sigma_w^2 Gamma Gamma^T, (sigma_omega dt)^2)`` -> ``(7, 7)``.
+
+    Args:
+        dt: scalar interval (s).
+        sigma_w: white-acceleration std (m/s^2) on the Cartesian motion.
+        sigma_omega: white turn-acceleration std (rad/s^2) on ``omega``.
+    """
+    Q6 = process_noise(dt, sigma_w)
+    q_omega = (jnp.asarray(sigma_omega) * dt) ** 2
+    Q = jnp.zeros((7, 7), dtype=Q6.dtype).at[:6, :6].set(Q6)
+    return Q.at[6, 6].set(q_omega.astype(Q6.dtype))

@@ -41,6 +41,15 @@ Defaults and why:
   at ``dt = 1 s`` give the transition matrix ``[[0.98, 0.02], [0.10, 0.90]]`` per sample
   (mean sojourns 50 and 10 samples); initial high-mode probability 0.1.
 
+* Turn model (issue 16; untuned, chosen by hand, not yet searched): the CT-UKF keeps every
+  UKF default and adds a white turn acceleration ``sigma_omega`` = 0.1 deg/s^2 (so ``omega``
+  drifts by about 0.1 deg/s per second while quiet, and by ``sqrt(fudge)`` times that while a
+  manoeuvre is declared) and a prior ``omega_prior_std`` = 1 deg/s at the two-point start (the
+  families turn at 2-4 deg/s). The mixed IMM (CV and CT, optionally a high-noise CV) has the
+  CV/CV IMM's quiet noise and switching rates between CV and CT, a CT mode with
+  ``sigma_omega`` = 0.3 deg/s^2, and ``omega_augment_std`` = 1 deg/s, the variance of the
+  ``omega = 0`` a CV mode is augmented with before mixing.
+
 ``None`` for a value means "the default", as ``null`` does in a params JSON.
 """
 
@@ -78,6 +87,10 @@ __all__ = [
     "make_bank",
     "check_pairing",
     "two_state_rates",
+    "CTParams",
+    "MixedIMMParams",
+    "CT_SCHEMA",
+    "MIXED_IMM_SCHEMA",
 ]
 
 DEFAULT_SIGMA_W = 0.04
@@ -141,6 +154,81 @@ class IMMParams(NamedTuple):
     rate_up: jax.Array
     rate_down: jax.Array
     initial_high_probability: jax.Array
+    alpha: jax.Array
+    beta: jax.Array
+    kappa: jax.Array
+    sigma_range: jax.Array
+    sigma_bearing: jax.Array
+    sigma_elevation: jax.Array
+
+
+class CTParams(NamedTuple):
+    """Tunable parameters of the coordinated-turn UKF: :class:`FilterParams` and two more.
+
+    Attributes:
+        fudge ... weight_elevation: as in :class:`FilterParams` (same order); ``sigma_w`` is the
+            white acceleration of the CT model's Cartesian motion (m/s^2), and the detector's
+            inflation multiplies the whole CT process noise, ``omega`` row included.
+        sigma_omega: white turn-acceleration std (rad/s^2) of the turn rate ``omega``.
+        omega_prior_std: std of ``omega`` at the two-point start (rad/s; its mean is 0).
+    """
+
+    fudge: jax.Array
+    threshold: jax.Array
+    sigma_w: jax.Array
+    gate_temperature: jax.Array
+    alpha: jax.Array
+    beta: jax.Array
+    kappa: jax.Array
+    sigma_range: jax.Array
+    sigma_bearing: jax.Array
+    sigma_elevation: jax.Array
+    forgetting: jax.Array
+    weight_range: jax.Array
+    weight_bearing: jax.Array
+    weight_elevation: jax.Array
+    sigma_omega: jax.Array
+    omega_prior_std: jax.Array
+
+
+class MixedIMMParams(NamedTuple):
+    """Tunable parameters of the mixed-dimension IMM (CV, CT and optionally a high-noise CV).
+
+    Modes in order: 0 the quiet CV model (6 states), 1 the CT model (7 states), 2 the
+    high-noise CV model (6 states; only with ``modes = 3``, else its fields are unused).
+
+    Attributes:
+        sigma_w: white-acceleration std of the quiet CV model (m/s^2).
+        sigma_w_ct: white-acceleration std of the CT model's Cartesian motion (m/s^2).
+        sigma_omega: white turn-acceleration std of the CT model (rad/s^2).
+        sigma_w_high: white-acceleration std of the high-noise CV model (m/s^2).
+        rate_cv_ct, rate_ct_cv: switching rates CV -> CT and CT -> CV (1/s).
+        rate_cv_high, rate_high_cv, rate_ct_high, rate_high_ct: rates to and from the
+            high-noise CV model (1/s). The transition matrix over ``dt`` is
+            ``Pi = expm(Lambda dt)``.
+        initial_ct_probability: probability of the CT model at initialisation.
+        initial_high_probability: probability of the high-noise CV model at initialisation.
+        omega_prior_std: std of the CT model's ``omega`` at initialisation (rad/s; mean 0).
+        omega_augment_std: std of the ``omega = 0`` with which a CV model's estimate is
+            augmented before mixing (rad/s).
+        alpha, beta, kappa: unscented-transform parameters.
+        sigma_range, sigma_bearing, sigma_elevation: assumed measurement noise (m, rad, rad).
+    """
+
+    sigma_w: jax.Array
+    sigma_w_ct: jax.Array
+    sigma_omega: jax.Array
+    sigma_w_high: jax.Array
+    rate_cv_ct: jax.Array
+    rate_ct_cv: jax.Array
+    rate_cv_high: jax.Array
+    rate_high_cv: jax.Array
+    rate_ct_high: jax.Array
+    rate_high_ct: jax.Array
+    initial_ct_probability: jax.Array
+    initial_high_probability: jax.Array
+    omega_prior_std: jax.Array
+    omega_augment_std: jax.Array
     alpha: jax.Array
     beta: jax.Array
     kappa: jax.Array
@@ -337,6 +425,66 @@ IMM_SCHEMA = Schema(
         Field("initial_high_probability", "initial_high_probability", 0.1, 0.0, 1.0,
               low_open=True, high_open=True, search=(1e-3, 0.5),
               help="probability of the high-noise model at initialisation"),
+        *_unscented_fields(),
+        *_measurement_fields(),
+    ),
+)  # fmt: skip
+
+
+
+def _omega_fields() -> tuple[Field, ...]:
+    return (
+        Field("omega_prior_std", "omega_prior_std_deg_s", 1.0, 0.0, 180.0, "deg/s",
+              low_open=True, degrees=True, scale="log", search=(0.1, 10.0),
+              help="std of the turn rate at the two-point start (mean 0)"),
+    )  # fmt: skip
+
+
+def _sigma_omega_field(default: float) -> Field:
+    return Field("sigma_omega", "sigma_omega_deg_s2", default, 0.0, 180.0, "deg/s^2",
+                 low_open=True, degrees=True, scale="log", search=(0.001, 3.0),
+                 help="white turn-acceleration std of the CT model")  # fmt: skip
+
+
+#: Schema of :class:`CTParams`: the UKF's fields, in order, then the turn rate's.
+CT_SCHEMA = Schema(
+    CTParams, (*UKF_SCHEMA.fields, _sigma_omega_field(0.1), *_omega_fields())
+)
+
+
+def _rate_field(name: str, default: float, search: tuple[float, float], what: str) -> Field:
+    return Field(name, name, default, 0.0, 100.0, "1/s", low_open=True, scale="log",
+                 search=search, help=f"switching rate {what}")  # fmt: skip
+
+
+#: Schema of :class:`MixedIMMParams`.
+MIXED_IMM_SCHEMA = Schema(
+    MixedIMMParams,
+    (
+        Field("sigma_w", "sigma_w", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
+              scale="log", search=(0.005, 0.2), help="white-acceleration std, quiet CV model"),
+        Field("sigma_w_ct", "sigma_w_ct", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
+              scale="log", search=(0.005, 2.0), help="white-acceleration std, CT model"),
+        _sigma_omega_field(0.3),
+        Field("sigma_w_high", "sigma_w_high", DEFAULT_SIGMA_W * math.sqrt(10.0), 0.0, 1e3,
+              "m/s^2", low_open=True, scale="log", search=(0.05, 20.0),
+              help="white-acceleration std, high-noise CV model (modes = 3)"),
+        _rate_field("rate_cv_ct", _DEFAULT_UP, (1e-7, 0.1), "CV -> CT"),
+        _rate_field("rate_ct_cv", _DEFAULT_DOWN, (1e-3, 1.0), "CT -> CV"),
+        _rate_field("rate_cv_high", 0.01, (1e-7, 0.1), "CV -> high (modes = 3)"),
+        _rate_field("rate_high_cv", 0.1, (1e-3, 1.0), "high -> CV (modes = 3)"),
+        _rate_field("rate_ct_high", 0.01, (1e-7, 0.1), "CT -> high (modes = 3)"),
+        _rate_field("rate_high_ct", 0.01, (1e-3, 1.0), "high -> CT (modes = 3)"),
+        Field("initial_ct_probability", "initial_ct_probability", 0.1, 0.0, 1.0,
+              low_open=True, high_open=True, search=(1e-3, 0.5),
+              help="probability of the CT model at initialisation"),
+        Field("initial_high_probability", "initial_high_probability", 0.05, 0.0, 1.0,
+              low_open=True, high_open=True, search=(1e-3, 0.5),
+              help="probability of the high-noise CV model at initialisation (modes = 3)"),
+        *_omega_fields(),
+        Field("omega_augment_std", "omega_augment_std_deg_s", 1.0, 0.0, 180.0, "deg/s",
+              low_open=True, degrees=True, scale="log", search=(0.1, 10.0),
+              help="std of the omega = 0 a CV model is augmented with before mixing"),
         *_unscented_fields(),
         *_measurement_fields(),
     ),
