@@ -4,11 +4,11 @@ Implements "Target Tracking in Autonomous Underwater Vehicle" (UKF with range, b
 elevation measurements, sliding-window NIS manoeuvre detection and process-noise inflation) as
 pure JAX functions: simulate, filter, measure convergence, batch, tune, compare.
 
-Filters are values (:mod:`jaxtma.filters`: :class:`UKF`, :class:`EKF`, :class:`IMM`,
-:class:`Vmapped`) that the drivers receive (:func:`jaxtma.montecarlo.run`,
-:mod:`jaxtma.tune`, and the experiments of :mod:`jaxtma.experiments`, which the library never
-imports); their tunable parameters are array leaves described by one schema per filter
-(:mod:`jaxtma.params`).
+Filters are values (:mod:`jaxtma.filters`: :class:`UKF`, :class:`EKF`, :class:`IMM`, the
+coordinated-turn :class:`CTUKF` and :class:`MixedIMM`, :class:`Vmapped`) that the drivers
+receive (:func:`jaxtma.montecarlo.run`, :mod:`jaxtma.tune`, and the experiments of
+:mod:`jaxtma.experiments`, which the library never imports); their tunable parameters are array
+leaves described by one schema per filter (:mod:`jaxtma.params`).
 """
 
 from jaxtma import (
@@ -31,12 +31,19 @@ from jaxtma import (
 )
 from jaxtma.crlb import Bound, posterior_crlb
 from jaxtma.detect import FilterConfig
-from jaxtma.filters import EKF, IMM, UKF, Estimates, StepInfo, Vmapped
+from jaxtma.filters import CTUKF, EKF, IMM, UKF, Estimates, MixedIMM, StepInfo, Vmapped
 from jaxtma.filters.ukf import run_filter
 from jaxtma.io import LogError, load_params, load_preset, read_log, save_params, write_track
 from jaxtma.metrics import BOUNDS, Convergence, Errors, convergence, errors, soft_convergence
 from jaxtma.montecarlo import BankResult, run
-from jaxtma.params import FilterParams, IMMParams, make_bank, make_params
+from jaxtma.params import (
+    CTParams,
+    FilterParams,
+    IMMParams,
+    MixedIMMParams,
+    make_bank,
+    make_params,
+)
 from jaxtma.scenario import (
     Measurements,
     Scenario,
@@ -55,6 +62,8 @@ __all__ = [
     "BOUNDS",
     "BankResult",
     "Bound",
+    "CTParams",
+    "CTUKF",
     "Convergence",
     "EKF",
     "Errors",
@@ -65,6 +74,8 @@ __all__ = [
     "IMMParams",
     "LogError",
     "Measurements",
+    "MixedIMM",
+    "MixedIMMParams",
     "Scenario",
     "StepInfo",
     "TrajectorySummary",

@@ -431,7 +431,6 @@ IMM_SCHEMA = Schema(
 )  # fmt: skip
 
 
-
 def _omega_fields() -> tuple[Field, ...]:
     return (
         Field("omega_prior_std", "omega_prior_std_deg_s", 1.0, 0.0, 180.0, "deg/s",
@@ -447,9 +446,7 @@ def _sigma_omega_field(default: float) -> Field:
 
 
 #: Schema of :class:`CTParams`: the UKF's fields, in order, then the turn rate's.
-CT_SCHEMA = Schema(
-    CTParams, (*UKF_SCHEMA.fields, _sigma_omega_field(0.1), *_omega_fields())
-)
+CT_SCHEMA = Schema(CTParams, (*UKF_SCHEMA.fields, _sigma_omega_field(0.1), *_omega_fields()))
 
 
 def _rate_field(name: str, default: float, search: tuple[float, float], what: str) -> Field:

@@ -1,11 +1,13 @@
-"""Filters as values: the UKF (with its batch-last kernel), the EKF and the IMM.
+"""Filters as values: the UKF (with its batch-last kernel), the EKF, the IMM and the turn models.
 
 Each filter is a hashable ``NamedTuple`` of static configuration with the contract of
 :mod:`jaxtma.filters.base` (:class:`Filter`, the algorithm; :class:`Driven`, what drivers may
 ask of it); drivers receive one. The modules: ``base`` (the contract and its outputs),
 ``scaffold`` (the single-model Kalman step with the detector, :class:`DetectorFilter`, that the
 UKF and the EKF subclass), ``drivers`` (the scan, streaming and batching drivers, the defaults
-:class:`ReferenceFilter` and :class:`Vmapped`), ``ukf`` / ``fast_ukf`` / ``ekf`` / ``imm``.
+:class:`ReferenceFilter` and :class:`Vmapped`), ``ukf`` / ``fast_ukf`` / ``ekf`` /
+``imm``, and the coordinated-turn filters of issue 16, ``ct_ukf`` (:class:`CTUKF`) and
+``mixed_imm`` (:class:`MixedIMM`, CV and CT modes).
 :class:`Vmapped` wraps any filter so that its batched methods ``vmap`` the readable
 per-trajectory ``run`` (``Vmapped(UKF())`` is the reference of the UKF's fast kernel).
 
@@ -16,15 +18,17 @@ per-trajectory ``run`` (``Vmapped(UKF())`` is the reference of the UKF's fast ke
 from typing import Any
 
 from jaxtma.filters.base import Driven, Estimates, Filter, StepInfo
+from jaxtma.filters.ct_ukf import CTUKF
 from jaxtma.filters.drivers import ReferenceFilter, Vmapped
 from jaxtma.filters.ekf import EKF
 from jaxtma.filters.imm import IMM
+from jaxtma.filters.mixed_imm import MixedIMM
 from jaxtma.filters.scaffold import DetectorFilter
 from jaxtma.filters.ukf import UKF
 
 #: The filter classes by which a name is read (serialisation and the CLI's ``--filter``); the
-#: shipped three, then those added by :func:`register`.
-FILTER_CLASSES: list[Any] = [UKF, EKF, IMM]
+#: shipped three, the turn models (untuned), then those added by :func:`register`.
+FILTER_CLASSES: list[Any] = [UKF, EKF, IMM, CTUKF, MixedIMM]
 
 
 def register(cls: type) -> type:
@@ -57,6 +61,8 @@ __all__ = [
     "UKF",
     "EKF",
     "IMM",
+    "CTUKF",
+    "MixedIMM",
     "DetectorFilter",
     "ReferenceFilter",
     "Vmapped",

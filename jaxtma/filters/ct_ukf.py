@@ -91,7 +91,8 @@ def augment(x, P, omega, omega_var):
     """A 6-state ``(x, P)`` augmented with ``omega`` of variance ``omega_var``, uncorrelated.
 
     Args:
-        x: ``(6,)`` state; P: ``(6, 6)`` covariance.
+        x: ``(6,)`` state.
+        P: ``(6, 6)`` covariance.
         omega: scalar turn rate (rad/s).
         omega_var: scalar variance of ``omega`` (rad^2/s^2).
 
@@ -108,7 +109,8 @@ def unscented_predict(x, P, dt, observer_displacement, Q, params):
     """Unscented prediction through the CT transition, centred on the central point.
 
     Args:
-        x: ``(7,)`` state; P: ``(7, 7)`` covariance.
+        x: ``(7,)`` state.
+        P: ``(7, 7)`` covariance.
         dt: scalar interval (s).
         observer_displacement: ``(3,)`` observer displacement over the interval.
         Q: ``(7, 7)`` process noise (already inflated), added after the transform.

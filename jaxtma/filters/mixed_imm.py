@@ -170,8 +170,13 @@ def _mixed_step(params: MixedIMMParams, config, state: _MixedState, inputs):
     R = scaffold.measurement_noise(params)
     tr = scaffold.begin_track(state.track, time, z, observer, R)
     placeholder = jnp.array(ct_ukf.PLACEHOLDER_STATE, dtype)
-    x_run = tuple(jnp.where(tr.running, x, placeholder[:n]) for x, n in zip(state.x, dims))
-    P_run = tuple(jnp.where(tr.running, P, jnp.eye(n, dtype=dtype)) for P, n in zip(state.P, dims))
+    x_run = tuple(
+        jnp.where(tr.running, x, placeholder[:n]) for x, n in zip(state.x, dims, strict=True)
+    )
+    P_run = tuple(
+        jnp.where(tr.running, P, jnp.eye(n, dtype=dtype))
+        for P, n in zip(state.P, dims, strict=True)
+    )
 
     transition = transition_matrix(rates_of(params, M), tr.dt)
     c, x0s, P0s = mix(state.mu, transition, x_run, P_run, params.omega_augment_std**2)
@@ -182,11 +187,11 @@ def _mixed_step(params: MixedIMMParams, config, state: _MixedState, inputs):
     for j, n in enumerate(dims):
         if n == _CT:
             Q = models.ct_process_noise(tr.dt, params.sigma_w_ct, params.sigma_omega)
-            preds.append(ct_ukf.unscented_predict(x0s[j], P0s[j], tr.dt, tr.displacement, Q, params))
-        else:
             preds.append(
-                scaffold.predict(x0s[j], P0s[j], tr.dt, tr.displacement, sigma_cv[j], one)
+                ct_ukf.unscented_predict(x0s[j], P0s[j], tr.dt, tr.displacement, Q, params)
             )
+        else:
+            preds.append(scaffold.predict(x0s[j], P0s[j], tr.dt, tr.displacement, sigma_cv[j], one))
     upds = [ukf.update(x, P, tr.safe_z, params) for x, P in preds]
     nu = jnp.stack([u[2] for u in upds])
     S = jnp.stack([u[3] for u in upds])
