@@ -29,7 +29,7 @@ no batch-last kernel.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +42,10 @@ from jaxtma.params import CTParams
 
 if TYPE_CHECKING:
     from jaxtma.scenario import Measurements
+
+# The UKF's update reads only the unscented-transform and measurement-noise leaves, which these
+# params containers share with FilterParams (its annotation names FilterParams alone).
+_update: Any = ukf.update
 
 __all__ = [
     "CTUKF",
@@ -163,7 +167,7 @@ def ct_step(config, params: CTParams, state: CTState, inputs):
     q_mult = detect.process_noise_multiplier(state.detector.gate, params.fudge)
     Q = models.ct_process_noise(tr.dt, params.sigma_w, params.sigma_omega) * q_mult
     x_pred, P_pred = unscented_predict(x_run, P_run, tr.dt, tr.displacement, Q, params)
-    x_upd, P_upd, nu, Pyy, repaired = ukf.update(x_pred, P_pred, tr.safe_z, params)
+    x_upd, P_upd, nu, Pyy, repaired = _update(x_pred, P_pred, tr.safe_z, params)
 
     x_init, P_init = augment(tr.x_init, tr.P_init, 0.0, params.omega_prior_std**2)
     x_new = jnp.where(tr.fused, x_upd, x_pred)
@@ -245,7 +249,7 @@ class CTUKF(scaffold.DetectorFilter):
         """The UKF's search keys (:attr:`DetectorFilter.search_names`) and the turn rate's."""
         return (*super().search_names, "sigma_omega_deg_s2", "omega_prior_std_deg_s")
 
-    def init(self, params, dtype) -> CTState:
+    def init(self, params, dtype):
         """The scan carry before the first sample (``params`` unused)."""
         del params
         return initial_ct_state(self, dtype)
@@ -267,4 +271,4 @@ class CTUKF(scaffold.DetectorFilter):
     @staticmethod
     def update(x, P, z, params):
         """The UKF's measurement update (:func:`jaxtma.filters.ukf.update`), in 7 states."""
-        return ukf.update(x, P, z, params)
+        return _update(x, P, z, params)

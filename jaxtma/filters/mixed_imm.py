@@ -42,7 +42,7 @@ vmapped reference.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -57,6 +57,10 @@ from jaxtma.params import MixedIMMParams
 
 if TYPE_CHECKING:
     from jaxtma.scenario import Measurements
+
+# The UKF's update reads only the unscented-transform and measurement-noise leaves, which these
+# params containers share with FilterParams (its annotation names FilterParams alone).
+_update: Any = ukf.update
 
 __all__ = [
     "MixedIMM",
@@ -192,7 +196,7 @@ def _mixed_step(params: MixedIMMParams, config, state: _MixedState, inputs):
             )
         else:
             preds.append(scaffold.predict(x0s[j], P0s[j], tr.dt, tr.displacement, sigma_cv[j], one))
-    upds = [ukf.update(x, P, tr.safe_z, params) for x, P in preds]
+    upds = [_update(x, P, tr.safe_z, params) for x, P in preds]
     nu = jnp.stack([u[2] for u in upds])
     S = jnp.stack([u[3] for u in upds])
     repaired = jnp.stack([u[4] for u in upds])
