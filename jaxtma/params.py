@@ -439,14 +439,20 @@ def _omega_fields() -> tuple[Field, ...]:
     )  # fmt: skip
 
 
-def _sigma_omega_field(default: float) -> Field:
-    return Field("sigma_omega", "sigma_omega_deg_s2", default, 0.0, 180.0, "deg/s^2",
-                 low_open=True, degrees=True, scale="log", search=(0.001, 3.0),
-                 help="white turn-acceleration std of the CT model")  # fmt: skip
+def _sigma_omega_field(key: str, default: float, help: str) -> Field:
+    return Field("sigma_omega", key, default, 0.0, 180.0, "deg/s^2", low_open=True,
+                 degrees=True, scale="log", search=(0.001, 3.0), help=help)  # fmt: skip
 
 
 #: Schema of :class:`CTParams`: the UKF's fields, in order, then the turn rate's.
-CT_SCHEMA = Schema(CTParams, (*UKF_SCHEMA.fields, _sigma_omega_field(0.1), *_omega_fields()))
+CT_SCHEMA = Schema(
+    CTParams,
+    (
+        *UKF_SCHEMA.fields,
+        _sigma_omega_field("sigma_omega_deg_s2", 0.1, "white turn-acceleration std of omega"),
+        *_omega_fields(),
+    ),
+)
 
 
 def _rate_field(name: str, default: float, search: tuple[float, float], what: str) -> Field:
@@ -462,7 +468,8 @@ MIXED_IMM_SCHEMA = Schema(
               scale="log", search=(0.005, 0.2), help="white-acceleration std, quiet CV model"),
         Field("sigma_w_ct", "sigma_w_ct", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
               scale="log", search=(0.005, 2.0), help="white-acceleration std, CT model"),
-        _sigma_omega_field(0.3),
+        _sigma_omega_field("sigma_omega_ct_deg_s2", 0.3,
+                           "white turn-acceleration std of omega, CT model"),
         Field("sigma_w_high", "sigma_w_high", DEFAULT_SIGMA_W * math.sqrt(10.0), 0.0, 1e3,
               "m/s^2", low_open=True, scale="log", search=(0.05, 20.0),
               help="white-acceleration std, high-noise CV model (modes = 3)"),

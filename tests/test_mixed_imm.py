@@ -197,3 +197,16 @@ def test_monte_carlo_engine_runs_the_turn_filters():
         assert res.filter == filt
         assert np.all(np.asarray(res.summary.nonfinite) == 0)
         assert np.all(np.isfinite(np.asarray(res.summary.position_rmse)))
+
+
+def test_search_axes_of_the_turn_filters():
+    """Both filters' search keys are valid axes of tune.search (log where they span decades)."""
+    from jaxtma import tune
+
+    for filt in (MixedIMM(), MixedIMM(modes=3), CTUKF()):
+        axes = {a.key: a for a in tune.search_axes(filt)}
+        assert set(axes) == set(filt.search_names)
+        key = "sigma_omega_deg_s2" if filt == CTUKF() else "sigma_omega_ct_deg_s2"
+        assert axes[key].log
+        assert all(a.low < a.high for a in axes.values())
+    assert "rate_ct_high" in {a.key for a in tune.search_axes(MixedIMM(modes=3))}
