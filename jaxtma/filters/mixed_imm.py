@@ -51,7 +51,7 @@ from jaxtma import detect, models
 from jaxtma import params as params_lib
 from jaxtma._checks import Option, Options
 from jaxtma.filters import ct_ukf, drivers, scaffold, ukf
-from jaxtma.filters.base import Estimates, StepInfo, validate_measurements, value_semantics
+from jaxtma.filters.base import validate_measurements, value_semantics
 from jaxtma.filters.imm import ModeInfo, transition_matrix
 from jaxtma.params import MixedIMMParams
 
@@ -391,7 +391,3 @@ class MixedIMM(MixedIMMConfig, drivers.ReferenceFilter):
     def run_with_modes(self, params: MixedIMMParams, measurements: Measurements):
         """``run`` with the :class:`ModeInfo` and :class:`MixedTurnInfo` diagnostics."""
         return run_mixed(params, measurements, self)
-
-
-# Estimates and StepInfo are what run returns; re-exported for the docs.
-_ = (Estimates, StepInfo)
