@@ -188,6 +188,7 @@ def test_validation():
         MixedIMM().run(MixedIMM().default_params(), meas, jnp.zeros(20))
 
 
+@pytest.mark.slow
 def test_monte_carlo_engine_runs_the_turn_filters():
     for filt in (MixedIMM(), CTUKF()):
         res = montecarlo.run(
