@@ -18,26 +18,39 @@ no file or a complete one; a file that is truncated or corrupt all the same (a f
 copy gone wrong) fails its checksum, is deleted and reported as missing (:meth:`load` returns
 ``None``), so its work is recomputed and never used.
 
-Nothing here knows about the Monte Carlo engine: a tuning study can keep one block per stage
-(``Checkpoint.save("stage-global-ukf", {...})``) in the same way.
+Nothing here knows about the Monte Carlo engine. A **stage record** (:meth:`Checkpoint.stage`,
+:meth:`Checkpoint.save_record`, :meth:`Checkpoint.load_record`) keeps a whole structured result
+in one block file, as the tuning study does per stage: nested ``NamedTuple`` values of jaxtma
+(filters, params, metrics), dicts, lists, tuples, numbers, strings, ``None`` and arrays. The
+structure is stored as JSON (floats by their shortest round-trip ``repr``, so exactly) beside
+the arrays, with the same checksum and atomic write as any block; nothing is pickled, and only
+``NamedTuple`` classes of ``jaxtma`` modules are rebuilt. Arrays come back as numpy arrays
+(a jax array as a numpy array of the same dtype and bits), numpy scalars as numpy scalars.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib
 import io
 import json
 import os
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-__all__ = ["FORMAT", "ManifestMismatch", "Checkpoint", "manifest_hash"]
+__all__ = ["FORMAT", "MISSING", "ManifestMismatch", "Checkpoint", "manifest_hash"]
 
 #: Version of the checkpoint layout (part of every manifest).
 FORMAT = 1
 _MAGIC = b"JAXTMA-BLOCK"
+
+
+#: What :meth:`Checkpoint.load_record` returns for a record that is missing or corrupt.
+MISSING: Any = type("Missing", (), {"__repr__": lambda self: "MISSING"})()
+_RECORD = "__record__"
 
 
 class ManifestMismatch(ValueError):
@@ -56,6 +69,67 @@ def manifest_hash(fields: dict) -> str:
 def _short(value, limit: int = 80) -> str:
     text = json.dumps(value, sort_keys=True)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _encode(value, arrays: list):
+    """JSON-able form of ``value``; arrays are appended to ``arrays`` and stored by index."""
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        return {"$f": repr(value)}  # exact, and inf/nan without JSON's non-standard tokens
+    if isinstance(value, np.generic):
+        arrays.append(np.asarray(value))
+        return {"$s": len(arrays) - 1}
+    if isinstance(value, tuple) and hasattr(type(value), "_fields"):
+        cls = type(value)
+        if not cls.__module__.startswith("jaxtma"):
+            raise TypeError(f"cannot record {cls.__module__}.{cls.__qualname__}: not of jaxtma")
+        return {"$nt": f"{cls.__module__}:{cls.__qualname__}",
+                "v": [_encode(v, arrays) for v in value]}  # fmt: skip
+    if isinstance(value, tuple):
+        return {"$t": [_encode(v, arrays) for v in value]}
+    if isinstance(value, list):
+        return [_encode(v, arrays) for v in value]
+    if isinstance(value, dict):
+        return {"$d": [[_encode(k, arrays), _encode(v, arrays)] for k, v in value.items()]}
+    if hasattr(value, "__array__") and hasattr(value, "dtype"):  # numpy or jax arrays
+        arr = np.asarray(value)
+        if arr.dtype == object:
+            raise TypeError("cannot record an object array")
+        arrays.append(arr)
+        return {"$a": len(arrays) - 1}
+    raise TypeError(f"cannot record a value of type {type(value).__name__}")
+
+
+def _class(path: str):
+    module, _, qualname = path.partition(":")
+    if not module.startswith("jaxtma"):
+        raise ValueError(f"record names a class outside jaxtma: {path}")
+    obj: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    if not (isinstance(obj, type) and issubclass(obj, tuple) and hasattr(obj, "_fields")):
+        raise ValueError(f"record names {path}, not a NamedTuple")
+    return obj
+
+
+def _decode(data, arrays: dict):
+    if isinstance(data, list):
+        return [_decode(v, arrays) for v in data]
+    if not isinstance(data, dict):
+        return data
+    if "$f" in data:
+        return float(data["$f"])
+    if "$s" in data:
+        return arrays[f"a{data['$s']}"][()]
+    if "$a" in data:
+        return arrays[f"a{data['$a']}"]
+    if "$t" in data:
+        return tuple(_decode(v, arrays) for v in data["$t"])
+    if "$d" in data:
+        return {_decode(k, arrays): _decode(v, arrays) for k, v in data["$d"]}
+    cls = _class(data["$nt"])
+    return cls(*(_decode(v, arrays) for v in data["v"]))
 
 
 def _atomic_bytes(path: Path, data: bytes) -> None:
@@ -98,7 +172,10 @@ class Checkpoint:
         self.flag = flag
         #: Names of the blocks found corrupt (and deleted) by :meth:`load`.
         self.corrupt: list[str] = []
-        self.fields = {"kind": kind, "format": FORMAT, **fields}
+        #: Stage records read back by :meth:`stage` (the rest were computed).
+        self.restored: list[str] = []
+        # As stored: JSON-normalised (tuples are lists), so a resume compares like with like.
+        self.fields = json.loads(_canonical({"kind": kind, "format": FORMAT, **fields}))
         self.hash = manifest_hash(self.fields)
         label = f"{flag} {folder}"
         if self.folder.exists() and not self.folder.is_dir():
@@ -185,3 +262,51 @@ class Checkpoint:
     def names(self) -> list[str]:
         """Names of the block files present (not yet verified), sorted."""
         return sorted(p.name[:-4] for p in self.folder.glob("*.blk"))
+
+    # ----------------------------------------------------------------------------------------
+    # Stage records: a whole structured result per block file
+
+    def save_record(self, name: str, value) -> None:
+        """Write ``value`` (see the module docstring for what it may hold) as block ``name``.
+
+        Raises:
+            TypeError: ``value`` holds something a record cannot (an object not of jaxtma,
+                a set, ...), before anything is written.
+        """
+        arrays: list = []
+        tree = json.dumps(_encode(value, arrays), separators=(",", ":"), allow_nan=False)
+        blob = {_RECORD: np.frombuffer(tree.encode(), np.uint8)}
+        blob.update({f"a{i}": a for i, a in enumerate(arrays)})
+        self.save(name, blob)
+
+    def load_record(self, name: str):
+        """The value stored by :meth:`save_record` as ``name``, or :data:`MISSING`.
+
+        A missing, corrupt or unreadable record is :data:`MISSING` (a corrupt file is deleted
+        and counted in :attr:`corrupt`, as by :meth:`load`).
+        """
+        data = self.load(name)
+        if data is None:
+            return MISSING
+        try:
+            tree = json.loads(data.pop(_RECORD).tobytes().decode())
+            return _decode(tree, data)
+        except (KeyError, ValueError, TypeError, AttributeError, ImportError) as err:
+            # Checksummed, so written like this: a record of another code version. Redo it.
+            self.corrupt.append(f"{name} ({type(err).__name__})")
+            self.path(name).unlink(missing_ok=True)
+            return MISSING
+
+    def stage(self, name: str, compute):
+        """``compute()``'s result, read from record ``name`` when a finished one is there.
+
+        Otherwise ``compute()`` runs and its result is saved as ``name`` (atomically) before it
+        is returned, so an interruption loses at most the stage that was running.
+        """
+        value = self.load_record(name)
+        if value is not MISSING:
+            self.restored.append(name)
+            return value
+        value = compute()
+        self.save_record(name, value)
+        return value

@@ -909,6 +909,7 @@ def search(
     seed: int = 0,
     progress: bool = True,
     on_stage=None,
+    records=None,
 ) -> SearchResult:
     """Find the best settings of several filter structures.
 
@@ -951,6 +952,12 @@ def search(
         on_stage: ``None`` or a callable ``on_stage(stage)`` called as each stage starts
             (``"global"``, ``"refine"``, ``"selection"``) and with ``"done"`` at the end (a
             progress display's hook).
+        records: ``None`` or a callable ``records(name, compute)`` that returns
+            ``compute()``, or the stored result of an earlier run's (a checkpoint:
+            :meth:`jaxtma.checkpoint.Checkpoint.stage`). Each structure's global bank
+            (``"global-<i>"``, and the reference's ``"global-reference"``), each structure's
+            refinement (``"refine-<i>"``) and the selection (``"selection"``) is one such
+            unit; their keys are fixed salts of ``key``, so a skipped unit changes nothing else.
 
     Returns:
         :class:`SearchResult`. ``grid_equivalent``: a plain grid over the same ranges that
@@ -979,43 +986,56 @@ def search(
     seconds = {}
 
     stage = on_stage or (lambda name: None)
+    unit = records or (lambda name, compute: compute())
     # ---- global stage
     stage("global")
     t0 = time.perf_counter()
     gkey = jax.random.fold_in(key, GLOBAL_SALT)
-    ref_run = montecarlo.run(gkey, family, reference[0].with_gate("hard"), reference[1],
-                             num_samples, global_runs, block_size=min(global_runs, selection_runs),
-                             progress=False)  # fmt: skip
-    ref_global = stats.member_metrics(ref_run, 0)
-    landscape, starts_by_structure = [], []
-    for s_i, filt in enumerate(structures):
+
+    def global_reference():
+        ref_run = montecarlo.run(gkey, family, reference[0].with_gate("hard"), reference[1],
+                                 num_samples, global_runs,
+                                 block_size=min(global_runs, selection_runs),
+                                 progress=False)  # fmt: skip
+        return stats.member_metrics(ref_run, 0)
+
+    ref_global = unit("global-reference", global_reference)
+
+    def global_bank(s_i, filt):
         axes = search_axes(filt, ranges=ranges)
         pts = sobol_points(axes, points, seed + s_i)
         members = [{a.key: float(v) for a, v in zip(axes, row, strict=True)} for row in pts]
         bank = P.make_bank(filt, members)
         res = montecarlo.run(gkey, family, filt.with_gate("hard"), bank, num_samples,
                              global_runs, progress=progress)  # fmt: skip
-        cost["global"] += float(len(members) * global_runs * num_samples)
         mets = stats.bank_metrics(res)
         obj = np.array([objective(m, ref_global, constraints) for m in mets])
-        landscape.append(
-            {"filter": filt, "axes": axes, "points": pts, "metrics": mets, "objective": obj}
-        )
         order = np.argsort(obj)[:top]
-        starts_by_structure.append([P.member(bank, int(i)) for i in order])
+        cell = {"filter": filt, "axes": axes, "points": pts, "metrics": mets, "objective": obj}
+        starts = [P.member(bank, int(i)) for i in order]
+        return cell, starts, float(len(members) * global_runs * num_samples)
+
+    landscape, starts_by_structure = [], []
+    for s_i, filt in enumerate(structures):
+        cell, starts, spent = unit(
+            f"global-{s_i}", lambda s_i=s_i, filt=filt: global_bank(s_i, filt)
+        )
+        cost["global"] += spent
+        landscape.append(cell)
+        starts_by_structure.append(starts)
     seconds["global"] = time.perf_counter() - t0
 
     # ---- local stage
     stage("refine")
     t0 = time.perf_counter()
     refinements, finalists = [], []
-    for filt, starts in zip(structures, starts_by_structure, strict=True):
+    for s_i, (filt, starts) in enumerate(zip(structures, starts_by_structure, strict=True)):
         names = tuple(filt.search_names)
-        results = multistart(
+        results = unit(f"refine-{s_i}", lambda filt=filt, starts=starts, names=names: multistart(
             filt.differentiable, family, starts, names=names, num_samples=num_samples,
             runs=refine_runs, steps=steps, key=jax.random.fold_in(key, REFINE_SALT),
             settings=settings, progress=progress,
-        )  # fmt: skip
+        ))  # fmt: skip
         refinements += results
         cost["refine"] += sum(r.trajectory_steps for r in results)
         finalists += [(filt, p, "global") for p in starts]
@@ -1027,21 +1047,28 @@ def search(
     t0 = time.perf_counter()
     skey = jax.random.fold_in(key, SELECTION_SALT)
     block = min(global_runs, selection_runs)  # the reference's global compilation serves
-    ref_sel = stats.member_metrics(
-        montecarlo.run(skey, family, reference[0].with_gate("hard"), reference[1], num_samples,
-                       selection_runs, block_size=block, progress=False), 0,
-    )  # fmt: skip
-    groups: dict = {}
-    for i, (filt, _, _) in enumerate(finalists):
-        groups.setdefault(filt, []).append(i)
-    metrics: dict = {}
-    for filt, idx in groups.items():
-        bank = P.stack([finalists[i][1] for i in idx])
-        res = montecarlo.run(skey, family, filt.with_gate("hard"), bank, num_samples,
-                             selection_runs, block_size=block, progress=progress)  # fmt: skip
-        cost["selection"] += float(len(idx) * selection_runs * num_samples)
-        for f, i in enumerate(idx):
-            metrics[i] = stats.member_metrics(res, f)
+
+    def selection():
+        ref_sel = stats.member_metrics(
+            montecarlo.run(skey, family, reference[0].with_gate("hard"), reference[1],
+                           num_samples, selection_runs, block_size=block, progress=False), 0,
+        )  # fmt: skip
+        groups: dict = {}
+        for i, (filt, _, _) in enumerate(finalists):
+            groups.setdefault(filt, []).append(i)
+        metrics: dict = {}
+        spent = 0.0
+        for filt, idx in groups.items():
+            bank = P.stack([finalists[i][1] for i in idx])
+            res = montecarlo.run(skey, family, filt.with_gate("hard"), bank, num_samples,
+                                 selection_runs, block_size=block, progress=progress)  # fmt: skip
+            spent += float(len(idx) * selection_runs * num_samples)
+            for f, i in enumerate(idx):
+                metrics[i] = stats.member_metrics(res, f)
+        return ref_sel, metrics, spent
+
+    ref_sel, metrics, spent = unit("selection", selection)
+    cost["selection"] += spent
     candidates = sorted(
         (
             Candidate(filt, p, stage, metrics[i], objective(metrics[i], ref_sel, constraints))

@@ -34,14 +34,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 import warnings
 from pathlib import Path
 
 from jaxtma import _limits
 from jaxtma._checks import short as _short
-from jaxtma.cli import options
+from jaxtma.cli import options, stop
 from jaxtma.cli.families import add_family_argument, family_from_args
 
 
@@ -259,20 +258,6 @@ def _validate(args) -> None:
         raise ValueError("--bank and --bank-file are exclusive: give one")
 
 
-class _Stopped(BaseException):
-    """Raised in the main thread by SIGINT/SIGTERM (a BaseException: nothing catches it)."""
-
-    def __init__(self, signum: int):
-        super().__init__(signum)
-        self.signum = signum
-
-
-def _on_signal(signum, frame):
-    for s in (signal.SIGINT, signal.SIGTERM):  # the first signal wins; the rest are ignored
-        signal.signal(s, signal.SIG_IGN)
-    raise _Stopped(signum)
-
-
 def main(args) -> int:
     """Run ``jaxtma mc`` on the parsed ``args``; returns the exit code.
 
@@ -289,31 +274,7 @@ def main(args) -> int:
     except (ValueError, OSError) as err:
         print(f"jaxtma mc: error: {err}", file=sys.stderr)
         return 2
-    try:
-        previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    except ValueError:  # not the main thread: no handlers, the default behaviour
-        previous = {}
-    try:
-        return _main(args)
-    except _Stopped as stop:
-        name = signal.Signals(stop.signum).name
-        if args.checkpoint is not None:
-            kept = len(list(Path(args.checkpoint).glob("*.blk")))
-            print(
-                f"jaxtma mc: stopped by {name}; {kept} finished block(s) are kept in "
-                f"{args.checkpoint}; continue with the same command and --resume",
-                file=sys.stderr,
-            )
-        else:
-            print(
-                f"jaxtma mc: stopped by {name}; nothing was written (with --checkpoint DIR the "
-                "finished blocks would have been kept for --resume)",
-                file=sys.stderr,
-            )
-        return 128 + stop.signum
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    return stop.run_stoppable("mc", lambda: _main(args), args.checkpoint, "block")
 
 
 def _main(args) -> int:

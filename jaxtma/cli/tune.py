@@ -26,6 +26,14 @@ presets); ``--budget`` scales them to wall minutes or trajectory-steps. ``--filt
 (default) searches every kind. The preset (``--preset-out``) and the params file record what
 they were tuned on (``tuned_on``: the family's spec and TOML text, the seed, jaxtma's version,
 the study's size, the held-out figures); ``--params FILE`` loads them in every command.
+
+Long studies: ``--checkpoint DIR`` keeps every finished stage in ``DIR`` (per kind the global
+bank of each structure, each refinement, the selection; the clairvoyant bound, the held-out
+evaluation, each generalisation family), atomically with a checksum, under a manifest of
+everything that determines the study; ``--resume`` skips the finished stages and gives the
+same winner, tables and JSON (apart from timing fields). SIGINT (Ctrl-C) and SIGTERM stop the
+study cleanly: exit 130 or 143, no traceback, nothing partial written, a line saying how to
+resume (or that ``--checkpoint`` would have kept the work).
 """
 
 from __future__ import annotations
@@ -106,6 +114,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="the full study (JSON; replaced atomically)",
     )
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        metavar="DIR",
+        help="keep every finished stage in this folder (created if missing), so that an "
+        "interrupted study can be continued with --resume",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the study in --checkpoint DIR, skipping its finished stages (the "
+        "manifest must match this command; corrupt stage files are recomputed)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -123,7 +144,17 @@ def _ratio(text: str, flag: str) -> float | None:
 
 
 def main(args) -> int:
-    """Run ``jaxtma tune`` on the parsed ``args``; returns the exit code (0, or 2: bad input)."""
+    """Run ``jaxtma tune`` on the parsed ``args``; returns the exit code.
+
+    0 on success, 2 on bad input (nothing written), ``128 + signum`` (130, 143) when SIGINT or
+    SIGTERM stops the study (:mod:`jaxtma.cli.stop`).
+    """
+    from jaxtma.cli import stop
+
+    return stop.run_stoppable("tune", lambda: _main(args), args.checkpoint, "stage")
+
+
+def _main(args) -> int:
     from jaxtma._checks import check_int
     from jaxtma._limits import MAX_SAMPLES
 
@@ -132,6 +163,12 @@ def main(args) -> int:
             check_int("--samples", args.samples, 320, MAX_SAMPLES)
         if args.eval_runs is not None:
             check_int("--eval-runs", args.eval_runs, 2, 10**7)
+        if args.resume and args.checkpoint is None:
+            raise ValueError(
+                "--resume needs --checkpoint DIR (the folder of the study to continue)"
+            )
+        if args.checkpoint is not None:
+            options.check_output_folder(args.checkpoint, "--checkpoint")
         from jaxtma import tune
         from jaxtma.experiments import tuning_study
 
@@ -167,6 +204,18 @@ def main(args) -> int:
             overrides = tuning_study.budget_size(budget, kinds, num_samples, args.study, n_other)
         if args.eval_runs is not None:
             overrides["eval_runs"] = args.eval_runs
+        size = {**tuning_study.PROFILES[args.study], **overrides}
+        constraints = tune.Constraints(nees_outlier_ratio=outlier_ratio,
+                                       nees_peak_ratio=peak_ratio)  # fmt: skip
+        ckpt = None
+        if args.checkpoint is not None:
+            fields = tuning_study.study_manifest(
+                kinds, family=family, family_name=args.family, profile=args.study, size=size,
+                seed=args.seed, num_samples=num_samples, constraints=constraints,
+                generalise=None if args.generalise is None else [repr(f) for f in others.values()],
+            )  # fmt: skip
+            ckpt = tuning_study.open_checkpoint(args.checkpoint, fields, resume=args.resume,
+                                                flag="--checkpoint")  # fmt: skip
     except (ValueError, OSError) as err:
         print(f"jaxtma tune: error: {err}", file=sys.stderr)
         return 2
@@ -174,7 +223,6 @@ def main(args) -> int:
     from jaxtma import io
     from jaxtma import params as params_lib
 
-    size = {**tuning_study.PROFILES[args.study], **overrides}
     plan = tuning_study.study_plan(kinds, size, num_samples, args.study, n_other)
     display = tuning_study.StageProgress(plan, enabled=not args.quiet)
     if not args.quiet:
@@ -183,7 +231,6 @@ def main(args) -> int:
             f"steps, ~{sum(st.seconds for st in plan) / 60:.1f} min estimated; sizes {size}",
             file=sys.stderr,
         )
-    constraints = tune.Constraints(nees_outlier_ratio=outlier_ratio, nees_peak_ratio=peak_ratio)
     study = tuning_study.search_study(
         kinds,
         family=family,
@@ -194,6 +241,7 @@ def main(args) -> int:
         constraints=constraints,
         progress=not args.quiet,
         display=display,
+        checkpoint=ckpt,
         **overrides,
     )  # fmt: skip
     display.finish()
@@ -263,7 +311,7 @@ def main(args) -> int:
         display.start("generalisation")
         gen = tuning_study.generalisation(
             {winner_label: study.winners["preset"]}, families_=others or None, num_runs=runs,
-            num_samples=num_samples, seed=args.seed, progress=not args.quiet,
+            num_samples=num_samples, seed=args.seed, progress=not args.quiet, checkpoint=ckpt,
         )  # fmt: skip
         display.finish()
         study.report["generalisation"] = gen
@@ -273,6 +321,14 @@ def main(args) -> int:
     if args.json:
         io.atomic_write_text(args.json, json.dumps(io.to_jsonable(study.report), indent=2) + "\n")
         written.append(f"study       {args.json}")
+    if ckpt is not None:  # on stderr: stdout is the same for a fresh and a resumed study
+        total = len(ckpt.names())
+        print(
+            f"jaxtma tune: checkpoint {args.checkpoint}: {len(ckpt.restored)} stage(s) resumed, "
+            f"{total - len(ckpt.restored)} computed, {len(ckpt.corrupt)} corrupt stage file(s) "
+            "recomputed",
+            file=sys.stderr,
+        )
     print("\nwrote:")
     for line in written:
         print(f"  {line}")

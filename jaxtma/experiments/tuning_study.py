@@ -18,6 +18,16 @@ trajectories the tuning never saw.
   the same runs.
 * **Compute**: trajectory-steps of filtering spent to find a setting (gradients at their
   measured cost in forward passes; the clairvoyant's own grid on the evaluation runs).
+* **Checkpoints** (``search_study(..., checkpoint=DIR)``, :func:`open_checkpoint`): every
+  finished unit of the study is a stage record in ``DIR`` (:mod:`jaxtma.checkpoint`: atomic,
+  checksummed, under a manifest of everything that determines the study): per searched kind
+  the reference's and each structure's global bank, each structure's refinement and the
+  selection, then the clairvoyant bound, the held-out evaluation and each generalisation
+  family. A resumed study reads the finished units instead of running them; every unit draws
+  from its own fixed ``fold_in`` salt of the study's key, so skipping one changes no other
+  unit's keys, and the winner, the tables and the report are those of an uninterrupted run
+  (apart from the timing fields, and the measured gradient cost, ``compute``, a unit keeps
+  from the run that computed it).
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ import numpy as np
 
 from jaxtma import families, montecarlo, stats, tune
 from jaxtma import params as params_lib
+from jaxtma.checkpoint import Checkpoint
 from jaxtma.filters import EKF, IMM, UKF
 
 __all__ = [
@@ -55,6 +66,8 @@ __all__ = [
     "StageProgress",
     "preset_record",
     "SearchStudy",
+    "study_manifest",
+    "open_checkpoint",
     "search_study",
     "generalisation",
     "preset_dict",
@@ -665,6 +678,62 @@ def _best_of(result, predicate):
     return None
 
 
+def study_manifest(kinds, *, family, family_name: str, profile: str, size: dict, seed: int,
+                   num_samples: int, constraints: tune.Constraints, **extra) -> dict:  # fmt: skip
+    """What a study's results depend on, as JSON values (its checkpoint's manifest).
+
+    Args:
+        kinds: filter kinds searched.
+        family: the scenario family (recorded by its ``repr``: a spec's every value).
+        family_name: how the report names it.
+        profile: a key of :data:`PROFILES`.
+        size: the sizes (the profile's entries with their overrides).
+        seed: the study's seed.
+        num_samples: run length ``T``.
+        constraints: :class:`jaxtma.tune.Constraints` of the searches.
+        **extra: more JSON values the caller's results depend on (the CLI's generalisation
+            families).
+    """
+    import jaxtma
+
+    return {
+        "engine": "tuning_study.search_study",
+        "kinds": list(kinds),
+        "family": repr(family),
+        "family_name": family_name,
+        "profile": profile,
+        "size": {k: list(v) if isinstance(v, tuple) else v for k, v in size.items()},
+        "seed": int(seed),
+        "num_samples": int(num_samples),
+        "constraints": dict(constraints._asdict()),
+        # The dtype the study computes in: library code follows jax's default float.
+        "dtype": jax.numpy.asarray(1.0).dtype.name,
+        "version": jaxtma.__version__,
+        "jax": jax.__version__,
+        **extra,
+    }
+
+
+def open_checkpoint(folder, fields: dict, *, resume: bool = False,
+                    flag: str = "checkpoint") -> Checkpoint:  # fmt: skip
+    """The study checkpoint in ``folder`` for :func:`study_manifest`'s ``fields``.
+
+    Raises:
+        jaxtma.checkpoint.ManifestMismatch: ``resume`` and the folder holds another study
+            (the fields that differ named).
+        ValueError: the folder holds a checkpoint and ``resume`` is false, or is a file.
+        OSError: the folder cannot be created.
+    """
+    return Checkpoint(folder, "tune", fields, resume=resume, flag=flag)
+
+
+def _units(ckpt: Checkpoint | None, prefix: str):
+    """``records(name, compute)`` over ``ckpt``'s stage records named ``prefix-name``."""
+    if ckpt is None:
+        return lambda name, compute: compute()
+    return lambda name, compute: ckpt.stage(f"{prefix}-{name}", compute)
+
+
 def search_study(
     kinds=("ukf", "imm", "ekf"),
     *,
@@ -676,6 +745,8 @@ def search_study(
     family_name: str = "mixed",
     progress: bool = True,
     display: StageProgress | None = None,
+    checkpoint=None,
+    resume: bool = False,
     **overrides,
 ) -> SearchStudy:
     """Search every filter kind, then evaluate the winners on held-out runs.
@@ -703,18 +774,31 @@ def search_study(
         progress: progress bars (tqdm) on stderr.
         display: a :class:`StageProgress` over :func:`study_plan` (the stage lines; the
             caller finishes it, so that later stages can follow).
+        checkpoint: ``None``, a folder, or a :class:`jaxtma.checkpoint.Checkpoint` (from
+            :func:`open_checkpoint`, for a caller whose manifest holds more): every finished
+            unit is kept there (module docstring, "Checkpoints").
+        resume: continue the checkpoint in the ``checkpoint`` folder: finished units are read,
+            not run. Without it a folder that holds a checkpoint is refused.
         **overrides: entries of the profile's sizes to replace (``points``, ``eval_runs``...).
 
     Returns:
         :class:`SearchStudy`.
 
     Raises:
-        ValueError: if ``profile`` is not a key of :data:`PROFILES`.
+        ValueError: if ``profile`` is not a key of :data:`PROFILES`; for a checkpoint folder
+            that holds another study (:class:`jaxtma.checkpoint.ManifestMismatch`, naming the
+            fields that differ) or holds one and ``resume`` is false.
     """
     if profile not in PROFILES:
         raise ValueError(f"profile = {profile!r}: allowed {', '.join(PROFILES)}")
     size = {**PROFILES[profile], **overrides}
     family = families.mixed(0.5, num_samples) if family is None else family
+    ckpt = checkpoint
+    if checkpoint is not None and not isinstance(checkpoint, Checkpoint):
+        fields = study_manifest(kinds, family=family, family_name=family_name, profile=profile,
+                                size=size, seed=seed, num_samples=num_samples,
+                                constraints=constraints)  # fmt: skip
+        ckpt = open_checkpoint(checkpoint, fields, resume=resume)
     key = jax.random.PRNGKey(seed)
     held_out = jax.random.fold_in(key, HELD_OUT_SALT)
     t0 = time.perf_counter()
@@ -732,6 +816,7 @@ def search_study(
             top=size["top"], steps=size["steps"], refine_runs=size["refine_runs"],
             selection_runs=size["selection_runs"], reference=reference,
             constraints=constraints, seed=seed, progress=progress, on_stage=hook(kind),
+            records=_units(ckpt, f"search-{kind}"),
         )  # fmt: skip
         searches[kind] = res
         winners[kind] = (res.best.filter, res.best.params)
@@ -746,10 +831,11 @@ def search_study(
     # The preset is one of the kinds' winners: the compute of the search that found it.
     compute["preset"] = next(compute[k] for k in kinds if searches[k].best is overall)
     shown.start("clairvoyant bound")
-    (bound_f, bound_p), bound_table, bound_steps = clairvoyant_bound(
+    units = _units(ckpt, "study")
+    (bound_f, bound_p), bound_table, bound_steps = units("clairvoyant", lambda: clairvoyant_bound(
         held_out, family, num_runs=size["bound_runs"], num_samples=num_samples,
         margins=size["margins"], progress=progress,
-    )  # fmt: skip
+    ))  # fmt: skip
     imm = IMM()
     labelled: dict[str, Any] = {"default": reference}
     base_compute = {"default": 0.0}
@@ -765,8 +851,17 @@ def search_study(
     aliases = duplicate_labels(labelled)
     unique = {k: v for k, v in labelled.items() if k not in aliases}
     shown.start("held-out evaluation")
-    ev = evaluate(held_out, family, unique, num_runs=size["eval_runs"],
-                  num_samples=num_samples, progress=progress)  # fmt: skip
+    ev = units(
+        "evaluation",
+        lambda: evaluate(
+            held_out,
+            family,
+            unique,
+            num_runs=size["eval_runs"],
+            num_samples=num_samples,
+            progress=progress,
+        ),
+    )
     ev = {k: ev[aliases.get(k, k)] for k in labelled}
     seconds = time.perf_counter() - t0
 
@@ -838,8 +933,8 @@ def default_generalisation_families(num_samples: int = 600) -> dict:
 
 
 def generalisation(presets: dict, *, families_: dict | None = None, num_runs: int = 1000,
-                   num_samples: int = 600, seed: int = 0,
-                   progress: bool = True) -> dict:  # fmt: skip
+                   num_samples: int = 600, seed: int = 0, progress: bool = True,
+                   checkpoint: Checkpoint | None = None) -> dict:  # fmt: skip
     """Each preset against the paper's defaults on other engagement families.
 
     Args:
@@ -852,6 +947,9 @@ def generalisation(presets: dict, *, families_: dict | None = None, num_runs: in
         seed: the study's seed (the held-out key is ``fold_in(PRNGKey(seed), HELD_OUT_SALT)``,
             as in :func:`search_study`).
         progress: progress bars (tqdm) on stderr.
+        checkpoint: a study's :class:`jaxtma.checkpoint.Checkpoint` (:func:`open_checkpoint`,
+            its manifest naming the presets and families): each family's rows are a stage
+            record (``generalisation-<i>``), read back when finished.
 
     Returns:
         ``{family: {label: {mean, mean_se, median, fraction_converged, nonfinite, relative,
@@ -861,30 +959,37 @@ def generalisation(presets: dict, *, families_: dict | None = None, num_runs: in
     fams = default_generalisation_families(num_samples) if families_ is None else families_
     held_out = jax.random.fold_in(jax.random.PRNGKey(seed), HELD_OUT_SALT)
     labelled = {"default": (UKF(), UKF().default_params()), **presets}
+    units = _units(checkpoint, "generalisation")
     out: dict = {}
-    for name, fam in fams.items():
-        T = int(getattr(fam, "samples", num_samples) or num_samples)
-        ev = evaluate(held_out, fam, labelled, num_runs=num_runs, num_samples=T,
-                      progress=progress)  # fmt: skip
-        out[name] = {}
-        for label, r in ev.items():
-            c = compare(ev, label, "default") if label != "default" else None
-            m = r["metrics"]
-            out[name][label] = {
-                "mean": r["all"]["mean"],
-                "mean_se": r["all"]["mean_se"],
-                "median": r["all"]["median"],
-                "fraction_converged": r["all"]["fraction_converged"],
-                "nonfinite": r["nonfinite"],
-                "relative": c["relative"] if c else 0.0,
-                "relative_se": c["relative_se"] if c else 0.0,
-                "straight_p90": r["straight"].get("p90"),
-                "false_alarm_rate": m.false_alarm_rate,
-                "nees_outlier_fraction": m.nees_outlier_fraction,
-                "anees_straight": m.anees_straight,
-                "nees_peak_p99": m.nees_peak_p99,
-            }
+    for i, (name, fam) in enumerate(fams.items()):
+        out[name] = units(str(i), lambda fam=fam: _generalisation_rows(
+            held_out, fam, labelled, num_runs, int(getattr(fam, "samples", num_samples)
+                                                   or num_samples), progress))  # fmt: skip
     return out
+
+
+def _generalisation_rows(held_out, fam, labelled, num_runs, T, progress) -> dict:
+    """:func:`generalisation`'s rows of one family."""
+    ev = evaluate(held_out, fam, labelled, num_runs=num_runs, num_samples=T, progress=progress)
+    rows = {}
+    for label, r in ev.items():
+        c = compare(ev, label, "default") if label != "default" else None
+        m = r["metrics"]
+        rows[label] = {
+            "mean": r["all"]["mean"],
+            "mean_se": r["all"]["mean_se"],
+            "median": r["all"]["median"],
+            "fraction_converged": r["all"]["fraction_converged"],
+            "nonfinite": r["nonfinite"],
+            "relative": c["relative"] if c else 0.0,
+            "relative_se": c["relative_se"] if c else 0.0,
+            "straight_p90": r["straight"].get("p90"),
+            "false_alarm_rate": m.false_alarm_rate,
+            "nees_outlier_fraction": m.nees_outlier_fraction,
+            "anees_straight": m.anees_straight,
+            "nees_peak_p99": m.nees_peak_p99,
+        }
+    return rows
 
 
 def format_generalisation(gen: dict, runs: int) -> str:
