@@ -22,7 +22,7 @@ Nothing here knows about the Monte Carlo engine. A **stage record** (:meth:`Chec
 :meth:`Checkpoint.save_record`, :meth:`Checkpoint.load_record`) keeps a whole structured result
 in one block file, as the tuning study does per stage: nested ``NamedTuple`` values of jaxtma
 (filters, params, metrics), dicts, lists, tuples, numbers, strings, ``None`` and arrays. The
-structure is stored as JSON (floats by their shortest round-trip ``repr``, so exactly) beside
+structure is stored as JSON (floats by their 8 bytes, so exactly, NaNs included) beside
 the arrays, with the same checksum and atomic write as any block; nothing is pickled, and only
 ``NamedTuple`` classes of ``jaxtma`` modules are rebuilt. Arrays come back as numpy arrays
 (a jax array as a numpy array of the same dtype and bits), numpy scalars as numpy scalars.
@@ -35,6 +35,7 @@ import importlib
 import io
 import json
 import os
+import struct
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -71,15 +72,30 @@ def _short(value, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+def _differences(stored: dict, now: dict, prefix: str = "") -> list[str]:
+    """``key: checkpoint A, now B`` per field that differs (in a dict: ``field: key: ...``)."""
+    out = []
+    for k in sorted(set(stored) | set(now)):
+        a, b = stored.get(k), now.get(k)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{k}: ")
+        else:
+            out.append(f"{prefix}{k}: checkpoint {_short(a)}, now {_short(b)}")
+    return out
+
+
 def _encode(value, arrays: list):
     """JSON-able form of ``value``; arrays are appended to ``arrays`` and stored by index."""
+    if isinstance(value, np.generic):  # before float: np.float64 is a float
+        arrays.append(np.asarray(value))
+        return {"$s": len(arrays) - 1}
     if value is None or isinstance(value, (bool, int, str)):
         return value
     if isinstance(value, float):
-        return {"$f": repr(value)}  # exact, and inf/nan without JSON's non-standard tokens
-    if isinstance(value, np.generic):
-        arrays.append(np.asarray(value))
-        return {"$s": len(arrays) - 1}
+        # The 8 bytes: exact for every value (a NaN's sign and payload too), no JSON NaN token.
+        return {"$f": struct.pack("<d", value).hex()}
     if isinstance(value, tuple) and hasattr(type(value), "_fields"):
         cls = type(value)
         if not cls.__module__.startswith("jaxtma"):
@@ -119,7 +135,7 @@ def _decode(data, arrays: dict):
     if not isinstance(data, dict):
         return data
     if "$f" in data:
-        return float(data["$f"])
+        return float(struct.unpack("<d", bytes.fromhex(data["$f"]))[0])
     if "$s" in data:
         return arrays[f"a{data['$s']}"][()]
     if "$a" in data:
@@ -196,13 +212,7 @@ class Checkpoint:
                     "choose an empty folder"
                 )
             if stored_fields != self.fields:
-                keys = sorted(set(stored_fields) | set(self.fields))
-                diff = [
-                    f"{k}: checkpoint {_short(stored_fields.get(k))}, "
-                    f"now {_short(self.fields.get(k))}"
-                    for k in keys
-                    if stored_fields.get(k) != self.fields.get(k)
-                ]
+                diff = _differences(stored_fields, self.fields)
                 raise ManifestMismatch(
                     f"{label}: the checkpoint is of another job; differs in "
                     + "; ".join(diff)

@@ -116,3 +116,108 @@ def test_duplicate_labels_and_table_width():
                 "ukf window": (ukf, ukf.make_params(fudge=5.0)), "preset": (ukf, p),
                 "other": (UKF(min_on=2), p)}  # fmt: skip
     assert tuning_study.duplicate_labels(labelled) == {"ukf window": "ukf", "preset": "default"}
+
+
+# Checkpoints (issue 18): the study's units kept, a resumed study equal to an uninterrupted one.
+
+
+def test_study_checkpoint_of_another_study_is_refused_naming_the_field(tmp_path):
+    from jaxtma import checkpoint, tune
+
+    fields = tuning_study.study_manifest(
+        ("ukf",), family=FAMILY, family_name="mixed", profile="test",
+        size=tuning_study.PROFILES["test"], seed=0, num_samples=T,
+        constraints=tune.DEFAULT_CONSTRAINTS,
+    )  # fmt: skip
+    tuning_study.open_checkpoint(tmp_path, fields)
+    # Refused as the study starts, before anything runs (no stage file appears).
+    kw = dict(family=FAMILY, profile="test", num_samples=T, progress=False, checkpoint=tmp_path)
+    with pytest.raises(
+        checkpoint.ManifestMismatch, match=r"differs in seed: checkpoint 0, now 1 \("
+    ):
+        tuning_study.search_study(("ukf",), seed=1, resume=True, **kw)
+    with pytest.raises(
+        checkpoint.ManifestMismatch, match=r"differs in size: points: checkpoint 4, now 5 \("
+    ):
+        tuning_study.search_study(("ukf",), resume=True, points=5, **kw)
+    with pytest.raises(checkpoint.ManifestMismatch, match=r'kinds: checkpoint \["ukf"\], now'):
+        tuning_study.search_study(("ukf", "imm"), resume=True, **kw)
+    with pytest.raises(ValueError, match="holds a checkpoint already; add --resume"):
+        tuning_study.search_study(("ukf",), **kw)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json"]
+
+
+class _StopAt(tuning_study.StageProgress):
+    """A silent display that raises KeyboardInterrupt as stage ``name`` starts (all before it
+    have finished and been kept)."""
+
+    def __init__(self, name):
+        super().__init__([], enabled=False)
+        self.name, self.seen = name, []
+
+    def start(self, name):
+        self.seen.append(name)
+        if name == self.name:
+            raise KeyboardInterrupt
+        super().start(name)
+
+
+def _comparable(study):
+    """The study's report and tables without what depends on timing: seconds, and the
+    gradient's measured cost in forward passes (the refinements' and so the rows' compute)."""
+    import json
+
+    from jaxtma import io
+
+    rep = io.to_jsonable(study.report)
+    rep.pop("seconds")
+    rep.pop("compute_total")
+    rep.pop("compute_trajectory_steps")
+    for s in rep["searches"].values():
+        s.pop("seconds")
+        s["cost"].pop("refine")
+    table = tuning_study.format_table(study.evaluation, None, aliases=study.aliases)
+    return json.dumps(rep, sort_keys=True, allow_nan=True), table
+
+
+@pytest.mark.slow
+def test_interrupted_study_resumes_to_the_same_winner_tables_and_json(tmp_path):
+    kw = dict(family=FAMILY, profile="test", num_samples=T, progress=False)
+    ref = tuning_study.search_study(("ukf",), **kw)  # no checkpoint; compiles for the rest
+    want = _comparable(ref)
+    folder = tmp_path / "ck"
+    # Stopped after the global stage, then after everything but the evaluation.
+    for stop in ("refine ukf", "held-out evaluation"):
+        shown = _StopAt(stop)
+        with pytest.raises(KeyboardInterrupt):
+            tuning_study.search_study(("ukf",), display=shown, checkpoint=folder,
+                                      resume=stop != "refine ukf", **kw)  # fmt: skip
+        assert shown.seen[-1] == stop
+    kept = sorted(p.name[:-4] for p in folder.glob("*.blk"))
+    assert kept == ["search-ukf-global-0", "search-ukf-global-1", "search-ukf-global-reference",
+                    "search-ukf-refine-0", "search-ukf-refine-1", "search-ukf-selection",
+                    "study-clairvoyant"]  # fmt: skip
+    done = tuning_study.search_study(("ukf",), checkpoint=folder, resume=True, **kw)
+    assert _comparable(done) == want
+    assert done.winners["preset"][0] == ref.winners["preset"][0]
+    for a, b in zip(done.winners["preset"][1], ref.winners["preset"][1], strict=True):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    # Corrupt two stage files: they are recomputed (never used), the rest is read.
+    for name in ("search-ukf-selection", "study-evaluation"):
+        path = folder / f"{name}.blk"
+        raw = bytearray(path.read_bytes())
+        raw[len(raw) // 2] ^= 0x10
+        path.write_bytes(bytes(raw))
+    opened = tuning_study.open_checkpoint(folder, _manifest(folder), resume=True)
+    again = tuning_study.search_study(("ukf",), checkpoint=opened, **kw)
+    assert sorted(opened.corrupt) == ["search-ukf-selection", "study-evaluation"]
+    assert len(opened.restored) == 6  # every other unit read back
+    assert _comparable(again) == want
+
+
+def _manifest(folder):
+    """The fields of the study manifest stored in ``folder``, without the checkpoint's own."""
+    import json
+
+    fields = json.loads((folder / "manifest.json").read_text())["fields"]
+    return {k: v for k, v in fields.items() if k not in ("kind", "format")}
