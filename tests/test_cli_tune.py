@@ -87,3 +87,121 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     assert report["gap_closed"]["clairvoyant"] == pytest.approx(1.0)
     assert report["compute_trajectory_steps"]["preset"] == report["compute_trajectory_steps"]["imm"]
     assert cli.main(["tune", "--samples", "10"]) == 2
+
+
+# Issue 18: --checkpoint / --resume, and a clean stop on SIGINT / SIGTERM.
+
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+
+TINY = ["tune", "--filter", "ukf", "--study", "test", "--samples", "320"]
+
+
+def test_cli_tune_checkpoint_flags_are_checked_before_the_study(tmp_path, capsys):
+    out = str(tmp_path / "t.json")
+    assert cli.main([*TINY, "--params-out", out, "--resume"]) == 2
+    assert "--resume needs --checkpoint DIR" in capsys.readouterr().err
+    (tmp_path / "f").write_text("x")
+    assert cli.main([*TINY, "--params-out", out, "--checkpoint", str(tmp_path / "f")]) == 2
+    assert "--checkpoint" in capsys.readouterr().err
+    # A folder of another study (seed 0) is refused naming what differs; nothing runs.
+    from jaxtma import families, tune
+    from jaxtma.experiments import tuning_study
+
+    fields = tuning_study.study_manifest(
+        ("ukf",), family=families.resolve("mixed", 320), family_name="mixed", profile="test",
+        size=tuning_study.PROFILES["test"], seed=0, num_samples=320,
+        constraints=tune.DEFAULT_CONSTRAINTS, generalise=None,
+    )  # fmt: skip
+    ck = tmp_path / "ck"
+    tuning_study.open_checkpoint(ck, fields)
+    rc = cli.main([*TINY, "--params-out", out, "--checkpoint", str(ck), "--resume", "--seed", "7"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "differs in seed: checkpoint 0, now 7 (" in err, err
+    assert "Traceback" not in err
+    assert cli.main([*TINY, "--params-out", out, "--checkpoint", str(ck)]) == 2
+    assert "add --resume" in capsys.readouterr().err
+    assert sorted(os.listdir(tmp_path)) == ["ck", "f"] and os.listdir(ck) == ["manifest.json"]
+
+
+def test_cli_tune_ctrl_c_without_checkpoint_exits_130_and_writes_nothing(tmp_path):
+    env = dict(os.environ)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    out = tmp_path / "t.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jaxtma", *TINY, "--params-out", str(out)],
+        env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    err = []
+    try:
+        for line in proc.stderr:  # the first stage line: the study has started
+            err.append(line)
+            if line.startswith("[1/"):
+                proc.send_signal(signal.SIGINT)
+                break
+        rest_out, rest_err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err_text = "".join(err) + rest_err
+    assert proc.returncode == 130, err_text[-2000:]
+    assert "Traceback" not in err_text and "KeyboardInterrupt" not in err_text
+    assert "stopped by SIGINT; nothing was written" in err_text
+    assert "with --checkpoint DIR the finished stages would have been kept" in err_text
+    assert os.listdir(tmp_path) == []
+
+
+def _comparable(path):
+    """The study JSON without what depends on timing (seconds; the gradient's measured cost,
+    hence the refinements' and the tuned rows' compute)."""
+    data = json.loads(path.read_text())
+    for key in ("seconds", "compute_total", "compute_trajectory_steps"):
+        data.pop(key)
+    for s in data["searches"].values():
+        s.pop("seconds")
+        s["cost"].pop("refine")
+    return data
+
+
+def _table(stdout):
+    """The stdout tables without the compute column (measured gradient cost) and the paths."""
+    lines = stdout[: stdout.index("wrote:")].splitlines()
+    return [ln for ln in lines if "compute" not in ln]
+
+
+@pytest.mark.slow
+def test_cli_tune_sigterm_then_resume_gives_the_same_study(tmp_path, capsys):
+    ck, js, js2 = tmp_path / "ck", tmp_path / "study.json", tmp_path / "ref.json"
+    argv = [*TINY, "--params-out", str(tmp_path / "t.json"), "--json", str(js), "--quiet",
+            "--checkpoint", str(ck)]  # fmt: skip
+
+    def fire():  # SIGTERM once 3 units are kept (the global stage of the UKF)
+        t0 = time.monotonic()
+        while len(list(ck.glob("*.blk"))) < 3 and time.monotonic() - t0 < 900:
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    thread = threading.Thread(target=fire, daemon=True)
+    thread.start()
+    rc = cli.main(argv)
+    thread.join()
+    err = capsys.readouterr().err
+    assert rc == 143, err
+    kept = len(list(ck.glob("*.blk")))
+    assert f"stopped by SIGTERM; {kept} finished stage(s) are kept in {ck}" in err
+    assert "--resume" in err and not js.exists() and not (tmp_path / "t.json").exists()
+    assert cli.main([*argv, "--resume"]) == 0
+    cap = capsys.readouterr()
+    assert f"{kept} stage(s) resumed" in cap.err
+    # An uninterrupted run (compilations cached in this process) gives the same study.
+    ref_argv = [*TINY, "--params-out", str(tmp_path / "r.json"), "--json", str(js2), "--quiet"]
+    assert cli.main(ref_argv) == 0
+    ref = capsys.readouterr()
+    assert _comparable(js) == _comparable(js2)
+    assert _table(cap.out) == _table(ref.out)
+    winner = json.loads((tmp_path / "t.json").read_text())
+    assert winner == json.loads((tmp_path / "r.json").read_text()) and "tuned_on" in winner
