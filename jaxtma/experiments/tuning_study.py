@@ -851,17 +851,10 @@ def search_study(
     aliases = duplicate_labels(labelled)
     unique = {k: v for k, v in labelled.items() if k not in aliases}
     shown.start("held-out evaluation")
-    ev = units(
-        "evaluation",
-        lambda: evaluate(
-            held_out,
-            family,
-            unique,
-            num_runs=size["eval_runs"],
-            num_samples=num_samples,
-            progress=progress,
-        ),
-    )
+    ev = units("evaluation", lambda: evaluate(
+        held_out, family, unique, num_runs=size["eval_runs"], num_samples=num_samples,
+        progress=progress,
+    ))  # fmt: skip
     ev = {k: ev[aliases.get(k, k)] for k in labelled}
     seconds = time.perf_counter() - t0
 
@@ -962,9 +955,9 @@ def generalisation(presets: dict, *, families_: dict | None = None, num_runs: in
     units = _units(checkpoint, "generalisation")
     out: dict = {}
     for i, (name, fam) in enumerate(fams.items()):
-        out[name] = units(str(i), lambda fam=fam: _generalisation_rows(
-            held_out, fam, labelled, num_runs, int(getattr(fam, "samples", num_samples)
-                                                   or num_samples), progress))  # fmt: skip
+        T = int(getattr(fam, "samples", num_samples) or num_samples)
+        out[name] = units(str(i), lambda fam=fam, T=T: _generalisation_rows(
+            held_out, fam, labelled, num_runs, T, progress))  # fmt: skip
     return out
 
 
