@@ -98,8 +98,11 @@ def _encode(value, arrays: list):
         return {"$f": struct.pack("<d", value).hex()}
     if isinstance(value, tuple) and hasattr(type(value), "_fields"):
         cls = type(value)
-        if not cls.__module__.startswith("jaxtma"):
-            raise TypeError(f"cannot record {cls.__module__}.{cls.__qualname__}: not of jaxtma")
+        if not cls.__module__.startswith("jaxtma") or "<locals>" in cls.__qualname__:
+            raise TypeError(
+                f"cannot record {cls.__module__}.{cls.__qualname__}: not a module-level class "
+                "of jaxtma"
+            )
         return {"$nt": f"{cls.__module__}:{cls.__qualname__}",
                 "v": [_encode(v, arrays) for v in value]}  # fmt: skip
     if isinstance(value, tuple):

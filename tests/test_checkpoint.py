@@ -162,7 +162,7 @@ def test_record_refuses_what_it_cannot_rebuild_before_writing(tmp_path):
 
     c = ck.Checkpoint(tmp_path, "tune", FIELDS)
     Foreign = collections.namedtuple("Foreign", "a")
-    for bad, text in (({1, 2}, "type set"), (Foreign(1), "not of jaxtma"),
+    for bad, text in (({1, 2}, "type set"), (Foreign(1), "not a module-level class of jaxtma"),
                       (np.array([None]), "object array")):  # fmt: skip
         with pytest.raises(TypeError, match=text):
             c.save_record("bad", {"x": bad})

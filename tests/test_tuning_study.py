@@ -221,3 +221,23 @@ def _manifest(folder):
 
     fields = json.loads((folder / "manifest.json").read_text())["fields"]
     return {k: v for k, v in fields.items() if k not in ("kind", "format")}
+
+
+def test_every_kinds_filters_and_params_survive_a_stage_record(tmp_path):
+    """What the study's units hold for every kind (filters, their differentiable and hard
+    variants, params) comes back equal and of its own type; the slow test runs the UKF's."""
+    from jaxtma import checkpoint
+
+    c = checkpoint.Checkpoint(tmp_path, "tune", {})
+    kinds = [s for k in ("ukf", "ekf", "imm") for s in tuning_study.structures(k, "full")]
+    for f in kinds:
+        d = f.differentiable
+        value = {"f": f, "d": d, "hard": f.with_gate("hard"), "p": f.default_params(),
+                 "dp": d.default_params()}  # fmt: skip
+        c.save_record("unit", value)
+        back = c.load_record("unit")
+        assert (back["f"], back["d"], back["hard"]) == (f, d, f.with_gate("hard"))
+        for k in ("p", "dp"):
+            assert type(back[k]) is type(value[k])
+            for got, want in zip(back[k], value[k], strict=True):
+                assert np.asarray(got).tobytes() == np.asarray(want).tobytes()
