@@ -170,7 +170,13 @@ def _comparable(path):
 def _table(stdout):
     """The stdout tables without the compute column (measured gradient cost) and the paths."""
     lines = stdout[: stdout.index("wrote:")].splitlines()
-    return [ln for ln in lines if "compute" not in ln]
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("setting") and "compute" in ln)
+    c = lines[head].index("compute")
+    out = []
+    for i, ln in enumerate(lines):
+        in_table = head <= i and "" not in lines[head:i]
+        out.append(ln[:c] + ln[c + 7 :] if in_table else ln)
+    return out
 
 
 @pytest.mark.slow
