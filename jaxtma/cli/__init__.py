@@ -7,7 +7,10 @@ lazily so ``jaxtma --help`` stays fast. Exit codes: 0 success, 2 bad input (noth
 3 ``jaxtma track`` only: the filter's output went non-finite (nothing written either). Every
 file a command writes goes through ``jaxtma.io.atomic_writer`` (an existing file is replaced
 atomically; inputs, folders, FIFOs and devices are refused); seeds are integers in
-``[0, 2**32 - 1]`` in every command (``jaxtma.cli.options.SEED_RANGE``).
+``[0, 2**32 - 1]`` in every command (``jaxtma.cli.options.SEED_RANGE``). Every command runs on
+one CPU host device per usable core unless ``--devices N`` or ``XLA_FLAGS`` says otherwise, and
+uses JAX's persistent compilation cache unless ``--no-cache`` or ``JAXTMA_NO_CACHE=1``
+(``jaxtma.cli.options.setup_runtime``); neither changes a result.
 """
 
 from __future__ import annotations
@@ -54,10 +57,20 @@ def main(argv=None) -> int:
         if name == chosen:
             module = importlib.import_module(module_name)
             module.configure(p)
+            from jaxtma.cli import options
+
+            options.add_runtime_arguments(p)
             p.set_defaults(_module=module)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
+        return 2
+    # Before the command's first computation: the device count is read when JAX starts.
+    from jaxtma.cli import options
+
+    error = options.setup_runtime(args)
+    if error is not None:
+        print(f"jaxtma {args.command}: error: {error}", file=sys.stderr)
         return 2
     return int(args._module.main(args) or 0)
 

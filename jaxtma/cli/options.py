@@ -35,6 +35,9 @@ __all__ = [
     "add_results_json_argument",
     "check_output_folder",
     "check_output_file",
+    "add_runtime_arguments",
+    "devices_value",
+    "setup_runtime",
 ]
 
 EXIT_BAD_INPUT = 2
@@ -293,3 +296,88 @@ def check_output_file(path: str, flag: str, *, inputs=(), created_folder=None) -
     from jaxtma import io
 
     io.check_output_file(path, flag, inputs=inputs, created_folder=created_folder)
+
+
+def devices_value(text: str) -> int:
+    """``argparse`` type of ``--devices``: an integer in ``[1, runtime.MAX_DEVICES]``."""
+    from jaxtma._checks import short as _short
+    from jaxtma.runtime import MAX_DEVICES
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{_short(text)} is not an integer: allowed [1, {MAX_DEVICES}]"
+        ) from None
+    if not 1 <= value <= MAX_DEVICES:
+        raise argparse.ArgumentTypeError(f"{value} is out of range: allowed [1, {MAX_DEVICES}]")
+    return value
+
+
+def add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--devices N`` and ``--no-cache``, the options every command has (:func:`setup_runtime`)."""
+    from jaxtma.runtime import MAX_DEVICES
+
+    g = parser.add_argument_group("runtime (every command)")
+    g.add_argument(
+        "--devices",
+        type=devices_value,
+        default=None,
+        metavar="N",
+        help=f"CPU host devices, integer [1, {MAX_DEVICES}] (default: one per usable core, or "
+        "the count XLA_FLAGS sets with --xla_force_host_platform_device_count); results do "
+        "not depend on it",
+    )
+    g.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use the persistent compilation cache ($JAXTMA_CACHE_DIR, else "
+        "$XDG_CACHE_HOME/jaxtma/xla or ~/.cache/jaxtma/xla; JAXTMA_NO_CACHE=1 also turns it "
+        "off); the cache never changes a result, only the time to compile",
+    )
+
+
+def setup_runtime(args, stream=None) -> str | None:
+    """Apply ``--devices`` and the compilation cache before JAX starts; an error or ``None``.
+
+    The host device count: ``--devices N``, else a count set in ``XLA_FLAGS``, else one per
+    usable core (:func:`jaxtma.runtime.use_all_cores`). Where JAX already runs in this process
+    (the CLI called from Python after a computation) the devices are kept as they are, and
+    ``--devices`` must match them. The cache: :func:`jaxtma.runtime.enable_compilation_cache`
+    unless ``--no-cache`` or ``JAXTMA_NO_CACHE``; a folder that cannot be created is a note on
+    ``stream`` (default stderr) and the run goes on uncached.
+
+    Args:
+        args: the parsed options (``devices``, ``no_cache``; either may be absent).
+        stream: where notes go.
+
+    Returns:
+        The message of a bad setting (the command exits with 2), else ``None``.
+    """
+    import sys
+
+    from jaxtma import runtime
+
+    stream = sys.stderr if stream is None else stream
+    devices = getattr(args, "devices", None)
+    try:
+        if runtime.backends_initialised():
+            import jax
+
+            running = jax.local_device_count()
+            if devices is not None and devices != running:
+                return (
+                    f"--devices {devices}: JAX already runs with {running} device(s) in this "
+                    "process; the device count is fixed when JAX starts"
+                )
+        elif devices is not None or runtime.device_count_flag() is None:
+            runtime.use_all_cores(devices)
+        folder = None if getattr(args, "no_cache", False) else runtime.compilation_cache_dir()
+    except ValueError as err:
+        return str(err)
+    if folder is not None:
+        try:
+            runtime.enable_compilation_cache(folder)
+        except OSError as err:
+            print(f"note: compilation cache off ({folder}: {err})", file=stream)
+    return None
