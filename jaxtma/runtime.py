@@ -89,8 +89,7 @@ def device_count_flag(flags: str | None = None) -> int | None:
                 value = 0
             if value < 1:
                 raise ValueError(
-                    f"XLA_FLAGS {item!r}: the device count must be an integer in "
-                    f"[1, {MAX_DEVICES}]"
+                    f"XLA_FLAGS {item!r}: the device count must be an integer in [1, {MAX_DEVICES}]"
                 )
     return value
 

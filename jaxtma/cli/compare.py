@@ -16,7 +16,7 @@ import sys
 from jaxtma import stats
 from jaxtma._checks import short as _short
 from jaxtma._limits import MAX_SAMPLES
-from jaxtma.cli import options
+from jaxtma.cli import header, options, progress
 from jaxtma.cli.families import add_family_argument
 
 
@@ -313,16 +313,19 @@ def main(args) -> int:
     except (ValueError, OSError) as err:
         print(f"jaxtma compare: {err}", file=sys.stderr)
         return 2
-    comparison = compare.run(
-        rows,
-        cases=cases,
-        family=family,
-        family_name=args.family,
-        runs=args.runs,
-        num_samples=args.samples,
-        seed=args.seed,
-        at=at,
-    )
+    print(header.header_line("compare", ", ".join(filter_names), source=header.params_source(args),
+                             family=args.family, dtype="float64"), file=sys.stderr)  # fmt: skip
+    with progress.Heartbeat("jaxtma compare"):  # elapsed time while a filter compiles
+        comparison = compare.run(
+            rows,
+            cases=cases,
+            family=family,
+            family_name=args.family,
+            runs=args.runs,
+            num_samples=args.samples,
+            seed=args.seed,
+            at=at,
+        )
     if args.out is not None:
         from jaxtma import plots
 

@@ -68,7 +68,8 @@ def header_line(
 
     Args:
         command: the sub-command name.
-        filter: the filter value (its ``repr`` names the kind and the configuration).
+        filter: the filter value (its ``repr`` names the kind and the configuration), or a
+            text naming several (``compare``'s rows, ``tune``'s kinds).
         source: where the settings came from (:func:`params_source`).
         family: the engagement family name, or ``None`` where the command has none
             (``track`` filters a log).
@@ -85,7 +86,7 @@ def header_line(
 
     parts = []
     if filter is not None:
-        parts.append(f"filter {filter!r}")
+        parts.append(f"filter {filter if isinstance(filter, str) else repr(filter)}")
     parts.append(f"settings {source}")
     parts.append(f"family {family if family is not None else '- (recorded log)'}")
     if dtype is not None:

@@ -41,7 +41,7 @@ from pathlib import Path
 
 from jaxtma import _limits
 from jaxtma._checks import short as _short
-from jaxtma.cli import options
+from jaxtma.cli import header, options, progress
 from jaxtma.cli.families import add_family_argument, family_from_args
 
 
@@ -341,7 +341,12 @@ def _main(args) -> int:
         family = family_from_args(args, args.samples, dtype,
                                   maneuver_fraction=args.maneuver_fraction)  # fmt: skip
         num_samples = args.samples if args.samples is not None else getattr(family, "samples", 600)
-        with warnings.catch_warnings(record=True) as caught:
+        line = header.header_line(
+            "mc", filt, source=header.params_source(args), family=args.family, dtype=args.dtype
+        )
+        print(line, file=sys.stderr)
+        beat = progress.Heartbeat(f"jaxtma mc {filt.kind}", False if args.no_progress else None)
+        with warnings.catch_warnings(record=True) as caught, beat:  # compile heartbeat, stderr
             warnings.simplefilter("always", montecarlo.MemoryNote)
             result = montecarlo.run(
                 jax.random.PRNGKey(args.seed),

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from jaxtma._limits import MAX_SAMPLES
-from jaxtma.cli import header, options
+from jaxtma.cli import header, options, progress
 
 FIGURES = {
     1: {"paths": 5, "speed": 6, "course": 7, "elevation": 8},
@@ -47,15 +47,34 @@ def configure(parser: argparse.ArgumentParser) -> None:
     options.add_filter_arguments(parser)
 
 
-def _progress(scenario_id, done, total):
-    print(
-        f"\r  scenario {scenario_id}: Monte Carlo {done}/{total} runs",
-        end="",
-        file=sys.stderr,
-        flush=True,
-    )
-    if done == total:
-        print(file=sys.stderr)
+class _Progress:
+    """The Monte Carlo bar of each scenario (tqdm on stderr: runs done, rate, time left).
+
+    A bar starts at the first finished block (so that its rate excludes the compile, which
+    the heartbeat of :mod:`jaxtma.cli.progress` covers) and ends with the scenario.
+    """
+
+    def __init__(self):
+        self.bar = None
+        self.scenario = None
+
+    def __call__(self, scenario_id, done, total):
+        from tqdm import tqdm
+
+        if self.bar is None or self.scenario != scenario_id:
+            self.close()
+            self.scenario = scenario_id
+            self.bar = tqdm(total=total, initial=done, desc=f"  scenario {scenario_id}: Monte "
+                            "Carlo", unit="run", file=sys.stderr, dynamic_ncols=True)  # fmt: skip
+        else:
+            self.bar.update(done - self.bar.n)
+        if done >= total:
+            self.close()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 def _fmt(value):
@@ -197,15 +216,18 @@ def main(args) -> int:
         f"{args.samples} samples, {args.dtype}",
         file=sys.stderr,
     )
-    results = paper.reproduce(
-        filt,
-        params,
-        seed=args.seed,
-        runs=args.runs,
-        num_samples=args.samples,
-        dtype=dtype,
-        progress=_progress,
-    )
+    bars = _Progress()
+    with progress.Heartbeat("jaxtma paper"):
+        results = paper.reproduce(
+            filt,
+            params,
+            seed=args.seed,
+            runs=args.runs,
+            num_samples=args.samples,
+            dtype=dtype,
+            progress=bars,
+        )
+    bars.close()
     records = [paper.table_row(r) for r in results]
     for record in records:
         print()

@@ -36,7 +36,7 @@ import math
 import os
 import sys
 
-from jaxtma.cli import options
+from jaxtma.cli import header, options
 from jaxtma.cli.families import add_family_argument, family_from_args
 
 
@@ -177,6 +177,9 @@ def main(args) -> int:
     size = {**tuning_study.PROFILES[args.study], **overrides}
     plan = tuning_study.study_plan(kinds, size, num_samples, args.study, n_other)
     display = tuning_study.StageProgress(plan, enabled=not args.quiet)
+    print(header.header_line("tune", ", ".join(kinds) + " (searched)",
+                             source=f"the paper defaults, study {args.study}",
+                             family=args.family, dtype="float64"), file=sys.stderr)  # fmt: skip
     if not args.quiet:
         print(
             f"jaxtma tune: {len(plan)} stages, {sum(st.steps for st in plan):.3g} trajectory-"
