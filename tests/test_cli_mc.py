@@ -121,7 +121,7 @@ def kill_env(tmp_path_factory):
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
     )
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"  # not the CLI's every core
     return env
 
 
@@ -326,3 +326,73 @@ def test_ctrl_c_in_process_without_checkpoint_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 130 and "nothing was written" in err and "--checkpoint DIR" in err
     assert list(tmp_path.iterdir()) == []
+
+
+CACHE_ARGS = ["mc", "--family", "scenario1", "--filter", "ekf", "--runs", "6", "--samples", "320",
+              "--seed", "3"]  # fmt: skip
+
+
+def _cli(env, tmp_path, name, *extra):
+    """Run ``jaxtma mc`` in a subprocess: (stdout without its timing line, JSON, stderr)."""
+    path = tmp_path / f"{name}.json"
+    cmd = [sys.executable, "-m", "jaxtma", *CACHE_ARGS, "--json", str(path), *extra]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    # The timing line and the JSON's path differ between runs; nothing else may.
+    out = [ln for ln in proc.stdout.splitlines() if not ln.startswith(("wall ", "wrote "))]
+    return out, json.loads(path.read_text()), proc.stderr
+
+
+def test_cache_cold_warm_and_off_and_devices_give_bitwise_equal_output(tmp_path):
+    """The compilation cache and the device count change no result (issue 17, items 1-3).
+
+    Cold cache, warm cache and --no-cache runs give the same stdout and JSON bit for bit
+    (every float in the JSON is printed with repr), timings aside; so does --devices 1 beside
+    the default of one device per usable core. The header names the filter, the settings, the
+    family, the dtype and the devices; the forced heartbeat says "compiling" on stderr only.
+    """
+    from jaxtma import runtime
+
+    cache = tmp_path / "xla"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAXTMA_", "JAX_COMP"))}
+    env.update(PYTHONPATH=str(REPO), JAXTMA_CACHE_DIR=str(cache), JAXTMA_PROGRESS="0")
+    env["XLA_FLAGS"] = " ".join(
+        f for f in env.get("XLA_FLAGS", "").split() if runtime.DEVICE_COUNT_FLAG not in f
+    )
+    cores = runtime.usable_cores()
+    cold_out, cold, cold_err = _cli(env, tmp_path, "cold")
+    entries = list(cache.iterdir())
+    assert entries, "the cold run cached nothing"
+    warm_out, warm, warm_err = _cli({**env, "JAXTMA_PROGRESS": "1"}, tmp_path, "warm")
+    off_out, off, _ = _cli(env, tmp_path, "off", "--no-cache")
+    one_out, one, one_err = _cli(env, tmp_path, "one", "--devices", "1", "--no-cache")
+    assert sorted(cache.iterdir()) == sorted(entries)  # the warm run found every program
+    timing = ("wall_time_s", "compile_time_s")
+    strip = [{k: v for k, v in d.items() if k not in timing} for d in (cold, warm, off)]
+    assert strip[0] == strip[1] == strip[2]
+    assert cold_out == warm_out == off_out
+    assert cold["num_devices"] == cores and one["num_devices"] == 1
+    assert one["results"] == cold["results"]  # bit for bit on 1 and on `cores` devices
+    header = cold_err.splitlines()[0]
+    assert header.startswith("jaxtma mc ") and "filter EKF(" in header
+    assert "settings defaults" in header and "family scenario1" in header
+    assert "dtype float64" in header and f"devices cpu x{cores}" in header
+    assert "devices cpu x1" in one_err.splitlines()[0]
+    assert "jaxtma mc ekf: compiling ..." in warm_err and "compiling" not in cold_err
+
+
+def test_devices_flag_and_cache_setting_are_validated_before_running(capsys, monkeypatch):
+    for value in ("0", "1025", "two", "-1"):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(["mc", "--devices", value])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert "--devices" in err and "allowed [1, 1024]" in err, err
+    monkeypatch.setenv("JAXTMA_NO_CACHE", "maybe")
+    assert cli.main(["mc", "--runs", "1", "--samples", "320"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxtma mc: error: JAXTMA_NO_CACHE='maybe'") and "Traceback" not in err
+    # In this process JAX already runs on one device: another count is refused, named.
+    monkeypatch.setenv("JAXTMA_NO_CACHE", "1")
+    assert cli.main(["mc", "--devices", "3", "--runs", "1"]) == 2
+    assert "--devices 3: JAX already runs with 1 device(s)" in capsys.readouterr().err
