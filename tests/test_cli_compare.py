@@ -106,3 +106,28 @@ def test_seeds_and_output_paths_are_refused_before_running(tmp_path, capsys):
     assert "is a file, not a folder" in capsys.readouterr().err
     assert cli.main(["compare", "--at", "0,10"]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_header_names_filters_settings_family_dtype_and_devices(monkeypatch, capsys):
+    """The header (issue 17 item 2) is printed on stderr before the comparison runs."""
+    import pytest
+
+    from jaxtma.experiments import compare
+
+    def stop(*a, **k):
+        raise _Stop
+
+    monkeypatch.setattr(compare, "run", stop)
+    with pytest.raises(_Stop):
+        cli.main(["compare", "--filters", "ekf,imm", "--family", "two_leg", "--preset",
+                  "tuned-mixed", "--runs", "2", "--samples", "30"])  # fmt: skip
+    captured = capsys.readouterr()
+    header = captured.err.splitlines()[0]
+    assert header.startswith("jaxtma compare ") and "filter ekf, imm | " in header
+    assert "settings --preset tuned-mixed" in header and "family two_leg" in header
+    assert "dtype float64" in header and "devices cpu x1" in header
+    assert captured.out == ""

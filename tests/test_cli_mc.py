@@ -328,8 +328,9 @@ def test_ctrl_c_in_process_without_checkpoint_writes_nothing(tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-CACHE_ARGS = ["mc", "--family", "scenario1", "--filter", "ekf", "--runs", "6", "--samples", "320",
-              "--seed", "3"]  # fmt: skip
+# The UKF: its batch-last kernel is bitwise across block shapes and device counts (the vmapped
+# filters agree to about 1e-13 there, see jaxtma.montecarlo), so --devices 1 must match too.
+CACHE_ARGS = ["mc", "--family", "scenario1", "--runs", "6", "--samples", "320", "--seed", "3"]
 
 
 def _cli(env, tmp_path, name, *extra):
@@ -374,11 +375,11 @@ def test_cache_cold_warm_and_off_and_devices_give_bitwise_equal_output(tmp_path)
     assert cold["num_devices"] == cores and one["num_devices"] == 1
     assert one["results"] == cold["results"]  # bit for bit on 1 and on `cores` devices
     header = cold_err.splitlines()[0]
-    assert header.startswith("jaxtma mc ") and "filter EKF(" in header
+    assert header.startswith("jaxtma mc ") and "filter UKF(" in header
     assert "settings defaults" in header and "family scenario1" in header
     assert "dtype float64" in header and f"devices cpu x{cores}" in header
     assert "devices cpu x1" in one_err.splitlines()[0]
-    assert "jaxtma mc ekf: compiling ..." in warm_err and "compiling" not in cold_err
+    assert "jaxtma mc ukf: compiling ..." in warm_err and "compiling" not in cold_err
 
 
 def test_devices_flag_and_cache_setting_are_validated_before_running(capsys, monkeypatch):

@@ -87,3 +87,26 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     assert report["gap_closed"]["clairvoyant"] == pytest.approx(1.0)
     assert report["compute_trajectory_steps"]["preset"] == report["compute_trajectory_steps"]["imm"]
     assert cli.main(["tune", "--samples", "10"]) == 2
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_header_names_kinds_settings_family_dtype_and_devices(tmp_path, monkeypatch, capsys):
+    """The header (issue 17 item 2) is printed on stderr before the study starts."""
+    from jaxtma.experiments import tuning_study
+
+    def stop(*a, **k):
+        raise _Stop
+
+    monkeypatch.setattr(tuning_study, "search_study", stop)
+    with pytest.raises(_Stop):
+        cli.main(["tune", "--family", "two_leg", "--filter", "imm", "--study", "test",
+                  "--params-out", str(tmp_path / "t.json"), "--quiet"])  # fmt: skip
+    captured = capsys.readouterr()
+    header = captured.err.splitlines()[0]
+    assert header.startswith("jaxtma tune ") and "filter imm (searched)" in header
+    assert "settings the paper defaults, study test" in header and "family two_leg" in header
+    assert "dtype float64" in header and "devices cpu x1" in header
+    assert captured.out == "" and not (tmp_path / "t.json").exists()
