@@ -573,6 +573,90 @@ def bench_million(block):
     )
 
 
+def smallest_tune_budget(kinds=("ukf",), profile="quick", num_samples=T) -> float:
+    """Trajectory-steps of the smallest ``jaxtma tune`` study: every size at its floor.
+
+    The cost :func:`jaxtma.experiments.tuning_study.budget_size` refuses to go below (its
+    bisection's lower end, factor 1e-3).
+    """
+    from jaxtma.experiments import tuning_study
+
+    size = tuning_study._scaled(tuning_study.PROFILES[profile], 1e-3)
+    plan = tuning_study.study_plan(kinds, size, num_samples, profile, 0)
+    return float(sum(st.steps for st in plan))
+
+
+def _cli_run(argv, env):
+    """Wall seconds and the finished process of ``python -m jaxtma ARGV``."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxtma", *argv], env=env, capture_output=True, text=True
+    )
+    return time.perf_counter() - t0, proc
+
+
+def bench_cli_cache(paper_runs=50):
+    """First (cold cache) and second (warm cache) wall times of CLI commands, as a user runs them.
+
+    Each command runs twice in subprocesses sharing a fresh temporary ``JAXTMA_CACHE_DIR``
+    (every host device, as the CLI does by default): ``jaxtma paper --runs PAPER_RUNS
+    --no-figures`` and ``jaxtma tune --study quick --filter ukf`` at its smallest budget
+    (:func:`smallest_tune_budget`). The wall time includes Python's and JAX's start-up.
+
+    Returns:
+        One dict per command: ``command``, ``first_s``, ``second_s``, ``cache_entries`` and
+        ``same_stdout`` (the second run printed the first's stdout, bit for bit; the tune's
+        tables hold no timings).
+    """
+    import tempfile
+
+    budget = smallest_tune_budget()
+    cases = (
+        (f"jaxtma paper --runs {paper_runs} --no-figures",
+         ["paper", "--runs", str(paper_runs), "--no-figures"]),
+        (f"jaxtma tune --study quick --filter ukf --budget {budget:.4g} (smallest)",
+         ["tune", "--study", "quick", "--filter", "ukf", "--samples", str(T), "--budget",
+          f"{budget * 1.001:.6g}", "--quiet"]),
+    )  # fmt: skip
+    out = []
+    for label, argv in cases:
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {k: v for k, v in os.environ.items() if k not in ("JAXTMA_NO_CACHE",
+                   "JAX_COMPILATION_CACHE_DIR")}  # fmt: skip
+            env["JAXTMA_CACHE_DIR"] = os.path.join(tmp, "xla")
+            extra = ["--params-out", os.path.join(tmp, "tuned.json")] if argv[0] == "tune" else []
+            row = {"command": label}
+            stdouts = []
+            for run in ("first", "second"):
+                log(f"cli, {run} run ({'cold' if run == 'first' else 'warm'} cache): {label}")
+                seconds, proc = _cli_run([*argv, *extra], env)
+                if proc.returncode != 0:
+                    row["error"] = proc.stderr[-500:]
+                    break
+                row[f"{run}_s"] = seconds
+                stdouts.append(proc.stdout)
+            row["cache_entries"] = len(os.listdir(env["JAXTMA_CACHE_DIR"])) if os.path.isdir(
+                env["JAXTMA_CACHE_DIR"]) else 0  # fmt: skip
+            if len(stdouts) == 2:
+                row["same_stdout"] = stdouts[0] == stdouts[1]
+            out.append(row)
+    return out
+
+
+def print_cli_cache(rows):
+    """The first/second-run table of :func:`bench_cli_cache`."""
+    print("\nCLI wall times, first run (cold compilation cache) and second run (warm):")
+    for r in rows:
+        if "error" in r:
+            print(f"  {r['command']}: failed: {r['error']}")
+            continue
+        print(
+            f"  {r['command']}: first {r['first_s']:.1f} s, second {r['second_s']:.1f} s "
+            f"({r['first_s'] / r['second_s']:.1f}x; {r['cache_entries']} cache entries; same "
+            f"stdout: {r['same_stdout']})"
+        )
+
+
 def fmt_row(r):
     """One result row of the table as text."""
 
@@ -690,7 +774,15 @@ def main(argv=None):
     ap.add_argument(
         "--skip",
         default="",
-        help="comma list of: fast,simulation,kernels,reference,filterpy,gradient,shard",
+        help="comma list of: fast,simulation,kernels,reference,filterpy,gradient,shard,cli",
+    )
+    ap.add_argument(
+        "--cli-cache",
+        action="store_true",
+        help="also in --quick: first and second (cached) wall times of jaxtma paper and tune",
+    )
+    ap.add_argument(
+        "--cli-paper-runs", type=int, default=50, help="--runs of the timed jaxtma paper (50)"
     )
     ap.add_argument("--sizes", default=None, help="comma list of N for the fast-kernel rows")
     ap.add_argument("--baseline-n", type=int, default=None, help="N of the reference baseline")
@@ -757,6 +849,9 @@ def main(argv=None):
                 n = args.gradient_n or (200 if quick else 1000)
                 log(f"gradient N={n}")
                 rows.extend(bench_gradient(n, max(1, repeats - 1), args.reverse, not quick))
+    cli_rows = None
+    if not args.million and "cli" not in skip and (args.cli_cache or not quick):
+        cli_rows = bench_cli_cache(args.cli_paper_runs)
 
     print(
         f"\njaxtma benchmark, T = {T}, {DEVICE.platform} ({DEVICE.device_kind}), "
@@ -819,10 +914,13 @@ def main(argv=None):
             "fast-kernel gradient vs reference gradient (jvp, 4 params): max relative "
             f"difference {grads[0]['fast_vs_reference_gradient_rel']:.2e}"
         )
+    if cli_rows:
+        print_cli_cache(cli_rows)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(
                 dict(rows=rows, ratios=ratios, kernels=kernels, T=T, jax=jax.__version__,
+                     cli_cache=cli_rows,
                      cpus=os.cpu_count(), device=f"{DEVICE.platform} {DEVICE.device_kind}",
                      load=load()),
                 f,
