@@ -347,10 +347,11 @@ def _cli(env, tmp_path, name, *extra):
 def test_cache_cold_warm_and_off_and_devices_give_bitwise_equal_output(tmp_path):
     """The compilation cache and the device count change no result (issue 17, items 1-3).
 
-    Cold cache, warm cache and --no-cache runs give the same stdout and JSON bit for bit
-    (every float in the JSON is printed with repr), timings aside; so does --devices 1 beside
-    the default of one device per usable core. The header names the filter, the settings, the
-    family, the dtype and the devices; the forced heartbeat says "compiling" on stderr only.
+    A cold-cache run, a warm-cache run and an uncached run on one device (--no-cache
+    --devices 1) give the same stdout and JSON bit for bit (every float in the JSON is printed
+    with repr), timings and the device layout aside. The header names the filter, the settings,
+    the family, the dtype and the devices (by default one per usable core); the forced
+    heartbeat says "compiling" on stderr only.
     """
     from jaxtma import runtime
 
@@ -362,23 +363,23 @@ def test_cache_cold_warm_and_off_and_devices_give_bitwise_equal_output(tmp_path)
     )
     cores = runtime.usable_cores()
     cold_out, cold, cold_err = _cli(env, tmp_path, "cold")
-    entries = list(cache.iterdir())
+    entries = sorted(cache.iterdir())
     assert entries, "the cold run cached nothing"
     warm_out, warm, warm_err = _cli({**env, "JAXTMA_PROGRESS": "1"}, tmp_path, "warm")
-    off_out, off, _ = _cli(env, tmp_path, "off", "--no-cache")
-    one_out, one, one_err = _cli(env, tmp_path, "one", "--devices", "1", "--no-cache")
-    assert sorted(cache.iterdir()) == sorted(entries)  # the warm run found every program
-    timing = ("wall_time_s", "compile_time_s")
-    strip = [{k: v for k, v in d.items() if k not in timing} for d in (cold, warm, off)]
+    assert sorted(cache.iterdir()) == entries  # the warm run found every program
+    off_out, off, off_err = _cli(env, tmp_path, "off", "--no-cache", "--devices", "1")
+    assert sorted(cache.iterdir()) == entries
+    layout = ("wall_time_s", "compile_time_s", "num_devices", "block_size", "num_blocks",
+              "padding_fraction")  # fmt: skip
+    strip = [{k: v for k, v in d.items() if k not in layout} for d in (cold, warm, off)]
     assert strip[0] == strip[1] == strip[2]
     assert cold_out == warm_out == off_out
-    assert cold["num_devices"] == cores and one["num_devices"] == 1
-    assert one["results"] == cold["results"]  # bit for bit on 1 and on `cores` devices
+    assert cold["num_devices"] == warm["num_devices"] == cores and off["num_devices"] == 1
     header = cold_err.splitlines()[0]
     assert header.startswith("jaxtma mc ") and "filter UKF(" in header
     assert "settings defaults" in header and "family scenario1" in header
     assert "dtype float64" in header and f"devices cpu x{cores}" in header
-    assert "devices cpu x1" in one_err.splitlines()[0]
+    assert "devices cpu x1" in off_err.splitlines()[0]
     assert "jaxtma mc ukf: compiling ..." in warm_err and "compiling" not in cold_err
 
 

@@ -43,8 +43,8 @@ def _bar_live() -> bool:
     """Whether a tqdm bar is showing (a disabled bar is never registered)."""
     from tqdm import tqdm
 
-    instances = getattr(tqdm, "_instances", None)
-    return bool(instances) and any(not getattr(b, "disable", False) for b in list(instances))
+    instances = list(getattr(tqdm, "_instances", None) or ())
+    return any(not getattr(b, "disable", False) for b in instances)
 
 
 class Heartbeat:
