@@ -24,6 +24,10 @@ Measures, in one run on this machine:
   automatic block (its padding fraction printed), against the baseline above;
 * ``--million``: 1,000,000 x 600 in float64 through ``montecarlo.run``, wall time, peak memory,
   non-finite count.
+* the command line as a user runs it (:func:`bench_cli_cache`; not in ``--quick`` unless
+  ``--cli-cache``): the first (cold compilation cache) and second (warm) wall times of
+  ``jaxtma paper --runs 50`` (``--cli-paper-runs``) and of the smallest ``jaxtma tune --study
+  quick --filter ukf`` budget, each in subprocesses with a fresh cache folder.
 
 ``--device gpu`` runs the same rows on the first GPU (the engine over all local GPUs, in this
 process); CPU-only settings (the XLA:CPU scheduler flag, host devices, block sizes) are then
