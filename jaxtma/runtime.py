@@ -151,9 +151,9 @@ def _running_device_count() -> int:
     return jax.device_count()
 
 
-#: ``jax_persistent_cache_min_compile_time_secs`` of the CLI's cache. JAX's default (1 s) skips
-#: most of the CLI's programs: a warm ``jaxtma paper`` still compiled the summaries and the
-#: simulation (0.1-0.9 s each). At 0 every program is cached; an entry loads in milliseconds.
+#: ``jax_persistent_cache_min_compile_time_secs`` of the CLI's cache. At JAX's default (1 s) only
+#: 2 of ``jaxtma paper``'s 47 programs were cached and a warm ``paper --runs 50`` took 19.0 s,
+#: against 15.0 s with every program cached (at 0; measured once each on a busy 2-core machine).
 CACHE_MIN_COMPILE_SECS = 0.0
 
 _FALSE = ("", "0", "false", "no", "off")
