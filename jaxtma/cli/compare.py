@@ -315,7 +315,9 @@ def main(args) -> int:
         return 2
     print(header.header_line("compare", ", ".join(filter_names), source=header.params_source(args),
                              family=args.family, dtype="float64"), file=sys.stderr)  # fmt: skip
-    with progress.Heartbeat("jaxtma compare"):  # elapsed time while a filter compiles
+    # compare names its stages ("compiling ukf-full ...") and runs each in one call, without a
+    # bar: the heartbeat gives the elapsed time in between.
+    with progress.Heartbeat("jaxtma compare", what="working"):
         comparison = compare.run(
             rows,
             cases=cases,

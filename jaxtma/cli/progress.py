@@ -58,10 +58,15 @@ class Heartbeat:
         enabled: show anything at all (default :func:`wanted`).
         stream: where the lines go (default ``sys.stderr``).
         beat: seconds between lines (default 5 on a terminal, 15 otherwise).
+        what: the word of the lines; a command whose stages run without a bar and name
+            themselves (``jaxtma compare``) says ``"working"``, not ``"compiling"``.
     """
 
-    def __init__(self, label: str, enabled: bool | None = None, stream=None, beat=None):
+    def __init__(
+        self, label: str, enabled: bool | None = None, stream=None, beat=None, what="compiling"
+    ):
         self.label = label
+        self.what = what
         self.stream = sys.stderr if stream is None else stream
         self.enabled = wanted(self.stream) if enabled is None else enabled
         if beat is None:
@@ -88,11 +93,11 @@ class Heartbeat:
                 continue
             if now - last_said >= self.beat:
                 last_said = now
-                self._say(f"{self.label}: compiling ... {now - since:.0f} s")
+                self._say(f"{self.label}: {self.what} ... {now - since:.0f} s")
 
     def __enter__(self) -> Heartbeat:
         if self.enabled:
-            self._say(f"{self.label}: compiling ...")
+            self._say(f"{self.label}: {self.what} ...")
             self._thread = threading.Thread(target=self._run, daemon=True)
             self._thread.start()
         return self
