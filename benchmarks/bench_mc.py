@@ -609,8 +609,9 @@ def bench_cli_cache(paper_runs=50):
 
     Returns:
         One dict per command: ``command``, ``first_s``, ``second_s``, ``cache_entries`` and
-        ``same_stdout`` (the second run printed the first's stdout, bit for bit; the tune's
-        tables hold no timings).
+        ``same_result``: the second run gave the first's result bit for bit (``paper``: its
+        stdout; ``tune``: the winner's settings file, since its table's "compute" column holds
+        the gradient cost measured in that run, a timing).
     """
     import tempfile
 
@@ -630,7 +631,7 @@ def bench_cli_cache(paper_runs=50):
             env["JAXTMA_CACHE_DIR"] = os.path.join(tmp, "xla")
             extra = ["--params-out", os.path.join(tmp, "tuned.json")] if argv[0] == "tune" else []
             row = {"command": label}
-            stdouts = []
+            results = []
             for run in ("first", "second"):
                 log(f"cli, {run} run ({'cold' if run == 'first' else 'warm'} cache): {label}")
                 seconds, proc = _cli_run([*argv, *extra], env)
@@ -638,11 +639,15 @@ def bench_cli_cache(paper_runs=50):
                     row["error"] = proc.stderr[-500:]
                     break
                 row[f"{run}_s"] = seconds
-                stdouts.append(proc.stdout)
+                if extra:
+                    with open(extra[1], "rb") as f:
+                        results.append(f.read())
+                else:
+                    results.append(proc.stdout)
             row["cache_entries"] = len(os.listdir(env["JAXTMA_CACHE_DIR"])) if os.path.isdir(
                 env["JAXTMA_CACHE_DIR"]) else 0  # fmt: skip
-            if len(stdouts) == 2:
-                row["same_stdout"] = stdouts[0] == stdouts[1]
+            if len(results) == 2:
+                row["same_result"] = results[0] == results[1]
             out.append(row)
     return out
 
@@ -657,7 +662,7 @@ def print_cli_cache(rows):
         print(
             f"  {r['command']}: first {r['first_s']:.1f} s, second {r['second_s']:.1f} s "
             f"({r['first_s'] / r['second_s']:.1f}x; {r['cache_entries']} cache entries; same "
-            f"stdout: {r['same_stdout']})"
+            f"result: {r['same_result']})"
         )
 
 
