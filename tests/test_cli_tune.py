@@ -213,3 +213,26 @@ def test_cli_tune_sigterm_then_resume_gives_the_same_study(tmp_path, capsys):
     assert _table(cap.out) == _table(ref.out)
     winner = json.loads((tmp_path / "t.json").read_text())
     assert winner == json.loads((tmp_path / "r.json").read_text()) and "tuned_on" in winner
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_header_names_kinds_settings_family_dtype_and_devices(tmp_path, monkeypatch, capsys):
+    """The header (issue 17 item 2) is printed on stderr before the study starts."""
+    from jaxtma.experiments import tuning_study
+
+    def stop(*a, **k):
+        raise _Stop
+
+    monkeypatch.setattr(tuning_study, "search_study", stop)
+    with pytest.raises(_Stop):
+        cli.main(["tune", "--family", "two_leg", "--filter", "imm", "--study", "test",
+                  "--params-out", str(tmp_path / "t.json"), "--quiet"])  # fmt: skip
+    captured = capsys.readouterr()
+    header = captured.err.splitlines()[0]
+    assert header.startswith("jaxtma tune ") and "filter imm (searched)" in header
+    assert "settings the paper defaults, study test" in header and "family two_leg" in header
+    assert "dtype float64" in header and "devices cpu x1" in header
+    assert captured.out == "" and not (tmp_path / "t.json").exists()

@@ -21,7 +21,7 @@ from io import StringIO
 from jaxtma import stats
 from jaxtma._checks import short as _short
 from jaxtma._limits import MAX_SAMPLES
-from jaxtma.cli import options
+from jaxtma.cli import header, options, progress
 from jaxtma.cli.families import add_family_argument
 
 
@@ -640,16 +640,21 @@ def main(args) -> int:
     except (ValueError, OSError) as err:
         print(f"jaxtma compare: {err}", file=sys.stderr)
         return 2
-    comparison = compare.run(
-        rows,
-        cases=cases,
-        family=family,
-        family_name=args.family,
-        runs=args.runs,
-        num_samples=args.samples,
-        seed=args.seed,
-        at=at,
-    )
+    print(header.header_line("compare", ", ".join(filter_names), source=header.params_source(args),
+                             family=args.family, dtype="float64"), file=sys.stderr)  # fmt: skip
+    # compare names its stages ("compiling ukf-full ...") and runs each in one call, without a
+    # bar: the heartbeat gives the elapsed time in between.
+    with progress.Heartbeat("jaxtma compare", what="working"):
+        comparison = compare.run(
+            rows,
+            cases=cases,
+            family=family,
+            family_name=args.family,
+            runs=args.runs,
+            num_samples=args.samples,
+            seed=args.seed,
+            at=at,
+        )
     if args.out is not None:
         from jaxtma import plots
 
