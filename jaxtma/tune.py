@@ -70,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxtma import metrics, montecarlo, stats, summary
+from jaxtma import metrics, montecarlo, stats
 from jaxtma import params as params_lib
 from jaxtma import scenario as scenario_lib
 from jaxtma._checks import check_int
@@ -804,7 +804,7 @@ class Constraints(NamedTuple):
     nees_outlier_ratio: float | None = 1.0
     nees_peak_ratio: float | None = None
     penalty: float = 1000.0
-    nees_outlier_floor: float | None = 1.0 - summary.NEES_OUTLIER_PROBABILITY
+    nees_outlier_floor: float | None = 0.005  # 1 - NEES_OUTLIER_PROBABILITY, as a clean float
 
     def validate(self) -> Constraints:
         """Check the fields (``ValueError`` naming the field and the allowed range)."""

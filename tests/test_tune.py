@@ -9,7 +9,7 @@ import numpy as np
 import optax
 import pytest
 
-from jaxtma import families, montecarlo, stats, tune
+from jaxtma import families, montecarlo, stats, summary, tune
 from jaxtma.filters import EKF, IMM, UKF, Vmapped
 from jaxtma.params import IMM_SCHEMA, UKF_SCHEMA, make_params
 
@@ -275,7 +275,9 @@ def test_nees_outlier_constraint_excludes_a_violating_setting():
 def test_nees_outlier_floor_passes_a_consistent_setting():
     # The reference below the nominal 0.5 % tail: a setting at 0.49 % is consistent and passes
     # (the default floor), one at 0.6 % is over both the floor and the reference and fails.
-    assert tune.Constraints().nees_outlier_floor == pytest.approx(0.005)
+    assert tune.Constraints().nees_outlier_floor == pytest.approx(
+        1 - summary.NEES_OUTLIER_PROBABILITY, rel=1e-12
+    )
     ref = _metrics(40.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.0042)
     c = tune.Constraints()
     consistent = _metrics(30.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.0049)
