@@ -57,7 +57,7 @@ jax.config.update("jax_enable_x64", True)
 
 from jaxtma import batch_sim, families, montecarlo, scenario  # noqa: E402
 from jaxtma.detect import FilterConfig  # noqa: E402
-from jaxtma.filters import UKF, Vmapped, drivers, ukf  # noqa: E402
+from jaxtma.filters import UKF, Vmapped, drivers, fast_ukf, ukf  # noqa: E402
 from jaxtma.params import make_params  # noqa: E402
 
 T = 600
@@ -522,6 +522,121 @@ def bench_shard(n, block, dtypes):
     return rows
 
 
+def _filter_alone_fn(devs, dtype_name):
+    """Jitted ``fast_ukf.filter_batch`` over a ``(B, T, ...)`` batch sharded on ``devs``.
+
+    Returns a function of ``Measurements`` giving per-trajectory ``(sum of NIS, final
+    estimate)``; the scan writes every history (what ``filter_batch`` returns), only the
+    transfer back is reduced.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(devs), ("b",))
+    batch = NamedSharding(mesh, PartitionSpec("b"))
+    params = UKF().default_params(jnp.dtype(dtype_name))
+
+    def fn(meas):
+        est, info = fast_ukf.filter_batch(params, meas, UKF())
+        return jnp.sum(info.nis, axis=1), est.x[:, -1]
+
+    return jax.jit(fn, in_shardings=batch, out_shardings=batch), batch
+
+
+def engine_vs_filter_child(n, devices, block, dtype_name, repeats):
+    """The engine end to end and the filter alone, same N, T, devices and dtype (one process).
+
+    ``montecarlo.run`` (simulation, filter, online summaries) against
+    ``fast_ukf.filter_batch`` on measurements simulated beforehand (``vmap(scenario.simulate)``
+    of the same scenario, already on the devices), both over ``devices`` devices in blocks of
+    the engine's per-device block; the repeats interleave the two, and each row keeps its
+    fastest repeat, so that their ratio shows what simulation and summaries cost.
+    """
+    platform = DEVICE.platform if DEVICE is not None else "cpu"
+    devs = [d for d in jax.local_devices() if d.platform == platform][:devices]
+    dtype = jnp.dtype(dtype_name)
+    family = families.get_family("scenario2", T, dtype)
+    bank = UKF().default_params(dtype)
+    key = jax.random.PRNGKey(0)
+    kw = dict(block_size=block or None, progress=False, devices=devs, dtype=dtype_name)
+    t = time.perf_counter()
+    res = montecarlo.run(key, family, UKF(), bank, T, n, **kw)
+    engine_first = time.perf_counter() - t
+    step = res.block_size * len(devs)
+    nblocks = -(-n // step)
+    keys = montecarlo.trajectory_keys(key, 0, nblocks * step)
+    simulate = jax.jit(jax.vmap(lambda k: scenario.simulate(k, family(k), T)[1]))
+    fn, sharding = _filter_alone_fn(devs, dtype_name)
+    blocks = [
+        jax.device_put(simulate(montecarlo.scenario_keys(keys[b * step : (b + 1) * step])),
+                       sharding)
+        for b in range(nblocks)
+    ]  # fmt: skip
+    jax.block_until_ready(blocks)
+    t = time.perf_counter()
+    compiled = fn.lower(blocks[0]).compile()
+    filter_compile = time.perf_counter() - t
+    jax.block_until_ready([compiled(m) for m in blocks])  # warm-up
+    engine_times, filter_times = [], []
+    for _ in range(repeats):  # interleaved: load changes hit both rows alike
+        t = time.perf_counter()
+        montecarlo.run(key, family, UKF(), bank, T, n, **kw)
+        engine_times.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        outs = [compiled(m) for m in blocks]
+        jax.block_until_ready(outs)
+        filter_times.append(time.perf_counter() - t)
+    nis = np.concatenate([np.asarray(o[0]) for o in outs])
+    what = "host device(s)" if platform == "cpu" else f"{platform} device(s)"
+    common = dict(dtype=dtype_name, block=res.block_size, devices=len(devs),
+                  peak_rss_mib=peak_rss_mib(), load=load())  # fmt: skip
+    engine = min(engine_times)
+    alone = min(filter_times)
+    return [
+        dict(kind=f"engine: montecarlo.run, {len(devs)} {what}", n=n,
+             padding_fraction=res.padding_fraction, compile_s=engine_first - engine,
+             run_s=engine, tsteps_per_s=n * T / engine,
+             nonfinite=int(np.sum(res.summary.nonfinite)), **common),
+        dict(kind=f"filter alone: filter_batch, {len(devs)} {what}", n=nblocks * step,
+             padding_fraction=0.0, compile_s=filter_compile, run_s=alone,
+             tsteps_per_s=nblocks * step * T / alone,
+             nonfinite=int(np.sum(~np.isfinite(nis))), **common),
+    ]  # fmt: skip
+
+
+def bench_engine_vs_filter(n, block, dtypes, repeats):
+    """Engine end to end beside the filter alone on 2 devices, float64 and float32.
+
+    On the CPU each dtype runs in a subprocess with
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (2 host devices); on a GPU in
+    this process over the local GPUs.
+    """
+    rows = []
+    if DEVICE.platform != "cpu":
+        ndev = len([d for d in jax.local_devices() if d.platform == DEVICE.platform])
+        for dtype_name in dtypes:
+            rows.extend(engine_vs_filter_child(n, ndev, block, dtype_name, repeats))
+        return rows
+    for dtype_name in dtypes:
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = (
+            env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+        ).strip()
+        env["PYTHONPATH"] = os.pathsep.join(
+            [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
+            + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])
+        )
+        cmd = [sys.executable, os.path.abspath(__file__), "--_engine-child", str(n), "2",
+               str(block or 0), dtype_name, str(repeats)]  # fmt: skip
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if out.returncode != 0:
+            log(out.stderr[-2000:])
+            rows.append(dict(kind="engine vs filter alone, 2 host device(s)", dtype=dtype_name,
+                             error=out.stderr[-300:]))  # fmt: skip
+            continue
+        rows.extend(json.loads(out.stdout.strip().splitlines()[-1]))
+    return rows
+
+
 def bench_million(block):
     """10^6 x 600 of the paper family, float64, on the CPU's 2 host devices (subprocess)."""
     if DEVICE.platform == "cpu" and len(jax.devices()) < 2:
@@ -690,7 +805,7 @@ def main(argv=None):
     ap.add_argument(
         "--skip",
         default="",
-        help="comma list of: fast,simulation,kernels,reference,filterpy,gradient,shard",
+        help="comma list of: fast,simulation,kernels,reference,filterpy,gradient,shard,engine",
     )
     ap.add_argument("--sizes", default=None, help="comma list of N for the fast-kernel rows")
     ap.add_argument("--baseline-n", type=int, default=None, help="N of the reference baseline")
@@ -698,6 +813,7 @@ def main(argv=None):
     ap.add_argument("--reverse", action="store_true", help="also time reverse mode (grad)")
     ap.add_argument("--_shard-child", nargs=4, help=argparse.SUPPRESS)
     ap.add_argument("--_million-child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--_engine-child", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     try:
         DEVICE = jax.devices(args.device)[0]
@@ -707,6 +823,11 @@ def main(argv=None):
     if args._shard_child:
         n, d, block, dtype_name = args._shard_child
         shard_child(int(n), int(d), int(block), dtype_name)
+        return 0
+    if args._engine_child:
+        n, d, block, dtype_name, reps = args._engine_child
+        print(json.dumps(engine_vs_filter_child(int(n), int(d), int(block), dtype_name,
+                                                int(reps))))  # fmt: skip
         return 0
     if args._million_child:
         print(json.dumps(bench_million(args.block)))
@@ -743,6 +864,9 @@ def main(argv=None):
             if "shard" not in skip:
                 log("montecarlo.run, 1 and 2 devices")
                 rows.extend(bench_shard(n_main, args.block, dtypes))
+            if "engine" not in skip:
+                log(f"engine vs filter alone, 2 devices, N={n_main}")
+                rows.extend(bench_engine_vs_filter(n_main, args.block, dtypes, repeats))
             if "reference" not in skip:
                 n = args.baseline_n or n_main
                 for dtype in (jnp.float64, jnp.float32):
@@ -786,6 +910,12 @@ def main(argv=None):
         if fast and ref:
             ratios[f"fast kernel (1 device) / jit(vmap(run_one)), {dtype}"] = (
                 fast["tsteps_per_s"] / ref["tsteps_per_s"]
+            )
+        eng = find("engine: ", dtype)
+        alone = find("filter alone: ", dtype)
+        if eng and alone:
+            ratios[f"engine / filter alone (2 devices), {dtype}"] = (
+                eng["tsteps_per_s"] / alone["tsteps_per_s"]
             )
     fpy = find("filterpy", "float64")
     fast64 = find("fast", "float64")
