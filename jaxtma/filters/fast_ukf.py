@@ -38,7 +38,10 @@ Choices:
   of the block needs it", so the steady state skips them (under an outer ``vmap`` over
   parameters the Joseph predicate is batched and ``cond`` becomes ``select``: both branches
   run). A block in which some trajectory repairs at every step pays the Joseph cost at every
-  step.
+  step. The branches' operands are tuples of ``(B,)`` vectors that the step materialises
+  anyway (stacked inside the Joseph branch, not before the ``cond``: six concatenations of
+  105 rows at every step otherwise), and the first-sample fields of the state are updated
+  inside the initialisation branch, so that in the steady state they pass through.
 * XLA:CPU re-fuses cheap producers into each of their consumers (and drops
   ``optimization_barrier``). The Cholesky factors therefore divide by the pivot instead of
   multiplying by its reciprocal, because XLA does not copy a division into several consumers.
@@ -439,9 +442,11 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
     )
     ok = _pd(P_std, N)
 
-    def joseph(packed):
+    def joseph(operands):
         # Rarely taken: written with (6, 6, B) arrays to keep the program (compile time) small.
-        P_std_a, P_pred_a, L_a, W_a, Ly_a, Pxy_a = packed
+        # The operands are stacked here, in the branch: stacked outside, they cost six
+        # concatenations (105 rows) at every step.
+        P_pred_a, L_a, W_a, Ly_a, Pxy_a = (jnp.stack(o) for o in operands[1:])
         Pf = _unpack([P_pred_a[q] for q in range(21)], N, 0)
         Lf = [[L_a[_k(i, j)] if j <= i else None for j in range(N)] for i in range(N)]
         Pxy3 = Pxy_a.reshape((N, 3) + Pxy_a.shape[1:])
@@ -475,20 +480,21 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
         )
         Pj = [0.5 * (J[i, j] + J[j, i]) for i in range(N) for j in range(i + 1)]
         ok_j = _pd(Pj, N)
-        return jnp.where(ok_j, jnp.stack(Pj), P_pred_a)
+        return tuple(jnp.where(ok_j, Pj[q], P_pred_a[q]) for q in range(21))
 
-    def no_repair(packed):
-        return packed[0]
+    def no_repair(operands):
+        return operands[0]
 
-    packed = (
-        jnp.stack(P_std),
-        jnp.stack(P_pred),
-        jnp.stack([L[i, j] for i in range(N) for j in range(i + 1)]),
-        jnp.stack([Wxy[r][a] for r in range(N) for a in range(3)]),
-        jnp.stack([Ly[i, j] for i in range(3) for j in range(i + 1)]),
-        jnp.stack([Pxy[r][a] for r in range(N) for a in range(3)]),
+    # Tuples of (B,) vectors that the step materialises anyway (divisions, shared entries).
+    operands = (
+        P_std,
+        P_pred,
+        tuple(L[i, j] for i in range(N) for j in range(i + 1)),
+        tuple(Wxy[r][a] for r in range(N) for a in range(3)),
+        tuple(Ly[i, j] for i in range(3) for j in range(i + 1)),
+        tuple(Pxy[r][a] for r in range(N) for a in range(3)),
     )
-    P_fix = jax.lax.cond(jnp.any(fused & ~ok), joseph, no_repair, packed)
+    P_fix = jax.lax.cond(jnp.any(fused & ~ok), joseph, no_repair, operands)
     P_upd = tuple(jnp.where(ok, P_std[q], P_fix[q]) for q in range(len(P_std)))
 
     # ---- initialisation (first two valid samples), only while some trajectory needs it
@@ -502,17 +508,23 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
         x_init, P_init = _two_point(
             state.first_position, state.first_cov, r_now, P_now, disp0, init_dt
         )
-        return jnp.stack(r_now + P_now + x_init + P_init)
+        storing = valid & (stage == 0)
+        first = (
+            tuple(jnp.where(storing, r_now[i], state.first_position[i]) for i in range(3)),
+            tuple(jnp.where(storing, P_now[q], state.first_cov[q]) for q in range(6)),
+            jnp.where(storing, time, state.first_time),
+            tuple(jnp.where(storing, obs[i], state.first_observer[i]) for i in range(3)),
+        )
+        return tuple(x_init), tuple(P_init), first
 
     def no_init(_):
-        return jnp.ones((36,) + time.shape, dtype)
+        # No trajectory initialises (x_init, P_init are unused) or stores a first sample (the
+        # first_* fields pass through): the steady state pays no kernel for them.
+        first = (state.first_position, state.first_cov, state.first_time, state.first_observer)
+        return state.x, state.P, first
 
     # The cond also keeps XLA from re-fusing (and recomputing) this block in each consumer.
-    init = jax.lax.cond(jnp.any(valid & (stage < 2)), init_branch, no_init, None)
-    r_now = tuple(init[q] for q in range(3))
-    P_now = tuple(init[q] for q in range(3, 9))
-    x_init = tuple(init[q] for q in range(9, 15))
-    P_init = tuple(init[q] for q in range(15, 36))
+    x_init, P_init, first = jax.lax.cond(jnp.any(valid & (stage < 2)), init_branch, no_init, None)
     initialising = valid & (stage == 1)
 
     x_new = tuple(
@@ -544,7 +556,6 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
         config, params, state.detector, nis, fused, running, external_gate, normalised
     )
 
-    storing = valid & (stage == 0)
     new_stage = stage + (valid & (stage < 2)).astype(jnp.int32)
     keep_time = running | initialising
     new_state = _State(
@@ -552,12 +563,10 @@ def _step(params: FilterParams, config: FilterConfig, state: _State, inputs):
         P=P_new,
         detector=detector,
         stage=new_stage,
-        first_position=tuple(
-            jnp.where(storing, r_now[i], state.first_position[i]) for i in range(3)
-        ),
-        first_cov=tuple(jnp.where(storing, P_now[q], state.first_cov[q]) for q in range(6)),
-        first_time=jnp.where(storing, time, state.first_time),
-        first_observer=tuple(jnp.where(storing, obs[i], state.first_observer[i]) for i in range(3)),
+        first_position=first[0],
+        first_cov=first[1],
+        first_time=first[2],
+        first_observer=first[3],
         time=jnp.where(keep_time, time, state.time),
         observer=tuple(jnp.where(keep_time, obs[i], state.observer[i]) for i in range(3)),
     )
