@@ -222,6 +222,29 @@ def test_histories_with_missing_samples_and_uneven_dt():
         close(getattr(info_f, name), getattr(info_r, name), name)
 
 
+def test_joseph_repairs_match_reference():
+    # A strongly negative beta (central covariance weight) makes the standard update lose
+    # positive definiteness at some steps: the Joseph branch runs (and its operands, passed
+    # to the cond as tuples of vectors, are the right ones) exactly where the reference's does.
+    keys, scen = _batch(1, seed=3)
+    _, meas = jax.vmap(scenario.simulate, in_axes=(0, 0, None))(keys, scen, 120)
+    params = make_params()._replace(beta=jnp.asarray(-8.0))
+    config = FilterConfig()
+    est_f, info_f = jax.jit(lambda p, m: fast.filter_batch(p, m, config))(params, meas)
+    est_r, info_r = jax.jit(jax.vmap(lambda p, m: ukf.run_filter(p, m, config), in_axes=(None, 0)))(
+        params, meas
+    )
+    repaired = np.asarray(info_f.repaired)
+    np.testing.assert_array_equal(repaired, np.asarray(info_r.repaired))
+    assert repaired.sum() >= 2, repaired.sum(axis=1)  # the branch is exercised
+    for a, b, name in ((est_f.x, est_r.x, "x"), (est_f.P, est_r.P, "P")):
+        a, b = np.asarray(a), np.asarray(b)
+        chex.assert_tree_all_finite(a)
+        scale = np.max(np.abs(b), axis=1, keepdims=True) + 1e-300  # per trajectory, component
+        worst = float(np.max(np.abs(a - b) / scale))
+        assert worst <= 1e-9, (name, worst)
+
+
 def test_float32_smoke():
     keys, scen32 = _hard_batch(jnp.float32)
     a = _fast(keys, scen32, make_params(dtype=jnp.float32), FilterConfig(), T)
