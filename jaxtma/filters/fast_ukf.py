@@ -46,7 +46,14 @@ Choices:
   ``optimization_barrier``). The Cholesky factors therefore divide by the pivot instead of
   multiplying by its reciprocal, because XLA does not copy a division into several consumers.
   Packing the scan carry into a few stacked arrays measured 2.5x slower (the stack fusion
-  recomputes its producers), so the carry is a tuple of ``(B,)`` vectors.
+  recomputes its producers), so the carry is a tuple of ``(B,)`` vectors. Measured and not
+  kept (issue 17): the Cholesky factors as one stacked ``(rows, B)`` column per pivot, with
+  the triangular solves as extra rows (283-287 kernels per step against 280: XLA rewrites
+  ``A / broadcast(b)`` and ``A / sqrt(b)`` into a multiplication by ``1 / b`` or
+  ``rsqrt(b)``, which it then re-fuses into, and recomputes in, every consumer); the
+  summaries' NEES reusing the positive-definiteness check's factor under a ``cond`` (288
+  kernels, no measurable gain); ``lax.scan(..., unroll=2)`` (16 % slower, compile 30 %
+  longer).
 * ``atan2`` is a polynomial/rational approximation (:func:`atan2`): Cephes' ``atan`` rational
   in float64 (measured max relative error 2.3e-16 against ``numpy.arctan2``),
   Cephes' ``atanf`` polynomial in float32 (2.4e-7), after reducing ``min/max`` to
