@@ -109,9 +109,8 @@ class Mixture(NamedTuple):
                 ok = isinstance(w, (int, float)) and not isinstance(w, bool)
                 if not (ok and math.isfinite(w) and w > 0):
                     raise ValueError(f"weights[{i}] = {w!r} is out of range: allowed (0, inf)")
-        lengths = {
-            getattr(c, "samples", getattr(c, "num_samples", None)) for c in self.components
-        } - {None}
+        found = (getattr(c, "samples", getattr(c, "num_samples", None)) for c in self.components)
+        lengths = {int(n) for n in found if n is not None}
         if len(lengths) > 1:
             raise ValueError(
                 f"components have different run lengths {sorted(lengths)}: allowed one "
