@@ -307,6 +307,10 @@ class Checkpoint:
     def save_record(self, name: str, value) -> None:
         """Write ``value`` (see the module docstring for what it may hold) as block ``name``.
 
+        Args:
+            name: the block's name (file ``name.blk`` in the folder).
+            value: the result to store.
+
         Raises:
             TypeError: ``value`` holds something a record cannot (an object not of jaxtma,
                 a set, ...), before anything is written.
@@ -322,6 +326,12 @@ class Checkpoint:
 
         A missing, corrupt or unreadable record is :data:`MISSING` (a corrupt file is deleted
         and counted in :attr:`corrupt`, as by :meth:`load`).
+
+        Args:
+            name: the block's name, as given to :meth:`save_record`.
+
+        Returns:
+            The decoded value (arrays as numpy arrays), or :data:`MISSING`.
         """
         data = self.load(name)
         if data is None:
@@ -340,6 +350,18 @@ class Checkpoint:
 
         Otherwise ``compute()`` runs and its result is saved as ``name`` (atomically) before it
         is returned, so an interruption loses at most the stage that was running.
+
+        Args:
+            name: the record's block name.
+            compute: callable of no arguments returning the stage's result (a value
+                :meth:`save_record` accepts).
+
+        Returns:
+            The stored result, or ``compute()``'s.
+
+        Raises:
+            TypeError: ``compute()``'s result holds something a record cannot (as
+                :meth:`save_record`); nothing is saved.
         """
         value = self.load_record(name)
         if value is not MISSING:

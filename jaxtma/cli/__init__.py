@@ -45,7 +45,20 @@ def version() -> str:
 
 
 def main(argv=None) -> int:
-    """Run the command line ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+    """Run the command line ``argv`` (default ``sys.argv[1:]``); returns the exit code.
+
+    Args:
+        argv: the arguments after the program name (strings), or ``None`` for
+            ``sys.argv[1:]``.
+
+    Returns:
+        The command's exit code; 2 without a command or for a bad runtime option
+        (:func:`jaxtma.cli.options.setup_runtime`, message on stderr).
+
+    Raises:
+        SystemExit: from ``argparse``: code 2 for an unknown or malformed option, 0 after
+            ``--help`` or ``--version``.
+    """
     avoid_cpu_scheduler_deadlock()
     parser = argparse.ArgumentParser(prog="jaxtma", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")

@@ -45,7 +45,11 @@ from jaxtma.cli.families import add_family_argument, family_from_args
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the options of ``jaxtma mc`` to ``parser``."""
+    """Add the options of ``jaxtma mc`` to ``parser``.
+
+    Args:
+        parser: the ``mc`` subcommand's parser, changed in place.
+    """
     add_family_argument(parser)
     parser.add_argument("--runs", type=int, default=1000, help="trajectories N (default 1000)")
     parser.add_argument(
@@ -162,7 +166,19 @@ def _label(params: dict, varied) -> str:
 
 
 def format_table(stats: list, varied) -> str:
-    """Plain-text table, one row per bank member."""
+    """Plain-text table, one row per bank member.
+
+    Args:
+        stats: one dict per bank member, as :func:`jaxtma.stats.summarise_bank` returns
+            (``params``, ``total``, ``fraction_detected``, ``detection_delay_median``,
+            ``false_alarm_rate``, ``position_rmse_mean``, ``mean_nis``, ``repairs``,
+            ``nonfinite``); undefined figures (``None``) print as ``-``.
+        varied: the parameter keys that label the rows (``key=value``); empty: the row is
+            ``default`` (no params) or ``base``.
+
+    Returns:
+        The table's lines joined by newlines: header, rule, one row per member.
+    """
     head = (
         "setting",
         "conv",
@@ -263,6 +279,10 @@ def main(args) -> int:
 
     0 on success, 2 on bad input (or a run that does not fit in memory), and ``128 + signum``
     (130, 143) when SIGINT or SIGTERM stops the run between blocks.
+
+    Args:
+        args: the namespace parsed by the options of :func:`configure` and
+            :func:`jaxtma.cli.options.add_runtime_arguments`.
     """
     try:
         _validate(args)

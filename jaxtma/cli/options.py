@@ -67,7 +67,14 @@ def _config_options() -> dict[str, tuple[Any, list[str]]]:
 
 
 def add_filter_arguments(parser: argparse.ArgumentParser, *, flags: bool = True) -> None:
-    """``--filter``, ``--params``, ``--preset`` and (with ``flags``) one flag per parameter."""
+    """``--filter``, ``--params``, ``--preset`` and (with ``flags``) one flag per parameter.
+
+    Args:
+        parser: the command's parser, changed in place.
+        flags: also add the parameter flags (``--sigma-w``..., stored as ``p_<key>``) and
+            the static option flags (``--window``..., stored as ``c_<key>``) of every filter
+            kind.
+    """
     from jaxtma import io
 
     names = filter_kinds()
@@ -126,6 +133,15 @@ def _read_settings_file(path: str) -> dict:
 def filter_from_args(args, dtype):
     """``(filter, params)`` from the parsed options (see the module docstring).
 
+    Args:
+        args: namespace parsed with :func:`add_filter_arguments` (``filter``, ``params``,
+            ``preset`` and the ``p_*``/``c_*`` flags; flags left out count as not given).
+        dtype: floating dtype of the parameter leaves (:func:`select_dtype`).
+
+    Returns:
+        ``(filter, params)``: the filter value and its validated params container (scalar
+        leaves of ``dtype``), flags overriding the file's or preset's values.
+
     Raises:
         ValueError: naming the flag, file or field at fault.
         OSError: for an unreadable file.
@@ -182,7 +198,12 @@ DTYPES = ("float64", "float32")
 def add_dtype_argument(
     parser: argparse.ArgumentParser, help: str = "computation dtype (default float64)"
 ) -> None:
-    """``--dtype`` of every command that has one: ``float64`` (default) or ``float32``."""
+    """``--dtype`` of every command that has one: ``float64`` (default) or ``float32``.
+
+    Args:
+        parser: the command's parser, changed in place.
+        help: the option's help text.
+    """
     parser.add_argument("--dtype", choices=DTYPES, default="float64", help=help)
 
 
@@ -213,12 +234,30 @@ def select_dtype(name: str):
 
 
 def dtype_from_args(args):
-    """:func:`select_dtype` of the parsed ``--dtype`` (:func:`add_dtype_argument`)."""
+    """:func:`select_dtype` of the parsed ``--dtype`` (:func:`add_dtype_argument`).
+
+    Args:
+        args: namespace with ``dtype``, one of :data:`DTYPES`.
+
+    Returns:
+        ``jnp.float64`` (x64 switched on) or ``jnp.float32``.
+
+    Raises:
+        ValueError: for a name outside :data:`DTYPES`.
+    """
     return select_dtype(args.dtype)
 
 
 def ensure_output_folder(path: str, flag: str) -> None:
-    """Raise ``ValueError`` unless the folder that will hold ``path`` exists."""
+    """Raise ``ValueError`` unless the folder that will hold ``path`` exists.
+
+    Args:
+        path: the file to be written (``~`` expanded, links resolved).
+        flag: how the message names it (e.g. ``"--json"``).
+
+    Raises:
+        ValueError: naming ``flag``, ``path`` and the missing folder.
+    """
     folder = Path(path).expanduser().resolve().parent
     if not folder.is_dir():
         raise ValueError(f"{flag} {path}: folder {folder} does not exist")
@@ -229,7 +268,18 @@ SEED_RANGE = (0, 2**32 - 1)
 
 
 def seed_value(text: str) -> int:
-    """``argparse`` type of ``--seed``: an integer in :data:`SEED_RANGE`."""
+    """``argparse`` type of ``--seed``: an integer in :data:`SEED_RANGE`.
+
+    Args:
+        text: the option's text.
+
+    Returns:
+        The seed.
+
+    Raises:
+        argparse.ArgumentTypeError: for text that is not an integer or lies outside
+            :data:`SEED_RANGE` (argparse reports it with exit code 2).
+    """
     from jaxtma._checks import short as _short
 
     low, high = SEED_RANGE
@@ -245,7 +295,12 @@ def seed_value(text: str) -> int:
 
 
 def add_seed_argument(parser: argparse.ArgumentParser, help: str = "random seed") -> None:
-    """``--seed`` with the one rule of every command (:data:`SEED_RANGE`, default 0)."""
+    """``--seed`` with the one rule of every command (:data:`SEED_RANGE`, default 0).
+
+    Args:
+        parser: the command's parser, changed in place.
+        help: the start of the option's help text (the range and default are appended).
+    """
     low, high = SEED_RANGE
     parser.add_argument(
         "--seed", type=seed_value, default=0, help=f"{help}, integer [{low}, {high}] (default 0)"
@@ -253,7 +308,11 @@ def add_seed_argument(parser: argparse.ArgumentParser, help: str = "random seed"
 
 
 def add_results_json_argument(parser: argparse.ArgumentParser) -> None:
-    """``--json`` (``args.json_path``) of a command that also writes figures into ``--out``."""
+    """``--json`` (``args.json_path``) of a command that also writes figures into ``--out``.
+
+    Args:
+        parser: the command's parser, changed in place.
+    """
     parser.add_argument(
         "--json",
         dest="json_path",
@@ -290,6 +349,13 @@ def check_output_file(path: str, flag: str, *, inputs=(), created_folder=None) -
     ``created_folder``: a folder the command creates before writing (its ``--out``); a file
     directly inside it may name a folder that does not exist yet.
 
+    Args:
+        path: the file.
+        flag: how messages name it (e.g. ``"--json"``).
+        inputs: files the command reads, which ``path`` must not replace (``None`` entries
+            are skipped).
+        created_folder: see above; ``None``: none.
+
     Raises:
         ValueError, OSError: naming the flag (see :func:`jaxtma.io.check_output_path`).
     """
@@ -299,7 +365,18 @@ def check_output_file(path: str, flag: str, *, inputs=(), created_folder=None) -
 
 
 def devices_value(text: str) -> int:
-    """``argparse`` type of ``--devices``: an integer in ``[1, runtime.MAX_DEVICES]``."""
+    """``argparse`` type of ``--devices``: an integer in ``[1, runtime.MAX_DEVICES]``.
+
+    Args:
+        text: the option's text.
+
+    Returns:
+        The device count.
+
+    Raises:
+        argparse.ArgumentTypeError: for text that is not an integer or lies outside
+            ``[1, MAX_DEVICES]`` (argparse reports it with exit code 2).
+    """
     from jaxtma._checks import short as _short
     from jaxtma.runtime import MAX_DEVICES
 
@@ -315,7 +392,11 @@ def devices_value(text: str) -> int:
 
 
 def add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--devices N`` and ``--no-cache``, the options every command has (:func:`setup_runtime`)."""
+    """``--devices N`` and ``--no-cache``, the options every command has (:func:`setup_runtime`).
+
+    Args:
+        parser: the command's parser, changed in place (``devices``, ``no_cache``).
+    """
     from jaxtma.runtime import MAX_DEVICES
 
     g = parser.add_argument_group("runtime (every command)")

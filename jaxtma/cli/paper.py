@@ -25,7 +25,11 @@ FIGURES = {
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the options of ``jaxtma paper`` to ``parser``."""
+    """Add the options of ``jaxtma paper`` to ``parser``.
+
+    Args:
+        parser: the ``paper`` subcommand's parser, changed in place.
+    """
     options.add_seed_argument(parser)
     parser.add_argument(
         "--runs", type=int, default=1000, help="Monte Carlo runs per scenario (default 1000)"
@@ -86,7 +90,16 @@ def _fmt(value):
 
 
 def format_table(record) -> str:
-    """The text table of one scenario record (:func:`jaxtma.experiments.paper.table_row`)."""
+    """The text table of one scenario record (:func:`jaxtma.experiments.paper.table_row`).
+
+    Args:
+        record: the scenario's JSON record (``id``, ``paper``, ``single_run``,
+            ``monte_carlo``).
+
+    Returns:
+        The table's lines joined by newlines: title, header, one row per quantity (course,
+        speed, elevation, total) and the Monte Carlo footnote.
+    """
     mc = record["monte_carlo"]
     title = (
         "Table 3 - scenario 1, non-manoeuvring"
@@ -164,7 +177,13 @@ def _figures(result, out_dir, runs):
 
 
 def main(args) -> int:
-    """Run ``jaxtma paper`` on the parsed ``args``; returns the exit code (0, or 2: bad input)."""
+    """Run ``jaxtma paper`` on the parsed ``args``; returns the exit code (0, or 2: bad input).
+
+    Args:
+        args: the namespace parsed by the options of :func:`configure` and
+            :func:`jaxtma.cli.options.add_runtime_arguments`; ``runs`` in ``[1, 10000000]``,
+            ``samples`` in ``[320, MAX_SAMPLES]``.
+    """
     if args.runs < 1 or args.runs > 10_000_000:
         print(
             f"jaxtma paper: --runs = {args.runs} is out of range: allowed [1, 10000000]",

@@ -16,7 +16,11 @@ from jaxtma.cli import options
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the options of ``jaxtma plot`` to ``parser``."""
+    """Add the options of ``jaxtma plot`` to ``parser``.
+
+    Args:
+        parser: the ``plot`` subcommand's parser, changed in place.
+    """
     parser.add_argument("track", metavar="TRACK.csv", help="track CSV written by jaxtma track")
     parser.add_argument(
         "-o",
@@ -45,7 +49,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args) -> int:
-    """Run ``jaxtma plot`` on the parsed ``args``; returns the exit code (0, or 2: bad input)."""
+    """Run ``jaxtma plot`` on the parsed ``args``; returns the exit code (0, or 2: bad input).
+
+    Args:
+        args: the namespace parsed by the options of :func:`configure` and
+            :func:`jaxtma.cli.options.add_runtime_arguments`.
+    """
     from jaxtma import detect, io, plots
 
     try:

@@ -43,7 +43,11 @@ CHUNK_ROWS = 4096
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the options of ``jaxtma track`` to ``parser``."""
+    """Add the options of ``jaxtma track`` to ``parser``.
+
+    Args:
+        parser: the ``track`` subcommand's parser, changed in place.
+    """
     parser.add_argument("log", metavar="LOG.csv", help="recorded log (see README, Recorded logs)")
     parser.add_argument(
         "-o",
@@ -79,7 +83,16 @@ def _fail(message: str, code: int = EXIT_BAD_INPUT) -> int:
 
 
 def main(args) -> int:
-    """Run ``jaxtma track`` on the parsed ``args``; returns the exit code (0, 2 or 3)."""
+    """Run ``jaxtma track`` on the parsed ``args``; returns the exit code (0, 2 or 3).
+
+    Args:
+        args: the namespace parsed by the options of :func:`configure` and
+            :func:`jaxtma.cli.options.add_runtime_arguments`.
+
+    Returns:
+        0 on success, 2 (:data:`EXIT_BAD_INPUT`) on bad input, 3 (:data:`EXIT_NONFINITE`)
+        when the filter's estimate is not finite; nothing is written on 2 or 3.
+    """
     dtype = options.dtype_from_args(args)
 
     from jaxtma import io

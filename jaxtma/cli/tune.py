@@ -52,7 +52,11 @@ from jaxtma.cli.families import add_family_argument, family_from_args
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the options of ``jaxtma tune`` to ``parser``."""
+    """Add the options of ``jaxtma tune`` to ``parser``.
+
+    Args:
+        parser: the ``tune`` subcommand's parser, changed in place.
+    """
     add_family_argument(
         parser, default="mixed", help="the family to search, select and evaluate on"
     )
@@ -171,6 +175,10 @@ def main(args) -> int:
 
     0 on success, 2 on bad input (nothing written), ``128 + signum`` (130, 143) when SIGINT or
     SIGTERM stops the study (:mod:`jaxtma.cli.stop`).
+
+    Args:
+        args: the namespace parsed by the options of :func:`configure` and
+            :func:`jaxtma.cli.options.add_runtime_arguments`.
     """
     from jaxtma.cli import stop
 

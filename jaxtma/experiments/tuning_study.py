@@ -86,6 +86,16 @@ def structures(kind: str, profile: str = "full") -> list:
     kernel: ten times slower) the window with ``min_on`` 2 and the EWMA; the IMM one structure.
     ``quick`` keeps the two structures that won the full study for the UKF (window with
     ``min_on`` 2, EWMA) and the EWMA for the EKF (each structure costs its own compilations).
+
+    Args:
+        kind: ``"ukf"``, ``"ekf"`` or ``"imm"``.
+        profile: ``"full"``; any other profile gets the quick structures.
+
+    Returns:
+        The filter values (static structures) to search, in order.
+
+    Raises:
+        KeyError: for another ``kind``.
     """
     if kind == "imm":
         return [IMM()]
@@ -117,6 +127,16 @@ def clairvoyant_bound(
     (``UKF(gate_source="truth", truth_margin=m)``), with Q multiplied by ``f`` there and
     ``sigma_w`` everywhere: the limit of this schedule family for detectors that drive Q
     inflation (a filter with a turn model can beat it).
+
+    Args:
+        key: PRNG key of the runs (trajectory ``i`` is ``fold_in(key, i)``).
+        family: scenario family.
+        num_runs: trajectories per setting.
+        num_samples: run length ``T``.
+        fudges: Q multipliers ``f`` searched.
+        margins: gate margins ``m`` searched, in samples (one compiled filter each).
+        sigma_ws: process noise ``sigma_w`` values searched (user units, as in the schema).
+        progress: progress bars (tqdm) on stderr.
 
     Returns:
         ``((filter, params), table, trajectory_steps)``: the best setting, ``[(m, fudge,
@@ -237,6 +257,11 @@ def evaluate(
 def compare(evaluation: dict, label: str, reference: str) -> dict:
     """Paired differences ``label - reference`` of the total delay (same held-out keys).
 
+    Args:
+        evaluation: :func:`evaluate`'s result holding both labels.
+        label: the setting compared.
+        reference: the setting it is compared against (e.g. ``"default"``).
+
     Returns:
         ``{"mean_diff", "mean_diff_se", "relative", "relative_se", "straight_p90_relative"}``.
     """
@@ -278,6 +303,18 @@ def gap_closed(
 
     :func:`jaxtma.stats.gap_closed` of the labels' mean delays: ``None`` where the bound is
     less than ``min_gap`` better than the default, relative.
+
+    Args:
+        evaluation: :func:`evaluate`'s result holding the three labels.
+        label: the setting whose share is wanted.
+        default: label of the default setting.
+        bound: label of the clairvoyant bound.
+        min_gap: smallest relative improvement of the bound over the default that counts as
+            a gap.
+
+    Returns:
+        The fraction (0 at the default, 1 at the bound, negative when worse than the
+        default), or ``None`` (no gap, or a mean that is ``None`` or not finite).
     """
     d = evaluation[default]["all"]["mean"]
     b = evaluation[bound]["all"]["mean"]
@@ -365,7 +402,16 @@ def format_table(
 
 
 def legend_lines(evaluation: dict, aliases: dict, has_bound: bool) -> list[str]:
-    """The legend of :func:`format_table`: one line per column, one per merged row."""
+    """The legend of :func:`format_table`: one line per column, one per merged row.
+
+    Args:
+        evaluation: :func:`evaluate`'s result (its first entry gives the held-out run count).
+        aliases: ``{label: primary}`` of the rows merged into ``primary``.
+        has_bound: the table has the ``gap`` column (a clairvoyant row).
+
+    Returns:
+        The legend's lines, without newlines.
+    """
     n = next(iter(evaluation.values()))["all"]["n"]
     out = [
         f"Legend (held-out runs: {n}; delays in samples after k0, the manoeuvre onset or 3):",
@@ -509,6 +555,16 @@ def budget_size(budget: tuple[str, float], kinds, num_samples: int, profile: str
     floor); ``s`` is found by bisection so that the plan (:func:`study_plan`) costs the budget:
     its trajectory-steps, or its estimated wall minutes.
 
+    Args:
+        budget: ``("steps", trajectory-steps)`` or ``("minutes", estimated wall minutes)``.
+        kinds: filter kinds searched.
+        num_samples: run length ``T``.
+        profile: a :data:`PROFILES` key, the sizes scaled.
+        generalise: families the winner is evaluated on afterwards (counted in the cost).
+
+    Returns:
+        The scaled sizes (the keys of a :data:`PROFILES` entry).
+
     Raises:
         ValueError: a budget below what the smallest study (every size at its floor) costs,
             naming that cost.
@@ -587,7 +643,11 @@ class StageProgress:
         return rest * ratio
 
     def start(self, name: str) -> None:
-        """End the running stage and start ``name`` (the next stage of the plan)."""
+        """End the running stage and start ``name`` (the next stage of the plan).
+
+        Args:
+            name: the stage's name as printed (``"refine imm"``).
+        """
         import threading
 
         self.finish()
@@ -717,6 +777,15 @@ def study_manifest(kinds, *, family, family_name: str, profile: str, size: dict,
 def open_checkpoint(folder, fields: dict, *, resume: bool = False,
                     flag: str = "checkpoint") -> Checkpoint:  # fmt: skip
     """The study checkpoint in ``folder`` for :func:`study_manifest`'s ``fields``.
+
+    Args:
+        folder: the checkpoint folder (created when missing).
+        fields: the study's manifest (:func:`study_manifest`).
+        resume: continue the checkpoint the folder holds.
+        flag: how messages name the folder.
+
+    Returns:
+        The open :class:`jaxtma.checkpoint.Checkpoint`.
 
     Raises:
         jaxtma.checkpoint.ManifestMismatch: ``resume`` and the folder holds another study
@@ -986,7 +1055,15 @@ def _generalisation_rows(held_out, fam, labelled, num_runs, T, progress) -> dict
 
 
 def format_generalisation(gen: dict, runs: int) -> str:
-    """The table of a :func:`generalisation` result (fits :data:`TABLE_WIDTH`), with a legend."""
+    """The table of a :func:`generalisation` result (fits :data:`TABLE_WIDTH`), with a legend.
+
+    Args:
+        gen: :func:`generalisation`'s result.
+        runs: held-out runs per family, for the title.
+
+    Returns:
+        The table's lines joined by newlines.
+    """
     head = (
         f"{'family':<14} {'setting':<10} {'mean delay':>12} {'vs default':>12} {'str p90':>7} "
         f"{'FA %':>5} {'conv':>5} {'out %':>6} {'ANEES str':>9} {'peak p99':>8}"

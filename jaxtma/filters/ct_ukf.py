@@ -133,7 +133,15 @@ def unscented_predict(x, P, dt, observer_displacement, Q, params):
 
 
 def initial_ct_state(config, dtype) -> CTState:
-    """Scan carry before the first sample: placeholder estimate, empty detector and track."""
+    """Scan carry before the first sample: placeholder estimate, empty detector and track.
+
+    Args:
+        config: the static detector configuration (a :class:`CTUKF` value).
+        dtype: floating dtype of the carry.
+
+    Returns:
+        :class:`CTState` with ``x (7,)`` the placeholder, ``P (7, 7)`` the identity.
+    """
     return CTState(
         x=jnp.array(PLACEHOLDER_STATE, dtype),
         P=jnp.eye(N, dtype=dtype),
@@ -250,25 +258,74 @@ class CTUKF(scaffold.DetectorFilter):
         return (*super().search_names, "sigma_omega_deg_s2", "omega_prior_std_deg_s")
 
     def init(self, params, dtype):
-        """The scan carry before the first sample (``params`` unused)."""
+        """The scan carry before the first sample (``params`` unused).
+
+        Args:
+            params: unused: the carry holds a placeholder until the track initialises from
+                the measurements.
+            dtype: floating dtype of the carry.
+
+        Returns:
+            :func:`initial_ct_state` of this filter.
+        """
         del params
         return initial_ct_state(self, dtype)
 
     def step(self, params, state, inputs):
-        """One sample: ``(state, (Estimates, StepInfo))`` (:func:`ct_step` without the turn)."""
+        """One sample: ``(state, (Estimates, StepInfo))`` (:func:`ct_step` without the turn).
+
+        Args:
+            params: :class:`jaxtma.params.CTParams` (scalar leaves, dtype of the measurements).
+            state: the :class:`CTState` carry.
+            inputs: ``(time, z (3,), observer (3,))``, optionally with the external gate.
+        """
         state, (est, info, _) = ct_step(self, params, state, inputs)
         return state, (est, info)
 
     def run(self, params, measurements, gates=None) -> tuple[Estimates, StepInfo]:
-        """One trajectory: ``(Estimates, StepInfo)`` in the 6-state frame."""
+        """One trajectory: ``(Estimates, StepInfo)`` in the 6-state frame.
+
+        Args:
+            params: :class:`jaxtma.params.CTParams` (cast to the dtype of ``measurements.z``).
+            measurements: ``time (T,)``, ``z (T, 3)`` (NaN = missing), ``observer_position (T, 3)``.
+            gates: optional ``(T,)`` external gate; required with ``gate_source = "truth"``.
+
+        Returns:
+            ``(Estimates, StepInfo)`` with leading axis ``T``.
+
+        Raises:
+            ValueError: as :func:`run_ct_ukf`.
+        """
         est, info, _ = run_ct_ukf(params, measurements, self, gates)
         return est, info
 
     def run_with_turn(self, params, measurements, gates=None):
-        """``run`` with the :class:`TurnInfo` diagnostics."""
+        """``run`` with the :class:`TurnInfo` diagnostics.
+
+        Args:
+            params: :class:`jaxtma.params.CTParams` (cast to the dtype of ``measurements.z``).
+            measurements: ``time (T,)``, ``z (T, 3)`` (NaN = missing), ``observer_position (T, 3)``.
+            gates: optional ``(T,)`` external gate; required with ``gate_source = "truth"``.
+
+        Returns:
+            ``(Estimates, StepInfo, TurnInfo)`` with leading axis ``T``.
+
+        Raises:
+            ValueError: as :func:`run_ct_ukf`.
+        """
         return run_ct_ukf(params, measurements, self, gates)
 
     @staticmethod
     def update(x, P, z, params):
-        """The UKF's measurement update (:func:`jaxtma.filters.ukf.update`), in 7 states."""
+        """The UKF's measurement update (:func:`jaxtma.filters.ukf.update`), in 7 states.
+
+        Args:
+            x: ``(7,)`` predicted state.
+            P: ``(7, 7)`` predicted covariance.
+            z: ``(3,)`` measurement ``[R, B, E]``.
+            params: :class:`jaxtma.params.CTParams`.
+
+        Returns:
+            ``(x_new (7,), P_new (7, 7), innovation (3,), Pyy (3, 3), repaired)``.
+        """
         return _update(x, P, z, params)

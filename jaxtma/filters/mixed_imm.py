@@ -100,12 +100,21 @@ class _MixedState(NamedTuple):
 
 
 def mode_dims(num_modes: int) -> tuple[int, ...]:
-    """State dimension of each mode: ``(6, 7)`` or ``(6, 7, 6)``."""
+    """State dimension of each mode: ``(6, 7)`` or ``(6, 7, 6)``.
+
+    Args:
+        num_modes: 2 or 3 (``MixedIMM.modes``).
+    """
     return (_CV, _CT, _CV)[:num_modes]
 
 
 def rates_of(params: MixedIMMParams, num_modes: int):
-    """The ``(M, M)`` switching rates (1/s) of ``params``; the diagonal is zero."""
+    """The ``(M, M)`` switching rates (1/s) of ``params``; the diagonal is zero.
+
+    Args:
+        params: :class:`jaxtma.params.MixedIMMParams` (scalar leaves).
+        num_modes: ``M``, 2 or 3; with 2 the third mode's rates are not read.
+    """
     z = jnp.zeros_like(params.rate_cv_ct)
     if num_modes == 2:
         return jnp.stack([jnp.stack([z, params.rate_cv_ct]), jnp.stack([params.rate_ct_cv, z])])
@@ -119,7 +128,12 @@ def rates_of(params: MixedIMMParams, num_modes: int):
 
 
 def initial_probabilities_of(params: MixedIMMParams, num_modes: int):
-    """``(M,)`` mode probabilities at initialisation (the quiet CV mode takes the rest)."""
+    """``(M,)`` mode probabilities at initialisation (the quiet CV mode takes the rest).
+
+    Args:
+        params: :class:`jaxtma.params.MixedIMMParams` (scalar leaves).
+        num_modes: ``M``, 2 or 3; with 2 ``initial_high_probability`` is not read.
+    """
     p_ct = params.initial_ct_probability
     if num_modes == 2:
         return jnp.stack([1.0 - p_ct, p_ct])
@@ -351,6 +365,14 @@ class MixedIMM(MixedIMMConfig, drivers.ReferenceFilter):
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> MixedIMMParams:
         """Validated :class:`MixedIMMParams` from user keywords (``MIXED_IMM_SCHEMA``).
 
+        Args:
+            dtype: floating dtype of the leaves (``None``: the default float).
+            prefix: prepended to error messages.
+            **values: user-unit values by key; a key left out (or ``None``) takes its default.
+
+        Returns:
+            :class:`MixedIMMParams` with scalar leaves.
+
         Raises:
             ValueError: for an unknown key or a value out of range (naming the key), or, with
                 ``modes = 3``, initial CT and high-noise probabilities that sum to 1 or more.
@@ -366,16 +388,37 @@ class MixedIMM(MixedIMMConfig, drivers.ReferenceFilter):
         return params
 
     def init(self, params: MixedIMMParams, dtype):
-        """The scan carry before the first sample."""
+        """The scan carry before the first sample.
+
+        Args:
+            params: :class:`jaxtma.params.MixedIMMParams` (cast to ``dtype``).
+            dtype: floating dtype of the carry.
+        """
         return _initial_state(drivers.cast_params(params, dtype), self, dtype)
 
     def step(self, params: MixedIMMParams, state, inputs):
-        """One sample: ``(state, (Estimates, StepInfo))``."""
+        """One sample: ``(state, (Estimates, StepInfo))``.
+
+        Args:
+            params: :class:`jaxtma.params.MixedIMMParams` (scalar leaves, dtype of the
+                measurements).
+            state: the scan carry (:meth:`init`).
+            inputs: ``(time, z (3,), observer (3,))``; no external gate.
+        """
         state, (est, info, _, _) = _mixed_step(params, self, state, inputs)
         return state, (est, info)
 
     def run(self, params: MixedIMMParams, measurements: Measurements, gates=None):
         """One trajectory: ``(Estimates, StepInfo)`` in the 6-state frame.
+
+        Args:
+            params: :class:`jaxtma.params.MixedIMMParams` (cast to the dtype of
+                ``measurements.z``).
+            measurements: ``time (T,)``, ``z (T, 3)`` (NaN = missing), ``observer_position (T, 3)``.
+            gates: must be ``None``.
+
+        Returns:
+            ``(Estimates, StepInfo)`` with leading axis ``T``.
 
         Raises:
             ValueError: for ``gates`` other than ``None``: the IMM has no gate to replace.
@@ -389,5 +432,17 @@ class MixedIMM(MixedIMMConfig, drivers.ReferenceFilter):
         return est, info
 
     def run_with_modes(self, params: MixedIMMParams, measurements: Measurements):
-        """``run`` with the :class:`ModeInfo` and :class:`MixedTurnInfo` diagnostics."""
+        """``run`` with the :class:`ModeInfo` and :class:`MixedTurnInfo` diagnostics.
+
+        Args:
+            params: :class:`jaxtma.params.MixedIMMParams` (cast to the dtype of
+                ``measurements.z``).
+            measurements: ``time (T,)``, ``z (T, 3)`` (NaN = missing), ``observer_position (T, 3)``.
+
+        Returns:
+            ``(Estimates, StepInfo, ModeInfo, MixedTurnInfo)`` with leading axis ``T``.
+
+        Raises:
+            ValueError: as :func:`run_mixed`.
+        """
         return run_mixed(params, measurements, self)
