@@ -344,6 +344,7 @@ def _cli(env, tmp_path, name, *extra):
     return out, json.loads(path.read_text()), proc.stderr
 
 
+@pytest.mark.slow  # over 30 s on 2 cores: the default run stays under 10 min
 def test_cache_cold_warm_and_off_and_devices_give_bitwise_equal_output(tmp_path):
     """The compilation cache and the device count change no result (issue 17, items 1-3).
 

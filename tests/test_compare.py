@@ -44,6 +44,7 @@ def test_verdict_paired():
     assert list(v.others) == ["a", "c"]  # best first
 
 
+@pytest.mark.slow  # over 30 s on 2 cores: the default run stays under 10 min
 def test_tiny_run_every_filter_kind():
     rows = {name: (f, f.default_params()) for name, f in
             (("ukf-full", UKF()), ("ekf", EKF()), ("imm", IMM()))}  # fmt: skip

@@ -137,6 +137,7 @@ def test_summaries_match_reference_soft_gate():
     assert float(jnp.max(a.gate_fraction)) > 0.01
 
 
+@pytest.mark.slow  # over 30 s on 2 cores: the default run stays under 10 min
 def test_summaries_match_reference_detector_off_with_horizon():
     keys, scen = _batch(3, seed=3)
     params = make_params(sigma_w=0.1)
@@ -315,6 +316,7 @@ def test_straight_through_gate_and_filter_bank_vmap():
         _assert_summaries_equal(member, b, rtol=1e-9)
 
 
+@pytest.mark.slow  # over 30 s on 2 cores: the default run stays under 10 min
 def test_ewma_and_clairvoyant_match_reference():
     keys, scen = _batch(1, seed=12)
     params = make_params(forgetting=0.9, threshold=15.0, fudge=1e6, weight_range=0.2)

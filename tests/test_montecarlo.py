@@ -437,7 +437,11 @@ def test_run_validates_before_tracing():
 
 @pytest.mark.parametrize(
     "dtype, n",
-    [pytest.param(jnp.float64, 20_000, marks=pytest.mark.slow), (jnp.float32, 10_000)],
+    [
+        pytest.param(jnp.float64, 20_000, marks=pytest.mark.slow),
+        pytest.param(jnp.float32, 10_000, marks=pytest.mark.slow),
+        (jnp.float32, 1_000),
+    ],
 )
 def test_broad_family_no_nonfinite(dtype, n):
     """No NaN/inf over 20,000 ``broad`` trajectories in float64 and 10,000 in float32."""
@@ -516,6 +520,7 @@ def _stress(filt, dtype, runs):
     assert not np.any(np.asarray(s.converged)[..., 3] & (np.asarray(s.nonfinite) > 0))
 
 
+@pytest.mark.slow  # over 30 s on 2 cores: the default run stays under 10 min
 def test_geometry_stress_long_overhead_passes():
     # 0 non-finite estimates, and never a run reported converged while its estimates are not
     # finite (issue 10): overhead passes with the horizontal range below 1 m for >= 100 samples

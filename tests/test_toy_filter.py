@@ -142,6 +142,7 @@ def test_toy_is_a_kalman_filter():
     assert bool(info.fused[2:].all()) and not bool(info.fused[:2].any())
 
 
+@pytest.mark.slow  # over 30 s on 2 cores: the default run stays under 10 min
 def test_toy_through_montecarlo_and_search():
     family = families.get_family("paper", T)
     bank = params.make_bank(Toy(), {"sigma_w": [0.02, 0.08]})

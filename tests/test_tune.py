@@ -79,6 +79,7 @@ def test_gradients_match_central_differences_float64():
     assert float(v_rev) == pytest.approx(float(v_fwd), rel=1e-12)
 
 
+@pytest.mark.slow  # over 30 s on 2 cores: the default run stays under 10 min
 def test_imm_gradients_match_central_differences():
     """Every IMM leaf that the schema makes tunable has a correct forward-mode gradient."""
     names = ("sigma_w", "sigma_w_high", "rate_up", "rate_down", "initial_high_probability")
@@ -294,6 +295,7 @@ def test_nees_outlier_floor_passes_a_consistent_setting():
     assert tune.objective(over._replace(nees_outlier_fraction=0.042), high, c) > 1000.0
 
 
+@pytest.mark.slow  # over 30 s on 2 cores: the default run stays under 10 min
 def test_ewma_parameters_gradients_match_central_differences():
     names = ("forgetting", "weight_range", "weight_bearing", "threshold")
     filt = Vmapped(UKF(statistic="ewma"))
