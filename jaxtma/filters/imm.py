@@ -208,18 +208,9 @@ def _imm_step(params, modes: Modes, config, update_fn, state: _IMMState, inputs)
         tr.initialising, modes.initial_probabilities, jnp.where(tr.running, mu_new, state.mu)
     )
 
-    x_comb = mu @ xs
-    dxc = xs - x_comb
-    P_comb = scaffold.symmetrise(
-        jnp.einsum("j,jab->ab", mu, Ps) + jnp.einsum("j,ja,jb->ab", mu, dxc, dxc)
-    )
+    x_comb, P_comb = scaffold.mixture_moments(mu, xs, Ps)
     # Mixture of the model-conditioned innovations, weighted by the predicted probabilities.
-    cn = c / jnp.sum(c)
-    nu_mix = cn @ nu
-    dnu = nu - nu_mix
-    S_mix = scaffold.symmetrise(
-        jnp.einsum("j,jab->ab", cn, S) + jnp.einsum("j,ja,jb->ab", cn, dnu, dnu)
-    )
+    nu_mix, S_mix = scaffold.mixture_moments(c / jnp.sum(c), nu, S)
     sample_nis = jnp.where(
         tr.fused, detect.nis(nu_mix, S_mix, config.detector), jnp.zeros((), dtype)
     )

@@ -236,17 +236,8 @@ def _mixed_step(params: MixedIMMParams, config, state: _MixedState, inputs):
 
     x6 = jnp.stack([x[:_CV] for x in xs])
     P6 = jnp.stack([P[:_CV, :_CV] for P in Ps])
-    x_comb = mu @ x6
-    dxc = x6 - x_comb
-    P_comb = scaffold.symmetrise(
-        jnp.einsum("j,jab->ab", mu, P6) + jnp.einsum("j,ja,jb->ab", mu, dxc, dxc)
-    )
-    cn = c / jnp.sum(c)
-    nu_mix = cn @ nu
-    dnu = nu - nu_mix
-    S_mix = scaffold.symmetrise(
-        jnp.einsum("j,jab->ab", cn, S) + jnp.einsum("j,ja,jb->ab", cn, dnu, dnu)
-    )
+    x_comb, P_comb = scaffold.mixture_moments(mu, x6, P6)
+    nu_mix, S_mix = scaffold.mixture_moments(c / jnp.sum(c), nu, S)
     sample_nis = jnp.where(
         tr.fused, detect.nis(nu_mix, S_mix, config.detector), jnp.zeros((), dtype)
     )

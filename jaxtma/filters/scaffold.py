@@ -61,6 +61,7 @@ __all__ = [
     "PLACEHOLDER_STATE",
     "PLACEHOLDER_MEASUREMENT",
     "symmetrise",
+    "mixture_moments",
     "is_positive_definite",
     "polar_to_cartesian_with_cov",
     "vertical_floor",
@@ -98,6 +99,28 @@ def symmetrise(A):
         ``(..., n, n)`` symmetric matrix.
     """
     return 0.5 * (A + jnp.swapaxes(A, -1, -2))
+
+
+def mixture_moments(weights, means, covariances):
+    """Mean and covariance of a Gaussian mixture (moment matching), the covariance symmetrised.
+
+    The IMMs' combination of their modes' estimates, and of their modes' innovations.
+
+    Args:
+        weights: ``(M,)`` mixture weights (summing to 1).
+        means: ``(M, n)`` component means.
+        covariances: ``(M, n, n)`` component covariances.
+
+    Returns:
+        ``(mean, covariance)``: ``(n,)`` and ``(n, n)``, the spread of the means included.
+    """
+    mean = weights @ means
+    spread = means - mean
+    covariance = symmetrise(
+        jnp.einsum("j,jab->ab", weights, covariances)
+        + jnp.einsum("j,ja,jb->ab", weights, spread, spread)
+    )
+    return mean, covariance
 
 
 def is_positive_definite(A):
