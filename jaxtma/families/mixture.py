@@ -66,9 +66,13 @@ class Mixture(NamedTuple):
     @property
     def samples(self) -> int | None:
         """The components' common run length (``None`` where none states one)."""
-        lengths = {getattr(c, "samples", getattr(c, "num_samples", None)) for c in self.components}
-        lengths.discard(None)
+        lengths = self._run_lengths()
         return lengths.pop() if len(lengths) == 1 else None
+
+    def _run_lengths(self) -> set[int]:
+        """The run lengths the components state (a spec's ``samples``, broad's ``num_samples``)."""
+        found = (getattr(c, "samples", getattr(c, "num_samples", None)) for c in self.components)
+        return {int(n) for n in found if n is not None}
 
     @property
     def description(self) -> str:
@@ -109,8 +113,7 @@ class Mixture(NamedTuple):
                 ok = isinstance(w, (int, float)) and not isinstance(w, bool)
                 if not (ok and math.isfinite(w) and w > 0):
                     raise ValueError(f"weights[{i}] = {w!r} is out of range: allowed (0, inf)")
-        found = (getattr(c, "samples", getattr(c, "num_samples", None)) for c in self.components)
-        lengths = {int(n) for n in found if n is not None}
+        lengths = self._run_lengths()
         if len(lengths) > 1:
             raise ValueError(
                 f"components have different run lengths {sorted(lengths)}: allowed one "
