@@ -65,6 +65,7 @@ __all__ = [
     "scenario2",
     "simulate",
     "maneuver_window",
+    "turn_rates",
     "has_maneuver",
     "min_range",
 ]
@@ -629,6 +630,35 @@ def maneuver_window(scenario: Scenario):
     onset = jnp.where(active, scenario.maneuver_onset, NO_MANEUVER).astype(jnp.int32)
     end = jnp.where(active, scenario.maneuver_onset + n, NO_MANEUVER).astype(jnp.int32)
     return onset, end
+
+
+def turn_rates(scenario: Scenario, num_samples: int):
+    """The target's true horizontal turn rate over the interval into each sample.
+
+    Entry ``k - 1`` (sample ``k``) is ``wrap(course_k - course_{k-1}) / dt`` with the course
+    of :func:`ramp` (the simulator's), so it is the ``omega`` with which a coordinated-turn
+    prediction from sample ``k - 1`` rotates the velocity onto sample ``k``'s: the turn rate
+    (signed, positive for a course increasing clockwise) during the turn, its shortened last
+    step included, and 0 before the onset, after the turn, for entry 0 and without a
+    manoeuvre. Speed and pitch changes do not enter it.
+
+    Args:
+        scenario: :class:`Scenario` of one trajectory (scalar leaves).
+        num_samples: ``T`` (static).
+
+    Returns:
+        ``(T,)`` turn rates (rad/s), the dtype of ``scenario.dt``.
+    """
+    num_samples = check_int("num_samples", num_samples, 1)
+    dt = scenario.dt
+    samples = jnp.arange(0, num_samples + 1, dtype=jnp.int32)
+    change = ramp(
+        scenario.target_course, scenario.next_course, scenario.turn_rate,
+        scenario.maneuver_onset, samples, dt, angular=True, relative=True,
+    )  # fmt: skip
+    # The change is unwrapped (at most pi in size), so its differences need no wrap.
+    rates = (change[1:] - change[:-1]) / dt
+    return rates.at[0].set(jnp.zeros((), dt.dtype))
 
 
 def simulate(

@@ -7,7 +7,7 @@ import pytest
 
 from jaxtma import families, stats
 from jaxtma.experiments import compare
-from jaxtma.filters import EKF, IMM, UKF
+from jaxtma.filters import CTUKF, EKF, IMM, UKF, KnownTurnUKF, MixedIMM
 
 
 def test_make_rows_one_vocabulary():
@@ -18,6 +18,12 @@ def test_make_rows_one_vocabulary():
     assert f.gate_source == "truth" and f.truth_margin == compare.CLAIRVOYANT_MARGIN
     assert float(p.fudge) == compare.CLAIRVOYANT["fudge"]
     assert compare.REFERENCE_ROW in compare.DEFAULT_ROWS
+    f, p = rows["turn-bound"]
+    assert isinstance(f, KnownTurnUKF) and f.uses_truth
+    assert f.truth_margin == compare.TURN_BOUND_MARGIN
+    assert float(p.sigma_w) == compare.TURN_BOUND["sigma_w"]
+    turn = compare.make_rows(["ct-ukf", "mixed-imm"])
+    assert turn["ct-ukf"][0] == CTUKF() and turn["mixed-imm"][0] == MixedIMM()
     tuned = (EKF(), EKF().default_params())
     assert compare.make_rows(["tuned"], tuned)["tuned"] is tuned
     with pytest.raises(ValueError, match="tuned"):
@@ -48,7 +54,7 @@ def test_verdict_paired():
 def test_tiny_run_every_filter_kind():
     rows = {name: (f, f.default_params()) for name, f in
             (("ukf-full", UKF()), ("ekf", EKF()), ("imm", IMM()))}  # fmt: skip
-    rows.update(compare.make_rows(["clairvoyant"]))
+    rows.update(compare.make_rows(["ct-ukf", "mixed-imm", "clairvoyant", "turn-bound"]))
     c = compare.run(
         rows,
         cases=("scenario2", "family"),
@@ -60,7 +66,9 @@ def test_tiny_run_every_filter_kind():
         progress=False,
     )
     assert isinstance(c, compare.Comparison) and c.at == (310,)
-    assert c.filters == {"ukf-full": "ukf", "ekf": "ekf", "imm": "imm", "clairvoyant": "ukf"}
+    assert c.filters == {"ukf-full": "ukf", "ekf": "ekf", "imm": "imm", "ct-ukf": "ct_ukf",
+                         "mixed-imm": "mixed_imm", "clairvoyant": "ukf",
+                         "turn-bound": "known_turn_ukf"}  # fmt: skip
     assert c.matched_check is None and c.scenario2_verdict.first in rows
     for case in ("scenario2", "family"):
         assert c.cases[case].gaps and list(c.cases[case].rows) == list(rows)

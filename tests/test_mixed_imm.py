@@ -171,6 +171,9 @@ def test_float32_smoke_and_protocol():
     assert filt != IMM() and filt.kind == "mixed_imm"
     assert "rate_cv_high" not in filt.search_names
     assert "rate_cv_high" in MixedIMM(modes=3).search_names
+    # The sensor's noise and the unscented spread stay where the user set them.
+    assert not {"alpha", "sigma_range_m", "sigma_bearing_deg"} & set(MixedIMM(modes=3).search_names)
+    assert {filt.schema.field(n).key for n in filt.search_names} == set(filt.search_names)
 
 
 def test_validation():

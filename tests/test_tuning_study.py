@@ -9,7 +9,7 @@ import pytest
 from jaxtma import families, stats
 from jaxtma import montecarlo as mc
 from jaxtma.experiments import tuning_study
-from jaxtma.filters import IMM, UKF
+from jaxtma.filters import CTUKF, IMM, UKF, MixedIMM
 from jaxtma.params import make_params
 
 T = 48
@@ -22,6 +22,27 @@ def test_structures_enumerate_the_static_choices():
     assert UKF(statistic="ewma", min_on=2) in full and len(set(full)) == 6
     assert tuning_study.structures("imm") == [IMM()]
     assert len(tuning_study.structures("ukf", "quick")) == 2
+    assert tuning_study.structures("ct_ukf", "quick") == [CTUKF(min_on=2)]
+    assert CTUKF(statistic="ewma") in tuning_study.structures("ct_ukf")
+    assert tuning_study.structures("mixed_imm", "quick") == [MixedIMM()]
+    assert MixedIMM(modes=3) in tuning_study.structures("mixed_imm")
+    for kind in tuning_study.KINDS:  # every kind has a salt, a cost and searchable leaves
+        for f in tuning_study.structures(kind, "full"):
+            assert f.kind == kind and f.search_names
+        assert tuning_study.KIND_COST[kind] > 0
+
+
+def test_a_turn_kind_adds_the_turn_bound_and_its_default_rows_to_the_plan():
+    size = tuning_study.PROFILES["quick"]
+    names = [st.name for st in tuning_study.study_plan(("ukf", "mixed_imm"), size, 600)]
+    assert "turn bound" in names and "global mixed_imm" in names
+    assert "turn bound" not in [st.name for st in tuning_study.study_plan(("ukf",), size, 600)]
+    evaluation = [st for st in tuning_study.study_plan(("ukf", "mixed_imm"), size, 600)
+                  if st.name == "held-out evaluation"][0]  # fmt: skip
+    # default, no inflation, tuned ukf and mixed IMM, the mixed IMM default, the turn bound.
+    k = tuning_study.KIND_COST
+    want = (2 + k["ukf"] + 2 * k["mixed_imm"] + tuning_study.TURN_BOUND_COST) * 400 * 600
+    assert evaluation.steps == pytest.approx(want)
 
 
 @pytest.mark.slow
@@ -229,7 +250,7 @@ def test_every_kinds_filters_and_params_survive_a_stage_record(tmp_path):
     from jaxtma import checkpoint
 
     c = checkpoint.Checkpoint(tmp_path, "tune", {})
-    kinds = [s for k in ("ukf", "ekf", "imm") for s in tuning_study.structures(k, "full")]
+    kinds = [s for k in tuning_study.KINDS for s in tuning_study.structures(k, "full")]
     for f in kinds:
         d = f.differentiable
         value = {"f": f, "d": d, "hard": f.with_gate("hard"), "p": f.default_params(),
@@ -241,3 +262,19 @@ def test_every_kinds_filters_and_params_survive_a_stage_record(tmp_path):
             assert type(back[k]) is type(value[k])
             for got, want in zip(back[k], value[k], strict=True):
                 assert np.asarray(got).tobytes() == np.asarray(want).tobytes()
+
+
+@pytest.mark.slow
+def test_a_study_of_a_turn_model_reports_its_default_and_the_turn_bound():
+    st = tuning_study.search_study(("ct_ukf",), family=FAMILY, profile="test", num_samples=T,
+                                   progress=False)  # fmt: skip
+    assert {"default", "ct default", "clairvoyant", "turn bound", "ct_ukf"} <= set(st.evaluation)
+    assert st.evaluation["turn bound"]["filter"].kind == "known_turn_ukf"
+    assert st.evaluation["ct default"]["filter"] == CTUKF()
+    cells = st.report["turn_bound"]
+    assert len(cells) == 2 * tuning_study.TURN_BOUND_CELLS
+    best = min(c["mean_delay"] for c in cells)
+    assert st.evaluation["turn bound"]["all"]["mean"] == pytest.approx(best, rel=1e-12)
+    table = tuning_study.format_table(st.evaluation, st.compute, aliases=st.aliases)
+    assert "ukf+turn" in table and "ct_ukf" in table
+    assert max(len(line) for line in table.splitlines()) <= tuning_study.TABLE_WIDTH

@@ -230,9 +230,9 @@ def _main(args) -> int:
             others[name] = families.resolve(name)
         if args.filter == "auto":
             kinds: tuple[str, ...] = ("ukf", "imm") if args.study != "full" else (
-                "ukf", "imm", "ekf")  # fmt: skip
+                tuning_study.KINDS)  # fmt: skip
         else:
-            kinds = ("ukf", "imm", "ekf") if args.filter == "all" else (args.filter,)
+            kinds = tuning_study.KINDS if args.filter == "all" else (args.filter,)
         n_other = len(others) or len(tuning_study.default_generalisation_families(num_samples))
         n_other = n_other if args.generalise is not None else 0
         overrides: dict = {}

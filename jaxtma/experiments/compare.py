@@ -12,7 +12,11 @@ detector on the full innovation, the paper's default and the reference of the ga
 ``ukf-bearing`` (bearing-only detector, its own 99 % threshold), ``ekf`` (same detector as
 ``ukf-full``), ``imm`` (two constant-velocity models at their defaults; its ``gate`` is the
 high-noise mode probability), ``clairvoyant`` (the UKF with Q inflated exactly over each run's
-true turn: the bound for detectors that drive Q inflation) and ``tuned`` (any given setting).
+true turn: the bound for detectors that drive Q inflation), ``turn-bound`` (the UKF told the
+true turn rate and the manoeuvre, :class:`jaxtma.filters.known_turn.KnownTurnUKF`: the bound
+for filters with a turn model), ``tuned`` (any given setting), and on request the turn models
+at their defaults, ``ct-ukf`` (:class:`jaxtma.filters.CTUKF`) and ``mixed-imm``
+(:class:`jaxtma.filters.MixedIMM`, CV and CT modes).
 
 :func:`run` returns a :class:`Comparison` of values (a :class:`Case` per case, a
 :class:`ComparisonRow` per filter and case, the :class:`MatchedCheck` and the scenario-2
@@ -52,7 +56,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtma import consistency, crlb, montecarlo, scenario, stats, summary
-from jaxtma.filters import EKF, IMM, UKF, drivers
+from jaxtma.filters import CTUKF, EKF, IMM, UKF, MixedIMM, drivers
+from jaxtma.filters.known_turn import KnownTurnUKF
 
 __all__ = [
     "CASES",
@@ -65,6 +70,8 @@ __all__ = [
     "BOUND_ROW",
     "CLAIRVOYANT",
     "CLAIRVOYANT_MARGIN",
+    "TURN_BOUND",
+    "TURN_BOUND_MARGIN",
     "RATIO_TARGET",
     "OUTSIDE_TARGET",
     "make_rows",
@@ -90,14 +97,19 @@ RATIO_TARGET = 1.2
 OUTSIDE_TARGET = 0.10
 
 #: Every row name :func:`make_rows` knows, and those run by default (``tuned`` needs settings).
-ROW_NAMES = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant", "tuned")
-DEFAULT_ROWS = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant")
+ROW_NAMES = ("ukf-full", "ukf-bearing", "ekf", "imm", "ct-ukf", "mixed-imm", "clairvoyant",
+             "turn-bound", "tuned")  # fmt: skip
+DEFAULT_ROWS = ("ukf-full", "ukf-bearing", "ekf", "imm", "clairvoyant", "turn-bound")
 #: The rows between which every row's ``gap_closed`` is measured (default and bound).
 REFERENCE_ROW, BOUND_ROW = "ukf-full", "clairvoyant"
 #: The clairvoyant gate's settings: the best of its schedule family on the tuning study's
 #: held-out mixed runs (``jaxtma tune --study full``: f = 1000, margin 2, sigma_w 0.015).
 CLAIRVOYANT: dict = dict(fudge=1000.0, sigma_w=0.015)
 CLAIRVOYANT_MARGIN = 2
+#: The turn bound's settings: the best of :func:`jaxtma.experiments.tuning_study.turn_bound`'s
+#: grid on the tuning study's 1000 held-out mixed runs (seed 0).
+TURN_BOUND: dict = dict(fudge=10.0, sigma_w=0.015)
+TURN_BOUND_MARGIN = 2
 
 
 def make_rows(names, tuned=None, dtype=jnp.float64) -> dict:
@@ -116,12 +128,17 @@ def make_rows(names, tuned=None, dtype=jnp.float64) -> dict:
         "ukf-bearing": lambda: UKF(detector="bearing"),
         "ekf": EKF,
         "imm": IMM,
+        "ct-ukf": CTUKF,
+        "mixed-imm": MixedIMM,
     }
     rows = {}
     for name in names:
         if name == "clairvoyant":
             filt = UKF(gate_source="truth", truth_margin=CLAIRVOYANT_MARGIN)
             rows[name] = (filt, filt.make_params(dtype=dtype, **CLAIRVOYANT))
+        elif name == "turn-bound":
+            kt = KnownTurnUKF(gate_source="truth", truth_margin=TURN_BOUND_MARGIN)
+            rows[name] = (kt, kt.make_params(dtype=dtype, **TURN_BOUND))
         elif name == "tuned":
             if tuned is None:
                 raise ValueError("row tuned needs its settings: give (filter, params)")
@@ -332,7 +349,7 @@ def _case_scenarios(case, keys, family, sigma_w, dtype):
 def _batch_fn(filt, num_samples):
     def fn(keys, scens, params):
         truth, meas = montecarlo.simulate_vmapped(keys, scens, num_samples)
-        if filt.gate_source == "truth":
+        if filt.uses_truth:
             gates = jax.vmap(lambda s: drivers.truth_gates(filt, s, num_samples, meas.z.dtype))(
                 scens
             )

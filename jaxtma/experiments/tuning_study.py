@@ -43,13 +43,15 @@ import numpy as np
 from jaxtma import families, montecarlo, stats, tune
 from jaxtma import params as params_lib
 from jaxtma.checkpoint import Checkpoint
-from jaxtma.filters import EKF, IMM, UKF
+from jaxtma.filters import CTUKF, EKF, IMM, UKF, MixedIMM
+from jaxtma.filters.known_turn import KnownTurnUKF
 
 __all__ = [
     "HELD_OUT_SALT",
     "PROFILES",
     "structures",
     "clairvoyant_bound",
+    "turn_bound",
     "evaluate",
     "compare",
     "gap_closed",
@@ -75,7 +77,11 @@ __all__ = [
 
 #: ``fold_in`` constant deriving the held-out evaluation key from the study's key.
 HELD_OUT_SALT = 0x0E7A1
-_KIND_SALT = {"ukf": 1, "ekf": 2, "imm": 3}
+_KIND_SALT = {"ukf": 1, "ekf": 2, "imm": 3, "ct_ukf": 4, "mixed_imm": 5}
+#: The filter kinds with a turn model: a study that searches one adds the turn bound.
+TURN_KINDS = ("ct_ukf", "mixed_imm")
+#: Every kind :func:`structures` enumerates.
+KINDS = ("ukf", "imm", "ekf", *TURN_KINDS)
 
 
 def structures(kind: str, profile: str = "full") -> list:
@@ -86,9 +92,13 @@ def structures(kind: str, profile: str = "full") -> list:
     kernel: ten times slower) the window with ``min_on`` 2 and the EWMA; the IMM one structure.
     ``quick`` keeps the two structures that won the full study for the UKF (window with
     ``min_on`` 2, EWMA) and the EWMA for the EKF (each structure costs its own compilations).
+    The turn models (vmapped references, about 5x the UKF kernel's cost): the CT-UKF with the
+    window detector (``min_on`` 2; ``full`` adds the EWMA), the mixed IMM with its CV and CT
+    modes (``full`` adds the three-mode form with a high-noise CV).
 
     Args:
-        kind: ``"ukf"``, ``"ekf"`` or ``"imm"``.
+        kind: one of :data:`KINDS` (``"ukf"``, ``"ekf"``, ``"imm"``, ``"ct_ukf"``,
+            ``"mixed_imm"``).
         profile: ``"full"``; any other profile gets the quick structures.
 
     Returns:
@@ -99,6 +109,11 @@ def structures(kind: str, profile: str = "full") -> list:
     """
     if kind == "imm":
         return [IMM()]
+    if kind == "ct_ukf":
+        ct = [CTUKF(min_on=2)]
+        return ct + [CTUKF(statistic="ewma")] if profile == "full" else ct
+    if kind == "mixed_imm":
+        return [MixedIMM(), MixedIMM(modes=3)] if profile == "full" else [MixedIMM()]
     cls = {"ukf": UKF, "ekf": EKF}[kind]
     if profile != "full":
         quick = [cls(min_on=2), cls(statistic="ewma")]
@@ -126,7 +141,7 @@ def clairvoyant_bound(
     The gate is on exactly for the predictions into samples onset + 1 .. turn end + m
     (``UKF(gate_source="truth", truth_margin=m)``), with Q multiplied by ``f`` there and
     ``sigma_w`` everywhere: the limit of this schedule family for detectors that drive Q
-    inflation (a filter with a turn model can beat it).
+    inflation (a filter with a turn model can beat it; :func:`turn_bound` bounds those).
 
     Args:
         key: PRNG key of the runs (trajectory ``i`` is ``fold_in(key, i)``).
@@ -142,9 +157,60 @@ def clairvoyant_bound(
         ``((filter, params), table, trajectory_steps)``: the best setting, ``[(m, fudge,
         sigma_w, mean delay)]`` for every cell, and the compute spent.
     """
+    return _gate_grid(
+        lambda m: UKF(gate_source="truth", truth_margin=m), key, family, num_runs=num_runs,
+        num_samples=num_samples, fudges=fudges, margins=margins, sigma_ws=sigma_ws,
+        progress=progress,
+    )  # fmt: skip
+
+
+def turn_bound(
+    key,
+    family,
+    *,
+    num_runs: int = 1000,
+    num_samples: int = 600,
+    fudges=(1.0, 10.0, 100.0),
+    margins=(0, 2),
+    sigma_ws=(0.01, 0.015, 0.02),
+    progress: bool = True,
+):
+    """The clairvoyant *turn* bound: the best ``(f, m, sigma_w)`` of the known-turn UKF.
+
+    :class:`jaxtma.filters.known_turn.KnownTurnUKF` with ``gate_source = "truth"``: it
+    predicts with the true turn rate of every interval (0 outside the turn) and inflates Q by
+    ``f`` over the true manoeuvre plus ``m`` samples (the speed and pitch changes a turn rate
+    does not carry), chosen on the evaluation runs themselves. What a turn-model filter that
+    estimates the turn rate (:class:`jaxtma.filters.CTUKF`, :class:`jaxtma.filters.MixedIMM`)
+    can at best approach. The grid is smaller than :func:`clairvoyant_bound`'s: the filter is
+    the vmapped reference (about 5x the batch-last kernel's cost), and with the turn known the
+    inflation matters far less (``f = 1``, no inflation, is in it).
+
+    Args:
+        key: PRNG key of the runs (trajectory ``i`` is ``fold_in(key, i)``).
+        family: scenario family.
+        num_runs: trajectories per setting.
+        num_samples: run length ``T``.
+        fudges: Q multipliers ``f`` searched.
+        margins: gate margins ``m`` searched, in samples (one compiled filter each).
+        sigma_ws: process noise ``sigma_w`` values searched (m/s^2).
+        progress: progress bars (tqdm) on stderr.
+
+    Returns:
+        ``((filter, params), table, trajectory_steps)`` as :func:`clairvoyant_bound`.
+    """
+    return _gate_grid(
+        lambda m: KnownTurnUKF(gate_source="truth", truth_margin=m), key, family,
+        num_runs=num_runs, num_samples=num_samples, fudges=fudges, margins=margins,
+        sigma_ws=sigma_ws, progress=progress,
+    )  # fmt: skip
+
+
+def _gate_grid(make_filter, key, family, *, num_runs, num_samples, fudges, margins, sigma_ws,
+               progress):  # fmt: skip
     table, best = [], None
     for m in margins:
-        filt = UKF(gate_source="truth", truth_margin=int(m))
+        filt = make_filter(int(m))
         bank = params_lib.make_bank(filt, {"fudge": list(fudges), "sigma_w": list(sigma_ws)})
         res = montecarlo.run(key, family, filt, bank, num_samples, num_runs, progress=progress)
         for f in range(params_lib.bank_size(bank)):
@@ -326,6 +392,11 @@ def gap_closed(
 TABLE_WIDTH = 100
 
 
+def _short_kind(filter) -> str:
+    kind = getattr(filter, "filter", filter).kind  # a Vmapped wrapper names its filter's
+    return {"known_turn_ukf": "ukf+turn"}.get(kind, kind)[:9]
+
+
 def _pct(v, width, prec=1):
     return f"{100 * v:{width}.{prec}f}" if v is not None else "-".rjust(width)
 
@@ -354,7 +425,7 @@ def format_table(
     has_bound = "clairvoyant" in evaluation
     rows = [k for k in evaluation if k not in aliases]
     head = (
-        f"{'setting':<13} {'filter':>6} {'mean delay':>12} {'vs default':>12} {'man mean':>8} "
+        f"{'setting':<13} {'filter':>9} {'mean delay':>12} {'vs default':>12} {'man mean':>8} "
         f"{'str p90':>7} {'FA %':>5} {'det med':>7} {'conv':>5} {'compute':>7}"
         + (f" {'gap':>5}" if has_bound else "")
     )
@@ -377,7 +448,7 @@ def format_table(
         )
         gap = gap_closed(evaluation, label, default) if has_bound else None
         lines.append(
-            f"{label[:13]:<13} {r['filter'].kind:>6} {mean:>12} {rel:>12} "
+            f"{label[:13]:<13} {_short_kind(r['filter']):>9} {mean:>12} {rel:>12} "
             f"{_opt(mn.get('mean'), 8, 1)} {_opt(st.get('p90'), 7, 1)} "
             f"{_pct(r['false_alarm_rate'], 5, 2)} {_opt(dd, 7, 1)} "
             f"{a['fraction_converged']:5.3f} "
@@ -416,7 +487,7 @@ def legend_lines(evaluation: dict, aliases: dict, has_bound: bool) -> list[str]:
     out = [
         f"Legend (held-out runs: {n}; delays in samples after k0, the manoeuvre onset or 3):",
         "  setting     the row (tuned rows: the search's winner of that filter kind)",
-        "  filter      filter kind: ukf, ekf, imm",
+        "  filter      filter kind: ukf, ekf, imm, ct_ukf, mixed_imm; the turn bound's is ukf+turn",
         "  mean delay  mean total-convergence delay ± its standard error (censored runs count",
         "              at their bound: a lower bound)",
         "  vs default  paired relative difference of the mean delay against 'default' ± se",
@@ -462,7 +533,11 @@ PROFILES = {
 
 #: Estimated cost per trajectory-step of each filter kind's hard runs, relative to the UKF's
 #: batch-last kernel (the EKF and the IMM run the vmapped reference kernels).
-KIND_COST = {"ukf": 1.0, "ekf": 6.0, "imm": 3.0}
+KIND_COST = {"ukf": 1.0, "ekf": 6.0, "imm": 3.0, "ct_ukf": 6.0, "mixed_imm": 10.0}
+#: Estimated cost of the turn bound's runs (the known-turn UKF, vmapped), as :data:`KIND_COST`.
+TURN_BOUND_COST = 5.0
+#: Settings of the turn bound's grid (:func:`turn_bound`: 3 fudges x 3 sigma_w per margin).
+TURN_BOUND_CELLS = 9
 #: Estimated cost of a gradient step per trajectory-step, in hard UKF trajectory-steps
 #: (forward mode through the vmapped reference, several tangents).
 GRAD_COST = 12.0
@@ -523,8 +598,15 @@ def study_plan(kinds, size: dict, num_samples: int, profile: str = "quick",
         ]  # fmt: skip
     out.append(Stage("clairvoyant bound", len(size["margins"]) * 25 * size["bound_runs"] * T,
                      len(size["margins"])))  # fmt: skip
-    labels = 2 + sum(KIND_COST[k] for k in kinds) + ("imm" in kinds) * KIND_COST["imm"]
-    out.append(Stage("held-out evaluation", labels * size["eval_runs"] * T, 2 + len(kinds)))
+    turn = [k for k in kinds if k in TURN_KINDS]
+    if turn:
+        out.append(Stage("turn bound", 2 * TURN_BOUND_CELLS * TURN_BOUND_COST
+                         * size["bound_runs"] * T, 2))  # fmt: skip
+    defaults = [k for k in kinds if k in ("imm", *TURN_KINDS)]
+    labels = 2 + sum(KIND_COST[k] for k in kinds) + sum(KIND_COST[k] for k in defaults)
+    labels += TURN_BOUND_COST if turn else 0.0
+    out.append(Stage("held-out evaluation", labels * size["eval_runs"] * T,
+                     2 + len(kinds) + len(defaults) + bool(turn)))  # fmt: skip
     if generalise:
         steps = generalise * (1 + max(KIND_COST[k] for k in kinds)) * size["eval_runs"] * T
         out.append(Stage("generalisation", steps, 2 * generalise))
@@ -905,16 +987,28 @@ def search_study(
         held_out, family, num_runs=size["bound_runs"], num_samples=num_samples,
         margins=size["margins"], progress=progress,
     ))  # fmt: skip
-    imm = IMM()
+    turn_table: list = []
+    turn_steps = 0.0
+    if any(k in TURN_KINDS for k in kinds):
+        shown.start("turn bound")
+        (turn_f, turn_p), turn_table, turn_steps = units("turn-bound", lambda: turn_bound(
+            held_out, family, num_runs=size["bound_runs"], num_samples=num_samples,
+            progress=progress,
+        ))  # fmt: skip
     labelled: dict[str, Any] = {"default": reference}
     base_compute = {"default": 0.0}
     if "ukf" in kinds:
         labelled["no inflation"] = (UKF(), UKF().make_params(fudge=1.0))
         base_compute["no inflation"] = 0.0
-    if "imm" in kinds:
-        labelled["imm default"] = (imm, imm.default_params())
-        base_compute["imm default"] = 0.0
+    for kind, label, filt in (("imm", "imm default", IMM()), ("ct_ukf", "ct default", CTUKF()),
+                              ("mixed_imm", "mixed default", MixedIMM())):  # fmt: skip
+        if kind in kinds:
+            labelled[label] = (filt, filt.default_params())
+            base_compute[label] = 0.0
     labelled["clairvoyant"] = (bound_f, bound_p)
+    if turn_table:
+        labelled["turn bound"] = (turn_f, turn_p)
+        base_compute["turn bound"] = turn_steps
     labelled.update(winners)
     compute = {**base_compute, "clairvoyant": bound_steps, **compute}
     aliases = duplicate_labels(labelled)
@@ -938,7 +1032,8 @@ def search_study(
         "family": family_name,
         "kinds": list(kinds),
         "aliases": aliases,
-        "compute_total": sum(sum(r.cost.values()) for r in searches.values()) + bound_steps,
+        "compute_total": sum(sum(r.cost.values()) for r in searches.values()) + bound_steps
+        + turn_steps,
         "profile": profile,
         "size": size,
         "seed": seed,
@@ -950,7 +1045,9 @@ def search_study(
         "gap_closed": {k: gap_closed(ev, k) for k in ev},
         "compute_trajectory_steps": compute,
         "clairvoyant": [dict(margin=m, fudge=f, sigma_w=s, mean_delay=d)
-                        for m, f, s, d in bound_table],  # fmt: skip
+                        for m, f, s, d in bound_table],
+        "turn_bound": [dict(margin=m, fudge=f, sigma_w=s, mean_delay=d)
+                       for m, f, s, d in turn_table],  # fmt: skip
         "searches": {
             kind: {
                 "best": {"filter": r.best.filter.kind,

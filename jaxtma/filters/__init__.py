@@ -7,7 +7,9 @@ ask of it); drivers receive one. The modules: ``base`` (the contract and its out
 UKF and the EKF subclass), ``drivers`` (the scan, streaming and batching drivers, the defaults
 :class:`ReferenceFilter` and :class:`Vmapped`), ``ukf`` / ``fast_ukf`` / ``ekf`` /
 ``imm``, and the coordinated-turn filters of issue 16, ``ct_ukf`` (:class:`CTUKF`) and
-``mixed_imm`` (:class:`MixedIMM`, CV and CT modes).
+``mixed_imm`` (:class:`MixedIMM`, CV and CT modes), and ``known_turn`` (:class:`KnownTurnUKF`,
+the UKF told the true turn rate: the clairvoyant turn bound, not a filter one could field, so
+not in :data:`FILTER_CLASSES`).
 :class:`Vmapped` wraps any filter so that its batched methods ``vmap`` the readable
 per-trajectory ``run`` (``Vmapped(UKF())`` is the reference of the UKF's fast kernel).
 
@@ -22,6 +24,7 @@ from jaxtma.filters.ct_ukf import CTUKF
 from jaxtma.filters.drivers import ReferenceFilter, Vmapped
 from jaxtma.filters.ekf import EKF
 from jaxtma.filters.imm import IMM
+from jaxtma.filters.known_turn import KnownTurnUKF
 from jaxtma.filters.mixed_imm import MixedIMM
 from jaxtma.filters.scaffold import DetectorFilter
 from jaxtma.filters.ukf import UKF
@@ -63,6 +66,7 @@ __all__ = [
     "IMM",
     "CTUKF",
     "MixedIMM",
+    "KnownTurnUKF",
     "DetectorFilter",
     "ReferenceFilter",
     "Vmapped",

@@ -87,10 +87,11 @@ def scan_filter(step, carry, measurements: Measurements, gates=None):
 
 
 def truth_gates(filter, scen, num_samples: int, dtype):
-    """The clairvoyant gates ``(T,)`` of ``scen``, or ``None``.
+    """The clairvoyant gates ``(T,)`` of ``scen`` (a filter's ``truth_inputs``), or ``None``.
 
     Args:
-        filter: the filter value; only one with ``gate_source="truth"`` gets gates.
+        filter: the filter value; only one with ``gate_source="truth"`` gets gates (and a
+            filter with truth inputs of its own, :attr:`ReferenceFilter.uses_truth`, those).
         scen: the scenario (its manoeuvre window).
         num_samples: ``T``.
         dtype: floating dtype of the gates.
@@ -99,10 +100,7 @@ def truth_gates(filter, scen, num_samples: int, dtype):
         ``(T,)`` gates from :func:`jaxtma.detect.clairvoyant_gates` (on at samples
         ``onset .. end + filter.truth_margin - 1``), or ``None`` for any other filter.
     """
-    if filter.gate_source != "truth":
-        return None
-    onset, end = scenario_lib.maneuver_window(scen)
-    return detect.clairvoyant_gates(onset, end, num_samples, filter.truth_margin, dtype)
+    return filter.truth_inputs(scen, num_samples, dtype)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
@@ -292,6 +290,28 @@ class ReferenceFilter:
         """Check every static field (``config_options``); returns ``self``."""
         self.config_options.check(self)
         return self
+
+    @property
+    def uses_truth(self) -> bool:
+        """Whether the drivers must give ``run`` inputs from the truth (:meth:`truth_inputs`)."""
+        return self.gate_source == "truth"
+
+    def truth_inputs(self, scen, num_samples: int, dtype):
+        """The external inputs ``run`` takes from the truth: the clairvoyant gates, or ``None``.
+
+        Args:
+            scen: the scenario of one trajectory (its manoeuvre window).
+            num_samples: ``T``.
+            dtype: floating dtype of the inputs.
+
+        Returns:
+            ``(T,)`` gates of :func:`jaxtma.detect.clairvoyant_gates` (on at samples
+            ``onset .. end + truth_margin - 1``) when ``gate_source = "truth"``, else ``None``.
+        """
+        if self.gate_source != "truth":
+            return None
+        onset, end = scenario_lib.maneuver_window(scen)
+        return detect.clairvoyant_gates(onset, end, num_samples, self.truth_margin, dtype)
 
     def make_params(self, *, dtype=None, prefix: str = "", **values):
         """Validated params container from user-unit keywords (``schema``).

@@ -347,11 +347,18 @@ class MixedIMM(MixedIMMConfig, drivers.ReferenceFilter):
 
     @property
     def search_names(self) -> tuple[str, ...]:
-        """Every field with a search range, less the third mode's unless ``modes = 3``."""
-        names = tuple(f.key for f in self.schema.fields if f.search is not None)
+        """The motion model's and the switching's keys, with the third mode's if ``modes = 3``.
+
+        The process noises, the switching rates, the initial probabilities and the turn-rate
+        stds; not the unscented spread nor the assumed measurement noise, which the other
+        filters' searches leave at the sensor's values too (a setting tuned on one family's
+        sensor noise would carry it to every other).
+        """
+        names = ("sigma_w", "sigma_w_ct", "sigma_omega_ct_deg_s2", "rate_cv_ct", "rate_ct_cv",
+                 "initial_ct_probability", "omega_prior_std_deg_s", "omega_augment_std_deg_s")
         if self.modes == 3:
-            return names
-        return tuple(n for n in names if n not in _THIRD_MODE)
+            return names + _THIRD_MODE
+        return names  # fmt: skip
 
     def make_params(self, *, dtype=None, prefix: str = "", **values) -> MixedIMMParams:
         """Validated :class:`MixedIMMParams` from user keywords (``MIXED_IMM_SCHEMA``).

@@ -437,8 +437,9 @@ def measurement_noise(params):
 
 
 def detector_filter_step(
-    update_fn, config: FilterConfig, params: FilterParams, state: DetectorFilterState, inputs
-):
+    update_fn, config: FilterConfig, params: FilterParams, state: DetectorFilterState, inputs,
+    predict_fn=None,
+):  # fmt: skip
     """One sample of a single-model filter: predict, update, detect.
 
     Args:
@@ -451,10 +452,13 @@ def detector_filter_step(
         inputs: ``(time, z (3,), observer (3,))``, or with a fourth entry, the external gate of
             this sample (it replaces the detector's decision; see
             :func:`jaxtma.detect.detector_step`).
+        predict_fn: the prediction, signature of :func:`predict` (``None``: :func:`predict`,
+            the CV model; :class:`jaxtma.filters.known_turn.KnownTurnUKF` passes its own).
 
     Returns:
         ``(state, (Estimates, StepInfo))`` of this sample.
     """
+    predict_fn = predict if predict_fn is None else predict_fn
     time, z, observer = inputs[:3]
     external_gate = inputs[3] if len(inputs) > 3 else None
     dtype = state.x.dtype
@@ -464,7 +468,7 @@ def detector_filter_step(
     P_run = jnp.where(tr.running, state.P, jnp.eye(N, dtype=dtype))
 
     q_mult = detect.process_noise_multiplier(state.detector.gate, params.fudge)
-    x_pred, P_pred = predict(x_run, P_run, tr.dt, tr.displacement, params.sigma_w, q_mult)
+    x_pred, P_pred = predict_fn(x_run, P_run, tr.dt, tr.displacement, params.sigma_w, q_mult)
     x_upd, P_upd, nu, Pyy, repaired = update_fn(x_pred, P_pred, tr.safe_z, params)
 
     x_new = jnp.where(tr.fused, x_upd, x_pred)
@@ -528,7 +532,9 @@ def step_outputs(initialised, fused, x, P, nu, S, nis, statistic, gate, repaired
 # The filter value
 
 
-def run_detector_filter(update_fn, params, measurements: Measurements, config, gates=None):
+def run_detector_filter(
+    update_fn, params, measurements: Measurements, config, gates=None, step_fn=None
+):
     """Scan of :func:`detector_filter_step` with ``update_fn`` over one measurement sequence.
 
     Args:
@@ -539,6 +545,9 @@ def run_detector_filter(update_fn, params, measurements: Measurements, config, g
         config: a :class:`jaxtma.detect.FilterConfig` (or a filter value with its fields).
         gates: optional ``(T,)`` external gate sequence; required when
             ``config.gate_source == "truth"``.
+        step_fn: ``(params, state, inputs) -> (state, outputs)`` in place of
+            :func:`detector_filter_step` with ``update_fn`` and ``config`` (a filter whose
+            step differs, on the same carry; ``None``: that step).
 
     Returns:
         ``(Estimates, StepInfo)``, every leaf with leading axis ``T``.
@@ -569,6 +578,8 @@ def run_detector_filter(update_fn, params, measurements: Measurements, config, g
     params = drivers.cast_params(params, dtype)
 
     def step(state, inputs):
+        if step_fn is not None:
+            return step_fn(params, state, inputs)
         return detector_filter_step(update_fn, config, params, state, inputs)
 
     return drivers.scan_filter(step, initial_detector_state(config, dtype), measurements, gates)
