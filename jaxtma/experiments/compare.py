@@ -131,7 +131,7 @@ def make_rows(names, tuned=None, dtype=jnp.float64) -> dict:
         "ct-ukf": CTUKF,
         "mixed-imm": MixedIMM,
     }
-    rows = {}
+    rows: dict[str, Any] = {}
     for name in names:
         if name == "clairvoyant":
             filt = UKF(gate_source="truth", truth_margin=CLAIRVOYANT_MARGIN)
