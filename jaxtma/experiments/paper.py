@@ -16,9 +16,16 @@ Choices:
   per-sample error percentiles (the figures' median and band) are NaN before initialisation
   (sample 1), and a percentile at a sample counts only the runs initialised there. The
   convergence tables are unaffected (they count from sample 3).
-* The experiment receives a filter value and runs its readable per-trajectory ``run`` under
-  ``vmap`` (the reference path), whatever batched kernel the filter has, so the tables are
-  reproducible bit for bit at a seed.
+* The single run is always the filter's readable per-trajectory ``run`` (the reference path).
+  The Monte Carlo of a :class:`jaxtma.filters.UKF` runs its batch-last kernel
+  (``UKF.histories``, :mod:`jaxtma.filters.fast_ukf`) on the same simulated trajectories and
+  summarises its histories as the reference does (:func:`jaxtma.summary.summarise`,
+  :func:`jaxtma.metrics.errors`), with the blocks sharded over the host devices (the program
+  has no LAPACK call, so the devices run concurrently, see
+  ``jaxtma.montecarlo._calls_host_linalg``). Measured (issue 17): the same tables at seeds
+  0, 1 and 2 in float64 and at seed 0 in float32, on 1 and 2 devices, and per-sample error
+  percentiles within 1e-9 relative of the reference's. Every other filter (EKF, IMM, CTUKF,
+  MixedIMM, ``Vmapped``) runs its ``run`` under ``vmap`` on one device (the reference path).
 """
 
 from __future__ import annotations
@@ -31,10 +38,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxtma import metrics, montecarlo, stats
+from jaxtma import metrics, montecarlo, stats, summary
 from jaxtma import scenario as scenario_lib
-from jaxtma.filters import drivers
+from jaxtma.filters import UKF, drivers
 
 __all__ = [
     "PAPER_TABLES",
@@ -118,6 +126,67 @@ def _mc_block(filter, keys, scen, params, num_samples):
     return jax.vmap(one)(keys)
 
 
+class _FastSummary(NamedTuple):
+    """The :class:`jaxtma.summary.TrajectorySummary` fields the paper reports, ``(B, ...)``."""
+
+    convergence_sample: jax.Array
+    converged: jax.Array
+    gate_fraction: jax.Array
+    repairs: jax.Array
+    nonfinite: jax.Array
+
+
+def _fast_shard(filter, keys, scen, params, num_samples):
+    """One device's share: reference simulation, batch-last UKF, reference summaries."""
+    # vmap(scenario.simulate), as drivers.simulate_and_summarise draws each trajectory.
+    truth, meas = jax.vmap(lambda k: scenario_lib.simulate(k, scen, num_samples))(keys)
+    gates = drivers.truth_gates(filter, scen, num_samples, meas.z.dtype)
+    if gates is not None:
+        gates = jnp.broadcast_to(gates, meas.time.shape)
+    est, info = filter.histories(params, meas, gates)
+    full = jax.vmap(lambda t, e, i: summary.summarise(t, e, i, scen))(truth, est, info)
+    # Only the reported fields leave the program, so XLA drops the summary's NEES (a LAPACK
+    # Cholesky, which would stall concurrent host devices); tests check the compiled program.
+    res = _FastSummary(*(getattr(full, name) for name in _FastSummary._fields))
+    return res, metrics.errors(truth.state, est.x), info.initialised
+
+
+_FAST_BLOCKS: dict = {}
+
+
+def _fast_block(filter, num_samples: int, devices: tuple):
+    """``fn(keys, scen, params)``: :func:`_fast_shard` with ``keys`` sharded over ``devices``.
+
+    Args:
+        filter: the :class:`jaxtma.filters.UKF` value (static).
+        num_samples: ``T`` (static).
+        devices: the host devices of the mesh (its one axis is the batch).
+
+    Returns:
+        The jitted function and the batch :class:`NamedSharding` of its keys.
+    """
+    cache_key = (filter, num_samples, tuple(d.id for d in devices))
+    if cache_key not in _FAST_BLOCKS:
+        mesh = Mesh(np.asarray(devices), ("batch",))
+        batch, replicated = PartitionSpec("batch"), PartitionSpec()
+        fn = jax.jit(
+            jax.shard_map(
+                partial(_fast_shard, filter, num_samples=num_samples),
+                mesh=mesh,
+                in_specs=(batch, replicated, replicated),
+                out_specs=batch,
+                check_vma=False,
+            )
+        )
+        _FAST_BLOCKS[cache_key] = (fn, NamedSharding(mesh, batch))
+    return _FAST_BLOCKS[cache_key]
+
+
+def _uses_fast_kernel(filter) -> bool:
+    # Exactly the UKF: its subclasses and wrappers (Vmapped(UKF())) keep the reference path.
+    return type(filter) is UKF
+
+
 def reproduce_scenario(
     scenario_id: int,
     filter,
@@ -129,20 +198,25 @@ def reproduce_scenario(
     dtype=jnp.float64,
     block_size: int = 1000,
     progress=None,
+    devices=None,
 ) -> ScenarioResult:
     """Single run and Monte Carlo of the paper's scenario 1 or 2.
 
     Args:
         scenario_id: 1 (Table 2) or 2 (Table 4).
-        filter: the filter value (e.g. ``UKF()``; its ``run`` is vmapped).
+        filter: the filter value (``UKF()``: the Monte Carlo runs its batch-last kernel; any
+            other: its ``run`` is vmapped, as is the single run's of every filter).
         params: its parameters (scalar leaves), cast to ``dtype``.
         seed: seed of ``jax.random.PRNGKey``; the single run uses ``fold_in(key, 0)``, the
             Monte Carlo trajectories ``fold_in(key, 1)`` (:func:`montecarlo.trajectory_keys`).
         runs: Monte Carlo trajectories.
         num_samples: samples per trajectory.
         dtype: computation dtype of the scenario and the parameters.
-        block_size: trajectories per compiled call (the last block is padded, then trimmed).
+        block_size: trajectories per compiled call (the last block is padded, then trimmed);
+            for a ``UKF``, per device and call (:func:`jaxtma.montecarlo.auto_block`).
         progress: ``None`` or a callable ``progress(done, runs)`` called after each block.
+        devices: the host devices a ``UKF``'s Monte Carlo is sharded over (default
+            ``jax.local_devices()``); any other filter runs on the default device.
 
     Returns:
         :class:`ScenarioResult`: the single run (convergence samples, errors, truth,
@@ -172,10 +246,18 @@ def reproduce_scenario(
     mc_base = jax.random.fold_in(key, 1)
     summaries, errs, inits = [], [], []
     block_size = max(1, min(block_size, runs))
+    if _uses_fast_kernel(filter):
+        devices = list(jax.local_devices() if devices is None else devices)
+        per_device, used = montecarlo.auto_block(runs, len(devices), block_size)
+        fn, sharding = _fast_block(filter, num_samples, tuple(devices[:used]))
+        block_size = per_device * used
     for first in range(0, runs, block_size):
         count = min(block_size, runs - first)
         keys = montecarlo.trajectory_keys(mc_base, first, block_size)
-        res, err, initialised = _mc_block(filter, keys, scen, params, num_samples)
+        if _uses_fast_kernel(filter):
+            res, err, initialised = fn(jax.device_put(keys, sharding), scen, params)
+        else:
+            res, err, initialised = _mc_block(filter, keys, scen, params, num_samples)
         summaries.append(jax.tree_util.tree_map(lambda a, c=count: np.asarray(a)[:c], res))
         errs.append(_errors_user_units(err)[:count])
         inits.append(np.asarray(initialised)[:count])
