@@ -3,6 +3,9 @@ runs and output paths refused before running, with nothing written."""
 
 import json
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -95,3 +98,27 @@ def test_paper_json_into_the_new_out_folder_is_atomic_with_the_umask(tmp_path, c
     assert os.stat(path).st_mode & 0o777 == 0o640  # 0666 less the umask, as open() gives
     assert not [p for p in os.listdir(out) if p.startswith(".")]  # no temporary left
     capsys.readouterr()
+
+
+@pytest.mark.slow  # two subprocesses, each compiling the kernel's block: ~80 s on 2 cores
+def test_paper_on_two_devices_equals_one_device(tmp_path):
+    # The float64 Monte Carlo shards the UKF kernel's blocks over the devices (issue 17): the
+    # JSON (every table number) is the same on 1 and 2 devices, and stdout has the same tables.
+    # 10 runs: 5 per device (9 would run on one, montecarlo.auto_block avoiding the padding).
+    outputs = {}
+    for n in ("1", "2"):
+        path = tmp_path / f"d{n}.json"
+        proc = subprocess.run(
+            [sys.executable, "-m", "jaxtma", "paper", "--runs", "10", "--samples", "330",
+             "--seed", "4", "--no-figures", "--devices", n, "--json", str(path)],
+            capture_output=True, text=True, timeout=600, cwd=Path(__file__).parent.parent,
+            env={**os.environ, "JAXTMA_NO_CACHE": "1"},
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert f"devices cpu x{n}" in proc.stderr
+        data = json.loads(path.read_text())
+        data["config"].pop("wall_time_s")
+        tables = [line for line in proc.stdout.splitlines() if not line.startswith("results:")]
+        outputs[n] = (data, tables)
+    assert outputs["1"] == outputs["2"]
+    assert outputs["2"][0]["scenarios"][0]["monte_carlo"]["runs"] == 10

@@ -17,15 +17,16 @@ Choices:
   (sample 1), and a percentile at a sample counts only the runs initialised there. The
   convergence tables are unaffected (they count from sample 3).
 * The single run is always the filter's readable per-trajectory ``run`` (the reference path).
-  The Monte Carlo of a :class:`jaxtma.filters.UKF` runs its batch-last kernel
+  The float64 Monte Carlo of a :class:`jaxtma.filters.UKF` runs its batch-last kernel
   (``UKF.histories``, :mod:`jaxtma.filters.fast_ukf`) on the same simulated trajectories and
   summarises its histories as the reference does (:func:`jaxtma.summary.summarise`,
   :func:`jaxtma.metrics.errors`), with the blocks sharded over the host devices (the program
   has no LAPACK call, so the devices run concurrently, see
-  ``jaxtma.montecarlo._calls_host_linalg``). Measured (issue 17): the same tables at seeds
-  0, 1 and 2 in float64 and at seed 0 in float32, on 1 and 2 devices, and per-sample error
-  percentiles within 1e-9 relative of the reference's. Every other filter (EKF, IMM, CTUKF,
-  MixedIMM, ``Vmapped``) runs its ``run`` under ``vmap`` on one device (the reference path).
+  ``jaxtma.montecarlo._calls_host_linalg``). Measured against the reference (issue 17): the
+  same convergence samples of every run and the same tables at seeds 0, 1 and 2 on 1 and 2
+  devices, error percentiles within 5e-11 relative. Every other filter (EKF, IMM, CTUKF,
+  MixedIMM, ``Vmapped``), and every float32 run, runs ``run`` under ``vmap`` on one device
+  (the reference path), so those results stay as they were bit for bit.
 """
 
 from __future__ import annotations
@@ -182,9 +183,11 @@ def _fast_block(filter, num_samples: int, devices: tuple):
     return _FAST_BLOCKS[cache_key]
 
 
-def _uses_fast_kernel(filter) -> bool:
-    # Exactly the UKF: its subclasses and wrappers (Vmapped(UKF())) keep the reference path.
-    return type(filter) is UKF
+def _uses_fast_kernel(filter, dtype) -> bool:
+    # Exactly the UKF (its subclasses and wrappers, Vmapped(UKF()), keep the reference path),
+    # in float64 only: in float32 the kernel's rounding moved the detector by one sample in 3
+    # of 1000 runs of scenario 2 (seed 0) and the error percentiles by up to 3 % (issue 17).
+    return type(filter) is UKF and jnp.dtype(dtype) == jnp.dtype(jnp.float64)
 
 
 def reproduce_scenario(
@@ -204,8 +207,8 @@ def reproduce_scenario(
 
     Args:
         scenario_id: 1 (Table 2) or 2 (Table 4).
-        filter: the filter value (``UKF()``: the Monte Carlo runs its batch-last kernel; any
-            other: its ``run`` is vmapped, as is the single run's of every filter).
+        filter: the filter value (``UKF()`` in float64: the Monte Carlo runs its batch-last
+            kernel; otherwise its ``run`` is vmapped, as the single run's always is).
         params: its parameters (scalar leaves), cast to ``dtype``.
         seed: seed of ``jax.random.PRNGKey``; the single run uses ``fold_in(key, 0)``, the
             Monte Carlo trajectories ``fold_in(key, 1)`` (:func:`montecarlo.trajectory_keys`).
@@ -213,10 +216,10 @@ def reproduce_scenario(
         num_samples: samples per trajectory.
         dtype: computation dtype of the scenario and the parameters.
         block_size: trajectories per compiled call (the last block is padded, then trimmed);
-            for a ``UKF``, per device and call (:func:`jaxtma.montecarlo.auto_block`).
+            on the kernel, per device and call (:func:`jaxtma.montecarlo.auto_block`).
         progress: ``None`` or a callable ``progress(done, runs)`` called after each block.
-        devices: the host devices a ``UKF``'s Monte Carlo is sharded over (default
-            ``jax.local_devices()``); any other filter runs on the default device.
+        devices: the host devices the kernel's Monte Carlo is sharded over (default
+            ``jax.local_devices()``); the reference path runs on the default device.
 
     Returns:
         :class:`ScenarioResult`: the single run (convergence samples, errors, truth,
@@ -246,7 +249,8 @@ def reproduce_scenario(
     mc_base = jax.random.fold_in(key, 1)
     summaries, errs, inits = [], [], []
     block_size = max(1, min(block_size, runs))
-    if _uses_fast_kernel(filter):
+    fast = _uses_fast_kernel(filter, dtype)
+    if fast:
         devices = list(jax.local_devices() if devices is None else devices)
         per_device, used = montecarlo.auto_block(runs, len(devices), block_size)
         fn, sharding = _fast_block(filter, num_samples, tuple(devices[:used]))
@@ -254,7 +258,7 @@ def reproduce_scenario(
     for first in range(0, runs, block_size):
         count = min(block_size, runs - first)
         keys = montecarlo.trajectory_keys(mc_base, first, block_size)
-        if _uses_fast_kernel(filter):
+        if fast:
             res, err, initialised = fn(jax.device_put(keys, sharding), scen, params)
         else:
             res, err, initialised = _mc_block(filter, keys, scen, params, num_samples)
