@@ -65,7 +65,7 @@ def _reference_mc(sid, runs, seed, num_samples):
     return res, errors, np.asarray(initialised)
 
 
-@pytest.mark.slow  # two compiles of the 600-sample UKF (reference and kernel): ~60 s on 2 cores
+@pytest.mark.slow  # two compiles of the 600-sample UKF (reference and kernel): ~40 s on 2 cores
 @pytest.mark.parametrize("sid", [1, 2])
 def test_paper_monte_carlo_on_the_fast_kernel_matches_the_reference_block(sid):
     runs, seed, T = 16, 7, 600
@@ -88,17 +88,21 @@ def test_paper_monte_carlo_on_the_fast_kernel_matches_the_reference_block(sid):
     np.testing.assert_allclose(fast.mc_error_percentiles, expected, rtol=1e-9, atol=0)
 
 
-@pytest.mark.slow  # one compile of the kernel's block: ~30 s on 2 cores
 def test_paper_fast_block_compiles_without_lapack_calls():
-    # The program must run concurrently on several host devices: no LAPACK custom call may
-    # survive optimisation (the summary's NEES Cholesky is dropped as unused).
+    # The program must run concurrently on several host devices: no LAPACK custom call (the
+    # summary's NEES Cholesky is dropped as unused, as the paper does not report it).
     scen = scenario.scenario2(dtype=jnp.float64)
     fn, sharding = paper._fast_block(UKF(), 320, tuple(jax.local_devices()[:1]))
     keys = jax.device_put(montecarlo.trajectory_keys(jax.random.PRNGKey(0), 0, 4), sharding)
     lowered = fn.lower(keys, scen, make_params())
-    # Before optimisation the NEES Cholesky is there (the check below can see such a call).
-    assert re.search(r"custom_call @lapack_", lowered.as_text()) is not None
-    assert re.search(r"lapack|blas", lowered.compile().as_text()) is None
+    # Custom-call targets only: the HLO's metadata names this test's function, "lapack" and all.
+    linalg = r'custom_call_target="[^"]*(lapack|blas)'
+    assert re.search(r"custom_call @\w*(lapack|blas)", lowered.as_text()) is None
+    assert re.search(linalg, lowered.compile().as_text()) is None
+    # The check sees such a call where there is one.
+    nees = jax.jit(jax.vmap(jnp.linalg.cholesky)).lower(jnp.ones((4, 6, 6)))
+    assert re.search(r"custom_call @\w*(lapack|blas)", nees.as_text()) is not None
+    assert re.search(linalg, nees.compile().as_text()) is not None
 
 
 def test_paper_fast_kernel_only_for_the_float64_ukf():
