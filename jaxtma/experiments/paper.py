@@ -179,6 +179,8 @@ def _fast_block(filter, num_samples: int, devices: tuple):
                 check_vma=False,
             )
         )
+        if len(_FAST_BLOCKS) > 32:  # as montecarlo's compiled blocks: bounded
+            _FAST_BLOCKS.clear()
         _FAST_BLOCKS[cache_key] = (fn, NamedSharding(mesh, batch))
     return _FAST_BLOCKS[cache_key]
 
