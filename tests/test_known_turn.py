@@ -31,27 +31,6 @@ def test_transition_is_the_ct_model_on_the_cv_state_and_cv_at_zero():
                                rtol=0, atol=1e-15)  # fmt: skip
 
 
-def test_turn_rates_of_scenario_2_are_its_3_deg_s_turn_from_sample_301():
-    scen = scenario.scenario2()
-    omega = np.asarray(scenario.turn_rates(scen, T))
-    chex.assert_shape(omega, (T,))
-    onset, end = (int(v) for v in scenario.maneuver_window(scen))
-    # Samples 301..311 turn 3 deg/s; sample 312 takes the shortened rest of the 35 degrees.
-    k = np.arange(1, T + 1)
-    turning = (k > onset) & (k <= end)
-    np.testing.assert_allclose(omega[turning][:-1], np.deg2rad(3.0), rtol=1e-12)
-    assert 0 < omega[turning][-1] < np.deg2rad(3.0)
-    np.testing.assert_allclose(omega.sum() * float(scen.dt), np.deg2rad(290 - 255), rtol=1e-12)
-    assert np.all(omega[~turning] == 0)
-    # The simulator's own course changes (noiseless truth): the same rates.
-    truth, _ = scenario.simulate(jax.random.PRNGKey(0), scen, T, random_acceleration=False)
-    v = np.asarray(truth.target_velocity)
-    course = np.arctan2(v[:, 0], v[:, 1])
-    dcourse = np.angle(np.exp(1j * np.diff(course))) / float(scen.dt)
-    np.testing.assert_allclose(omega[1:], dcourse, atol=1e-12)
-    assert np.all(np.asarray(scenario.turn_rates(scenario.scenario1(), T)) == 0)
-
-
 def test_prediction_with_the_true_turn_rate_follows_the_true_velocity():
     scen = scenario.scenario2()
     truth, _ = scenario.simulate(jax.random.PRNGKey(0), scen, T, random_acceleration=False)

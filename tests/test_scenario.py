@@ -478,3 +478,27 @@ def test_malformed_observer_legs_are_a_message_naming_the_field(legs):
     # Found by the fuzz suite: a float raised TypeError, a string was split into characters.
     with pytest.raises(ValueError, match=r"observer_leg"):
         scenario.make_scenario(observer_legs=legs, observer_leg_turns=[(100, 3.0)])
+
+
+_T = 600
+
+
+def test_turn_rates_of_scenario_2_are_its_3_deg_s_turn_from_sample_301():
+    scen = scenario.scenario2()
+    omega = np.asarray(scenario.turn_rates(scen, _T))
+    chex.assert_shape(omega, (_T,))
+    onset, end = (int(v) for v in scenario.maneuver_window(scen))
+    # Samples 301..311 turn 3 deg/s; sample 312 takes the shortened rest of the 35 degrees.
+    k = np.arange(1, _T + 1)
+    turning = (k > onset) & (k <= end)
+    np.testing.assert_allclose(omega[turning][:-1], np.deg2rad(3.0), rtol=1e-12)
+    assert 0 < omega[turning][-1] < np.deg2rad(3.0)
+    np.testing.assert_allclose(omega.sum() * float(scen.dt), np.deg2rad(290 - 255), rtol=1e-12)
+    assert np.all(omega[~turning] == 0)
+    # The simulator's own course changes (noiseless truth): the same rates.
+    truth, _ = scenario.simulate(jax.random.PRNGKey(0), scen, _T, random_acceleration=False)
+    v = np.asarray(truth.target_velocity)
+    course = np.arctan2(v[:, 0], v[:, 1])
+    dcourse = np.angle(np.exp(1j * np.diff(course))) / float(scen.dt)
+    np.testing.assert_allclose(omega[1:], dcourse, atol=1e-12)
+    assert np.all(np.asarray(scenario.turn_rates(scenario.scenario1(), _T)) == 0)

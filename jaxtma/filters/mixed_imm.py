@@ -354,8 +354,16 @@ class MixedIMM(MixedIMMConfig, drivers.ReferenceFilter):
         filters' searches leave at the sensor's values too (a setting tuned on one family's
         sensor noise would carry it to every other).
         """
-        names = ("sigma_w", "sigma_w_ct", "sigma_omega_ct_deg_s2", "rate_cv_ct", "rate_ct_cv",
-                 "initial_ct_probability", "omega_prior_std_deg_s", "omega_augment_std_deg_s")
+        names = (
+            "sigma_w",
+            "sigma_w_ct",
+            "sigma_omega_ct_deg_s2",
+            "rate_cv_ct",
+            "rate_ct_cv",
+            "initial_ct_probability",
+            "omega_prior_std_deg_s",
+            "omega_augment_std_deg_s",
+        )
         if self.modes == 3:
             return names + _THIRD_MODE
         return names  # fmt: skip
