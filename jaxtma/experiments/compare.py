@@ -107,9 +107,10 @@ REFERENCE_ROW, BOUND_ROW = "ukf-full", "clairvoyant"
 CLAIRVOYANT: dict = dict(fudge=1000.0, sigma_w=0.015)
 CLAIRVOYANT_MARGIN = 2
 #: The turn bound's settings: the best of :func:`jaxtma.experiments.tuning_study.turn_bound`'s
-#: grid on the tuning study's 1000 held-out mixed runs (seed 0).
-TURN_BOUND: dict = dict(fudge=10.0, sigma_w=0.015)
-TURN_BOUND_MARGIN = 2
+#: grid on the tuning study's 1000 held-out mixed runs (seed 0: sigma_w 0.01, mean delay 9.34;
+#: f = 1 and 10, margins 0 and 2 tie, as the told turn rate leaves nothing to inflate for).
+TURN_BOUND: dict = dict(fudge=1.0, sigma_w=0.01)
+TURN_BOUND_MARGIN = 0
 
 
 def make_rows(names, tuned=None, dtype=jnp.float64) -> dict:

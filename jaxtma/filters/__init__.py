@@ -30,7 +30,7 @@ from jaxtma.filters.scaffold import DetectorFilter
 from jaxtma.filters.ukf import UKF
 
 #: The filter classes by which a name is read (serialisation and the CLI's ``--filter``); the
-#: shipped three, the turn models (untuned), then those added by :func:`register`.
+#: shipped three, the turn models, then those added by :func:`register`.
 FILTER_CLASSES: list[Any] = [UKF, EKF, IMM, CTUKF, MixedIMM]
 
 

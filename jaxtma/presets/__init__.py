@@ -2,5 +2,7 @@
 
 Load one by name with :func:`jaxtma.io.load_preset` (``"paper-defaults"``, ...) or on the
 command line with ``--preset NAME``; :func:`jaxtma.io.preset_names` lists them. Each file names
-its filter (``"filter": "ukf" | "ekf" | "imm"``) and how it was made.
+its filter (``"filter": "ukf" | "ekf" | "imm" | "mixed_imm"``) and how it was made: ``tuned-mixed``
+is the tuned mixed IMM (CV, coordinated-turn and high-noise CV modes), ``tuned-mixed-cv`` the CV/CV
+IMM it replaced in 0.4, ``tuned-mixed-ukf`` the best UKF detector.
 """
