@@ -50,6 +50,7 @@ requested with ``history_indices`` come from the filter's batched ``histories``.
 
 from __future__ import annotations
 
+import inspect
 import math
 import re
 import time
@@ -541,72 +542,32 @@ def manifest_fields(base_key, family, filt, bank, num_samples, block, n_dev, tem
     }
 
 
-def run(
-    base_key,
-    family,
-    filter,
-    bank=None,
-    num_samples: int = 600,
-    num_runs: int = 1000,
-    *,
-    block_size: int | None = None,
-    temperatures=summary.DEFAULT_TEMPERATURES,
-    horizon: int | None = None,
-    history_indices=(),
-    progress: bool = True,
-    dtype=None,
-    devices=None,
-    first_index: int = 0,
-    checkpoint=None,
-    resume: bool = False,
-    memory_limit: int | None | str = "auto",
-) -> BankResult:
-    """Run ``num_runs`` trajectories of ``family`` through every member of ``bank``.
+class _Plan(NamedTuple):
+    """What :func:`run` decided before compiling (validated arguments, devices, block)."""
 
-    Args:
-        base_key: PRNG key; trajectory ``i`` uses ``fold_in(base_key, i)`` (module docstring).
-        family: hashable callable ``key -> Scenario`` (:mod:`jaxtma.families`); it may
-            state ``max_samples``, the longest run its minimum-range guarantee covers.
-        filter: the filter value (:mod:`jaxtma.filters`): ``UKF()`` runs its batch-last
-            kernel, ``Vmapped(UKF())`` the vmapped readable reference, ``EKF()``, ``IMM()``.
-        bank: the filter's params container with scalar or ``(F,)`` leaves
-            (:func:`jaxtma.params.make_bank`); ``None`` = the filter's defaults.
-        num_samples: run length ``T``.
-        num_runs: ``N``.
-        block_size: trajectories per device per compiled call (memory and compiled shape);
-            ``None``: chosen from ``num_runs`` and the devices for at most 5 % padding
-            (:func:`auto_block`, module docstring).
-        temperatures: 3 soft-violation temperatures (course rad, speed m/s, elevation rad).
-        horizon: optional bound on the samples the soft convergence counts.
-        history_indices: global indices whose full histories to return.
-        progress: progress bar (tqdm) on stderr between blocks.
-        dtype: ``float32``/``float64``; default: the family's dtype. Scenario and bank are
-            cast to it.
-        devices: devices to shard over (default ``jax.local_devices()``).
-        first_index: global index of the first trajectory: the run covers indices
-            ``first_index .. first_index + num_runs - 1`` (one host's share of a multi-host
-            run; the results equal the same indices of a single larger run).
-        checkpoint: a folder: every finished block's summaries are written there atomically,
-            with a checksum, under a manifest of everything the results depend on
-            (:func:`manifest_fields`, :mod:`jaxtma.checkpoint`). With several processes each
-            writes its own ``process-<i>`` sub-folder.
-        resume: continue the checkpoint in ``checkpoint``: its complete blocks are read, not
-            computed (the results are the same bits); a corrupt block file is recomputed. A
-            checkpoint of another job is refused naming what differs. Without ``resume`` a
-            folder that holds a checkpoint is refused.
-        memory_limit: bytes the run may use; ``"auto"`` (default): the cgroup limit or free
-            memory (:func:`jaxtma._limits.available_memory`); ``None``: no check. The
-            estimate (:func:`memory_estimate`) is checked before anything is allocated: an
-            automatic block is made smaller to fit (:class:`MemoryNote`), anything else is
-            refused with a ``ValueError`` giving the estimate.
+    base_key: Any
+    num_runs: int
+    first_index: int
+    num_samples: int
+    temperatures: tuple
+    horizon: int | None
+    history_indices: np.ndarray
+    devices: list
+    dtype: Any
+    bank: Any
+    F: int
+    block: int
+    n_dev: int
+    step: int
+    num_blocks: int
+    padding: float
 
-    Returns:
-        :class:`BankResult` with summaries ``(F, N, ...)``.
 
-    Raises:
-        ValueError: for bad arguments, before anything is traced.
-    """
-    t_start = time.perf_counter()
+def _plan(
+    base_key, family, filter, bank, num_samples, num_runs, *, block_size, temperatures, horizon,
+    history_indices, dtype, devices, first_index, memory_limit,
+) -> _Plan:  # fmt: skip
+    """:func:`run`'s validation and choices, before anything is compiled (its docstring)."""
     num_runs = check_int("num_runs", num_runs, 1, 2**32 - 1)
     first_index = check_int("first_index", first_index, 0, 2**32 - 1 - num_runs)
     num_samples = check_int("num_samples", num_samples, 3, _limits.MAX_SAMPLES)
@@ -674,6 +635,168 @@ def run(
     step = block * n_dev
     num_blocks = -(-num_runs // step)
     padding = (num_blocks * step - num_runs) / (num_blocks * step)
+    return _Plan(base_key, num_runs, first_index, num_samples, temperatures, horizon,
+                 history_indices, devices, dtype, bank, F, block, n_dev, step, num_blocks,
+                 padding)  # fmt: skip
+
+
+def precompile(
+    base_key,
+    family,
+    filter,
+    bank=None,
+    num_samples: int = 600,
+    num_runs: int = 1000,
+    *,
+    block_size: int | None = None,
+    temperatures=summary.DEFAULT_TEMPERATURES,
+    horizon: int | None = None,
+    history_indices=(),
+    dtype=None,
+    devices=None,
+    first_index: int = 0,
+    memory_limit: int | None | str = "auto",
+) -> float:
+    """Compile the block program that :func:`run` with the same arguments will call.
+
+    The program goes into the in-process cache that :func:`run` reads, so the run that
+    follows does not compile. Its use is :func:`compile_ahead`: XLA compiles on one core, with
+    Python's lock released, so several runs' programs compile at once on several cores.
+
+    Args:
+        base_key: as :func:`run`.
+        family: as :func:`run`.
+        filter: as :func:`run`.
+        bank: as :func:`run`.
+        num_samples: as :func:`run`.
+        num_runs: as :func:`run` (with the devices, it fixes the block).
+        block_size: as :func:`run`.
+        temperatures: as :func:`run`.
+        horizon: as :func:`run`.
+        history_indices: as :func:`run`.
+        dtype: as :func:`run`.
+        devices: as :func:`run`.
+        first_index: as :func:`run`.
+        memory_limit: as :func:`run`.
+
+    Returns:
+        Seconds spent compiling (0 when the program was compiled already).
+
+    Raises:
+        ValueError: for bad arguments, as :func:`run`.
+    """
+    pl = _plan(base_key, family, filter, bank, num_samples, num_runs, block_size=block_size,
+               temperatures=temperatures, horizon=horizon, history_indices=history_indices,
+               dtype=dtype, devices=devices, first_index=first_index,
+               memory_limit=memory_limit)  # fmt: skip
+    _, _, seconds = _compiled_block(
+        pl.base_key, family, filter, pl.bank, pl.num_samples, pl.block, pl.temperatures,
+        pl.horizon, pl.dtype, pl.devices,
+    )  # fmt: skip
+    return seconds
+
+
+def compile_ahead(calls, max_workers: int | None = None) -> float:
+    """:func:`precompile` several runs at once, one thread per core.
+
+    Args:
+        calls: ``(args, kwargs)`` pairs, each the arguments of one :func:`run` to come (only
+            what :func:`precompile` takes; others such as ``progress`` are ignored).
+        max_workers: threads (default: the usable cores, :func:`jaxtma.runtime.usable_cores`).
+
+    Returns:
+        Wall seconds of the whole.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from jaxtma import runtime
+
+    keep = set(inspect.signature(precompile).parameters)
+    jobs = [(a, {k: v for k, v in kw.items() if k in keep}) for a, kw in calls]
+    t0 = time.perf_counter()
+    workers = max_workers or runtime.usable_cores()
+    if len(jobs) < 2 or workers < 2:
+        for a, kw in jobs:
+            precompile(*a, **kw)
+    else:
+        with ThreadPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+            for f in [pool.submit(precompile, *a, **kw) for a, kw in jobs]:
+                f.result()
+    return time.perf_counter() - t0
+
+
+def run(
+    base_key,
+    family,
+    filter,
+    bank=None,
+    num_samples: int = 600,
+    num_runs: int = 1000,
+    *,
+    block_size: int | None = None,
+    temperatures=summary.DEFAULT_TEMPERATURES,
+    horizon: int | None = None,
+    history_indices=(),
+    progress: bool = True,
+    dtype=None,
+    devices=None,
+    first_index: int = 0,
+    checkpoint=None,
+    resume: bool = False,
+    memory_limit: int | None | str = "auto",
+) -> BankResult:
+    """Run ``num_runs`` trajectories of ``family`` through every member of ``bank``.
+
+    Args:
+        base_key: PRNG key; trajectory ``i`` uses ``fold_in(base_key, i)`` (module docstring).
+        family: hashable callable ``key -> Scenario`` (:mod:`jaxtma.families`); it may
+            state ``max_samples``, the longest run its minimum-range guarantee covers.
+        filter: the filter value (:mod:`jaxtma.filters`): ``UKF()`` runs its batch-last
+            kernel, ``Vmapped(UKF())`` the vmapped readable reference, ``EKF()``, ``IMM()``.
+        bank: the filter's params container with scalar or ``(F,)`` leaves
+            (:func:`jaxtma.params.make_bank`); ``None`` = the filter's defaults.
+        num_samples: run length ``T``.
+        num_runs: ``N``.
+        block_size: trajectories per device per compiled call (memory and compiled shape);
+            ``None``: chosen from ``num_runs`` and the devices for at most 5 % padding
+            (:func:`auto_block`, module docstring).
+        temperatures: 3 soft-violation temperatures (course rad, speed m/s, elevation rad).
+        horizon: optional bound on the samples the soft convergence counts.
+        history_indices: global indices whose full histories to return.
+        progress: progress bar (tqdm) on stderr between blocks.
+        dtype: ``float32``/``float64``; default: the family's dtype. Scenario and bank are
+            cast to it.
+        devices: devices to shard over (default ``jax.local_devices()``).
+        first_index: global index of the first trajectory: the run covers indices
+            ``first_index .. first_index + num_runs - 1`` (one host's share of a multi-host
+            run; the results equal the same indices of a single larger run).
+        checkpoint: a folder: every finished block's summaries are written there atomically,
+            with a checksum, under a manifest of everything the results depend on
+            (:func:`manifest_fields`, :mod:`jaxtma.checkpoint`). With several processes each
+            writes its own ``process-<i>`` sub-folder.
+        resume: continue the checkpoint in ``checkpoint``: its complete blocks are read, not
+            computed (the results are the same bits); a corrupt block file is recomputed. A
+            checkpoint of another job is refused naming what differs. Without ``resume`` a
+            folder that holds a checkpoint is refused.
+        memory_limit: bytes the run may use; ``"auto"`` (default): the cgroup limit or free
+            memory (:func:`jaxtma._limits.available_memory`); ``None``: no check. The
+            estimate (:func:`memory_estimate`) is checked before anything is allocated: an
+            automatic block is made smaller to fit (:class:`MemoryNote`), anything else is
+            refused with a ``ValueError`` giving the estimate.
+
+    Returns:
+        :class:`BankResult` with summaries ``(F, N, ...)``.
+
+    Raises:
+        ValueError: for bad arguments, before anything is traced.
+    """
+    t_start = time.perf_counter()
+    pl = _plan(base_key, family, filter, bank, num_samples, num_runs, block_size=block_size,
+               temperatures=temperatures, horizon=horizon, history_indices=history_indices,
+               dtype=dtype, devices=devices, first_index=first_index,
+               memory_limit=memory_limit)  # fmt: skip
+    (base_key, num_runs, first_index, num_samples, temperatures, horizon, history_indices,
+     devices, dtype, bank, F, block, n_dev, step, num_blocks, padding) = pl  # fmt: skip
     ckpt = None
     if checkpoint is not None:
         from jaxtma.checkpoint import Checkpoint

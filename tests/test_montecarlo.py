@@ -657,3 +657,20 @@ def test_host_linalg_probe_finds_lapack_in_the_vmapped_filters_only():
 
     assert probe(IMM()) is True  # Cholesky through LAPACK
     assert probe(UKF()) is False  # the batch-last kernel: elementwise algebra only
+
+
+def test_compile_ahead_fills_the_cache_that_run_reads():
+    key = jax.random.PRNGKey(SEED)
+    bank = make_bank(FILTER, {"fudge": [2.0, 3.0, 4.0]})  # a shape no other test compiles
+    imm = IMM()
+    calls = [((key, FAMILY, FILTER, bank, T, 7), {"progress": False}), ((key, FAMILY, imm), {
+        "num_samples": T, "num_runs": 7})]  # fmt: skip
+    assert mc.compile_ahead(calls) > 0
+    # Compiled already: neither precompile nor run compiles again, and run's results are its own.
+    assert mc.precompile(key, FAMILY, FILTER, bank, T, 7) == 0.0
+    res = mc.run(key, FAMILY, FILTER, bank, T, 7, progress=False)
+    assert res.compile_time_s == 0.0
+    assert mc.run(key, FAMILY, imm, None, T, 7, progress=False).compile_time_s == 0.0
+    assert res.summary.convergence_sample.shape[:2] == (3, 7)
+    with pytest.raises(ValueError, match="num_runs"):
+        mc.precompile(key, FAMILY, FILTER, bank, T, 0)

@@ -22,8 +22,8 @@ def test_structures_enumerate_the_static_choices():
     assert UKF(statistic="ewma", min_on=2) in full and len(set(full)) == 6
     assert tuning_study.structures("imm") == [IMM()]
     assert len(tuning_study.structures("ukf", "quick")) == 2
-    assert tuning_study.structures("ct_ukf", "quick") == [CTUKF(min_on=2)]
-    assert CTUKF(statistic="ewma") in tuning_study.structures("ct_ukf")
+    assert tuning_study.structures("ct_ukf", "quick") == [CTUKF(statistic="ewma")]
+    assert CTUKF(min_on=2) in tuning_study.structures("ct_ukf")
     assert tuning_study.structures("mixed_imm", "quick") == [MixedIMM()]
     assert MixedIMM(modes=3) in tuning_study.structures("mixed_imm")
     for kind in tuning_study.KINDS:  # every kind has a salt, a cost and searchable leaves

@@ -93,7 +93,7 @@ def structures(kind: str, profile: str = "full") -> list:
     ``quick`` keeps the two structures that won the full study for the UKF (window with
     ``min_on`` 2, EWMA) and the EWMA for the EKF (each structure costs its own compilations).
     The turn models (vmapped references, about 5x the UKF kernel's cost): the CT-UKF with the
-    window detector (``min_on`` 2; ``full`` adds the EWMA), the mixed IMM with its CV and CT
+    EWMA detector (``full`` adds the window with ``min_on`` 2), the mixed IMM with its CV and CT
     modes (``full`` adds the three-mode form with a high-noise CV).
 
     Args:
@@ -110,8 +110,8 @@ def structures(kind: str, profile: str = "full") -> list:
     if kind == "imm":
         return [IMM()]
     if kind == "ct_ukf":
-        ct = [CTUKF(min_on=2)]
-        return ct + [CTUKF(statistic="ewma")] if profile == "full" else ct
+        ewma = [CTUKF(statistic="ewma")]
+        return [CTUKF(min_on=2), *ewma] if profile == "full" else ewma
     if kind == "mixed_imm":
         return [MixedIMM(), MixedIMM(modes=3)] if profile == "full" else [MixedIMM()]
     cls = {"ukf": UKF, "ekf": EKF}[kind]
@@ -209,9 +209,14 @@ def turn_bound(
 def _gate_grid(make_filter, key, family, *, num_runs, num_samples, fudges, margins, sigma_ws,
                progress):  # fmt: skip
     table, best = [], None
-    for m in margins:
-        filt = make_filter(int(m))
-        bank = params_lib.make_bank(filt, {"fudge": list(fudges), "sigma_w": list(sigma_ws)})
+    grid = {"fudge": list(fudges), "sigma_w": list(sigma_ws)}
+    filters = [make_filter(int(m)) for m in margins]
+    montecarlo.compile_ahead(
+        [((key, family, f, params_lib.make_bank(f, grid), num_samples, num_runs), {})
+         for f in filters]
+    )  # fmt: skip
+    for m, filt in zip(margins, filters, strict=True):
+        bank = params_lib.make_bank(filt, grid)
         res = montecarlo.run(key, family, filt, bank, num_samples, num_runs, progress=progress)
         for f in range(params_lib.bank_size(bank)):
             mean = stats.member_metrics(res, f).delays.mean
@@ -288,8 +293,13 @@ def evaluate(
     for label, (filt, p) in settings.items():
         groups.setdefault(filt.with_gate("hard"), []).append((label, p))
     results = {}
+    banks = {filt: params_lib.stack([p for _, p in members]) for filt, members in groups.items()}
+    # Every group's program at once, one per core: compiling is most of a cold evaluation.
+    montecarlo.compile_ahead(
+        [((base_key, family, f, b, num_samples, num_runs), {}) for f, b in banks.items()]
+    )
     for filt, members in groups.items():
-        bank = params_lib.stack([p for _, p in members])
+        bank = banks[filt]
         res = montecarlo.run(base_key, family, filt, bank, num_samples, num_runs,
                              progress=progress)  # fmt: skip
         for f, (label, p) in enumerate(members):
