@@ -59,6 +59,7 @@ def test_without_turn_and_gate_it_is_the_ukf():
     np.testing.assert_array_equal(info.gate, ref_info.gate)
 
 
+@pytest.mark.slow  # two Monte Carlo compilations: the default run stays under 10 minutes
 def test_knowing_the_turn_converges_sooner_than_knowing_only_when():
     fam = families.scenario2
     key = jax.random.PRNGKey(11)
