@@ -88,6 +88,7 @@ def test_paper_monte_carlo_on_the_fast_kernel_matches_the_reference_block(sid):
     np.testing.assert_allclose(fast.mc_error_percentiles, expected, rtol=1e-9, atol=0)
 
 
+@pytest.mark.slow  # about 16 s of compiling: the default run stays under 10 minutes
 def test_paper_fast_block_compiles_without_lapack_calls():
     # The program must run concurrently on several host devices: no LAPACK custom call (the
     # summary's NEES Cholesky is dropped as unused, as the paper does not report it).

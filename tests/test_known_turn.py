@@ -11,6 +11,8 @@ from jaxtma.filters import UKF, drivers
 from jaxtma.filters.known_turn import KnownTurnUKF, known_turn_predict, known_turn_transition
 
 T = 600
+# One compiled simulator for the tests (eager, every small op would compile on its own).
+_simulate = jax.jit(scenario.simulate, static_argnames=("num_samples", "random_acceleration"))
 
 
 def test_transition_is_the_ct_model_on_the_cv_state_and_cv_at_zero():
@@ -33,17 +35,19 @@ def test_transition_is_the_ct_model_on_the_cv_state_and_cv_at_zero():
 
 def test_prediction_with_the_true_turn_rate_follows_the_true_velocity():
     scen = scenario.scenario2()
-    truth, _ = scenario.simulate(jax.random.PRNGKey(0), scen, T, random_acceleration=False)
+    truth, _ = _simulate(jax.random.PRNGKey(0), scen, num_samples=T, random_acceleration=False)
     omega = scenario.turn_rates(scen, T)
     state = np.asarray(truth.state)
     disp = np.diff(np.asarray(truth.observer_position), axis=0)
     P = jnp.eye(6)
+    predict = jax.jit(known_turn_predict)
     for k in range(295, 320):  # the turn: samples 301..312 (index k is sample k + 1)
-        x_pred, _ = known_turn_predict(jnp.asarray(state[k - 1]), P, 1.0, jnp.asarray(disp[k - 1]),
-                                       omega[k], 0.01, 1.0)  # fmt: skip
+        x_pred, _ = predict(jnp.asarray(state[k - 1]), P, 1.0, jnp.asarray(disp[k - 1]), omega[k],
+                            0.01, 1.0)  # fmt: skip
         np.testing.assert_allclose(x_pred[:3], state[k, :3], atol=1e-12)
 
 
+@pytest.mark.slow  # two filters compiled: the default run stays under 10 minutes
 def test_without_turn_and_gate_it_is_the_ukf():
     scen = scenario.scenario1()
     _, meas = scenario.simulate(jax.random.PRNGKey(3), scen, 200)
@@ -87,7 +91,9 @@ def test_truth_inputs_reach_the_filter_through_the_drivers():
 
 
 def test_missing_or_misshapen_truth_inputs_are_refused():
-    _, meas = scenario.simulate(jax.random.PRNGKey(0), scenario.scenario1(), 50)
+    n = 50  # refused before anything is traced: any measurements of the right shapes
+    meas = scenario.Measurements(time=jnp.arange(n, dtype=float), z=jnp.ones((n, 3)),
+                                 observer_position=jnp.zeros((n, 3)))  # fmt: skip
     kt = KnownTurnUKF()
     with pytest.raises(ValueError, match=r"truth inputs.*\(T, 2\)"):
         kt.run(kt.default_params(), meas)
@@ -97,7 +103,7 @@ def test_missing_or_misshapen_truth_inputs_are_refused():
 
 def test_float32_smoke():
     scen = scenario.scenario2(dtype=jnp.float32)
-    _, meas = scenario.simulate(jax.random.PRNGKey(0), scen, T)
+    _, meas = _simulate(jax.random.PRNGKey(0), scen, num_samples=T)
     kt = KnownTurnUKF(gate_source="truth")
     est, info = kt.run(kt.default_params(jnp.float32), meas, kt.truth_inputs(scen, T, jnp.float32))
     assert est.x.dtype == jnp.float32

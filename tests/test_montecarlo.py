@@ -659,6 +659,7 @@ def test_host_linalg_probe_finds_lapack_in_the_vmapped_filters_only():
     assert probe(UKF()) is False  # the batch-last kernel: elementwise algebra only
 
 
+@pytest.mark.slow  # two compilations (about 30 s): the default run stays under 10 minutes
 def test_compile_ahead_fills_the_cache_that_run_reads():
     key = jax.random.PRNGKey(SEED)
     bank = make_bank(FILTER, {"fudge": [2.0, 3.0, 4.0]})  # a shape no other test compiles
