@@ -80,6 +80,8 @@ __all__ = [
     "simulate_vmapped",
     "draw",
     "run",
+    "precompile",
+    "compile_ahead",
     "trace_count",
     "MemoryNote",
     "memory_estimate",

@@ -148,3 +148,44 @@ def test_the_checks_catch_what_they_are_for():
     with pytest.raises(ValueError, match="in no layer"):
         layer_of("jaxtma.iolike")
     assert layer_of("jaxtma.params") > layer_of("jaxtma.detect") > layer_of("jaxtma.summary")
+
+
+# What a plain `pip install .` provides (pyproject's dependencies): a module of the package that
+# imports anything else at run time fails for every user without the test extra (jaxtyping, an
+# annotation-only import, once did).
+_RUNTIME = {"jaxtma", "jax", "jaxlib", "numpy", "optax", "matplotlib", "scipy", "tqdm", "tomli"}
+
+
+def _runtime_imports(tree: ast.AST):
+    """Top-level package names imported outside ``if TYPE_CHECKING:`` blocks."""
+
+    def visit(node, guarded):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            for child in node.orelse:
+                yield from visit(child, guarded)
+            return
+        if isinstance(node, ast.Import) and not guarded:
+            for alias in node.names:
+                yield alias.name.split(".")[0], node.lineno
+        elif isinstance(node, ast.ImportFrom) and not guarded and node.level == 0:
+            yield (node.module or "").split(".")[0], node.lineno
+        for child in ast.iter_child_nodes(node):
+            yield from visit(child, guarded)
+
+    yield from visit(tree, False)
+
+
+def test_the_package_imports_only_its_runtime_dependencies():
+    import sys
+
+    root = Path(__file__).resolve().parents[1] / "jaxtma"
+    bad = []
+    for path in sorted(root.rglob("*.py")):
+        for name, line in _runtime_imports(ast.parse(path.read_text())):
+            if name not in _RUNTIME and name not in sys.stdlib_module_names:
+                bad.append(f"{path.relative_to(root.parent)}:{line} imports {name}")
+    assert not bad, "\n".join(bad)
+    # The check sees an unguarded import (a test that cannot fail is a defect).
+    assert [n for n, _ in _runtime_imports(ast.parse("import jaxtyping"))] == ["jaxtyping"]
+    guarded = "if TYPE_CHECKING:\n    import jaxtyping\n"
+    assert list(_runtime_imports(ast.parse(guarded))) == []

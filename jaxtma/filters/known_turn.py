@@ -31,7 +31,6 @@ from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
 
 from jaxtma import detect, models
 from jaxtma import scenario as scenario_lib
@@ -39,6 +38,8 @@ from jaxtma.filters import scaffold, ukf
 from jaxtma.filters.base import Estimates, StepInfo, value_semantics
 
 if TYPE_CHECKING:
+    from jaxtyping import Array, ArrayLike, Float  # the test extra; annotations only
+
     from jaxtma.scenario import Measurements, Scenario
 
 __all__ = ["KnownTurnUKF", "known_turn_transition", "known_turn_predict"]
