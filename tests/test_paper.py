@@ -53,6 +53,7 @@ def test_table_row_json_shape():
     json.dumps(row)  # plain JSON types only
 
 
+@pytest.mark.slow  # its own float32 compilations (~35 s): the default run stays near 10 min
 def test_paper_float32_smoke():
     params = make_params(dtype=jnp.float32)
     result = paper.reproduce_scenario(
