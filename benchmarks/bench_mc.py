@@ -9,6 +9,8 @@ Measures, in one run on this machine:
 * the straightforward formulation, ``jax.jit(jax.vmap(simulate_and_summarise))``
   (``Vmapped(UKF())``: the reference UKF + summary), at ``--baseline-n`` trajectories,
   normalised per trajectory-step;
+* the turn models, ``CTUKF()`` and ``MixedIMM()`` (default parameters), the same way
+  (``--turn-n`` trajectories; their batched path is the vmapped reference);
 * filterpy's ``UnscentedKalmanFilter`` in a per-trajectory Python loop on a few trajectories
   (MerweScaledSigmaPoints with the same alpha, beta, kappa; bearing-wrapping residual; fixed Q:
   filterpy has no manoeuvre detector, so it runs the UKF alone);
@@ -19,9 +21,12 @@ Measures, in one run on this machine:
 * the per-step kernel count: fusion and custom-call instructions in the optimised HLO of the
   fast kernel's scan body (divided by the scan's unroll factor), steady state and in the
   rarely taken branches;
-* ``montecarlo.run`` end to end on 1 and 2 host devices (a subprocess with
+* ``montecarlo.run`` end to end on 1 and 2 host devices (subprocesses with
   ``XLA_FLAGS=--xla_force_host_platform_device_count=2``), float64 and float32, with the
-  automatic block (its padding fraction printed), against the baseline above;
+  automatic block (its padding fraction printed), against the baseline above; on 2 devices
+  beside the filter alone on precomputed measurements (the engine rows);
+* ``--quick`` (N = 1000, one repeat, at most 3 minutes on 2 cores) leaves out the 1-device
+  kernel alone, the float32 reference and the soft gate's kernel count;
 * ``--million``: 1,000,000 x 600 in float64 through ``montecarlo.run``, wall time, peak memory,
   non-finite count.
 * the command line as a user runs it (:func:`bench_cli_cache`; not in ``--quick`` unless
@@ -61,7 +66,7 @@ jax.config.update("jax_enable_x64", True)
 
 from jaxtma import batch_sim, families, montecarlo, scenario  # noqa: E402
 from jaxtma.detect import FilterConfig  # noqa: E402
-from jaxtma.filters import UKF, Vmapped, drivers, fast_ukf, ukf  # noqa: E402
+from jaxtma.filters import CTUKF, UKF, MixedIMM, Vmapped, drivers, fast_ukf, ukf  # noqa: E402
 from jaxtma.params import make_params  # noqa: E402
 
 T = 600
@@ -155,15 +160,20 @@ def bench_fast(n, dtype, block, repeats, config):
     )
 
 
-def bench_reference(n, dtype, repeats, config):
+def bench_reference(n, dtype, repeats, config, filt=None, kind="reference (jit(vmap(run_one)))"):
     """The straightforward formulation: jit(vmap(run_one)) over n trajectories.
 
     Unchanged: the simulator draws the acceleration, as it did before the engine's fast paths.
+    ``filt`` (default ``UKF(*config)``, the paper's parameters) is any filter value; the turn
+    models (:class:`CTUKF`, :class:`MixedIMM`) run this way in the engine too, at their
+    default parameters.
     """
     sc = _batch_scenarios(scenario.scenario2(dtype=dtype), n)
-    params = make_params(dtype=dtype)
     keys = montecarlo.trajectory_keys(jax.random.PRNGKey(0), 0, n)
-    filt = UKF(*config)
+    if filt is None:
+        filt, params = UKF(*config), make_params(dtype=dtype)
+    else:
+        params = filt.default_params(dtype)
     fn = jax.jit(
         jax.vmap(
             lambda k, s, p: drivers.simulate_and_summarise(filt, k, s, p, T), in_axes=(0, 0, None)
@@ -180,7 +190,7 @@ def bench_reference(n, dtype, repeats, config):
         times.append(time.perf_counter() - t)
     best = min(times)
     return dict(
-        kind="reference (jit(vmap(run_one)))",
+        kind=kind,
         dtype=np.dtype(dtype).name,
         n=n,
         block=n,
@@ -495,7 +505,11 @@ def _engine_row(n, devs, kw, dtype_name):
 
 
 def bench_shard(n, block, dtypes):
-    """montecarlo.run on 1 and 2 devices: host devices in a subprocess, or the local GPUs."""
+    """montecarlo.run on 1 device (a host device in a subprocess), or on 1 and all local GPUs.
+
+    On the CPU the 2-host-device run is the engine row of :func:`bench_engine_vs_filter`
+    (the same call, same N, family and dtype), so it is not run twice.
+    """
     rows = []
     if DEVICE.platform != "cpu":
         devs = [d for d in jax.local_devices() if d.platform == DEVICE.platform]
@@ -505,7 +519,7 @@ def bench_shard(n, block, dtypes):
                 rows.append(_engine_row(n, devs[:d], kw | {"dtype": dtype_name}, dtype_name))
         return rows
     for dtype_name in dtypes:
-        for d in (1, 2):
+        for d in (1,):
             env = dict(os.environ)
             env["XLA_FLAGS"] = (
                 env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
@@ -898,7 +912,8 @@ def main(argv=None):
     ap.add_argument(
         "--skip",
         default="",
-        help="comma list of: fast,simulation,kernels,reference,filterpy,gradient,shard,engine,cli",
+        help="comma list of: fast,simulation,kernels,reference,turn,filterpy,gradient,shard,"
+        "engine,cli",
     )
     ap.add_argument(
         "--cli-cache",
@@ -911,6 +926,9 @@ def main(argv=None):
     ap.add_argument("--sizes", default=None, help="comma list of N for the fast-kernel rows")
     ap.add_argument("--baseline-n", type=int, default=None, help="N of the reference baseline")
     ap.add_argument("--gradient-n", type=int, default=None, help="N of the gradient rows")
+    ap.add_argument(
+        "--turn-n", type=int, default=1000, help="N of the turn models' rows (not in --quick)"
+    )
     ap.add_argument("--reverse", action="store_true", help="also time reverse mode (grad)")
     ap.add_argument("--_shard-child", nargs=4, help=argparse.SUPPRESS)
     ap.add_argument("--_million-child", action="store_true", help=argparse.SUPPRESS)
@@ -953,8 +971,13 @@ def main(argv=None):
             dtypes = ("float64", "float32")
             if "kernels" not in skip:
                 log("per-step kernel count")
-                kernels = {g: count_step_kernels(gate=g) for g in ("hard", "soft")}
-            if "fast" not in skip:
+                # The soft gate's step has had the hard gate's count since 0.3: --quick counts
+                # one (one compilation less).
+                gates = ("hard",) if quick else ("hard", "soft")
+                kernels = {g: count_step_kernels(gate=g) for g in gates}
+            # --quick leaves out the 1-device kernel alone (the engine rows show the kernel)
+            # and the float32 reference: 3 compilations, about 25 s.
+            if "fast" not in skip and not quick:
                 for dtype in (jnp.float64, jnp.float32):
                     for n in sizes:
                         log(f"fast {np.dtype(dtype).name} N={n}")
@@ -970,9 +993,16 @@ def main(argv=None):
                 rows.extend(bench_engine_vs_filter(n_main, args.block, dtypes, repeats))
             if "reference" not in skip:
                 n = args.baseline_n or n_main
-                for dtype in (jnp.float64, jnp.float32):
+                for dtype in (jnp.float64,) if quick else (jnp.float64, jnp.float32):
                     log(f"reference {np.dtype(dtype).name} N={n}")
                     rows.append(bench_reference(n, dtype, max(1, repeats - 1), config))
+            if "turn" not in skip and not quick:
+                n = args.turn_n
+                for filt, kind in ((CTUKF(), "CT-UKF (vmapped run, the engine's path)"),
+                                   (MixedIMM(), "mixed IMM CV/CT (vmapped run)")):  # fmt: skip
+                    log(f"{kind} float64 N={n}")
+                    rows.append(bench_reference(n, jnp.float64, max(1, repeats - 1), config,
+                                                filt, kind))  # fmt: skip
             if "filterpy" not in skip:
                 log("filterpy")
                 r = bench_filterpy(3 if quick else 10)
@@ -1003,7 +1033,7 @@ def main(argv=None):
     for dtype in ("float64", "float32"):
         ref = find("reference", dtype)
         one = find("montecarlo.run, 1 ", dtype)
-        two = find("montecarlo.run, 2 ", dtype)
+        two = find("montecarlo.run, 2 ", dtype) or find("engine: montecarlo.run, 2 ", dtype)
         for label, r in (("montecarlo.run 1 device", one), ("montecarlo.run 2 devices", two)):
             if r and ref:
                 ratios[f"{label} / jit(vmap(run_one)), {dtype}"] = (
@@ -1021,10 +1051,22 @@ def main(argv=None):
             ratios[f"engine / filter alone (2 devices), {dtype}"] = (
                 eng["tsteps_per_s"] / alone["tsteps_per_s"]
             )
+    ref64 = find("reference", "float64")
+    for prefix in ("CT-UKF", "mixed IMM"):
+        r = find(prefix, "float64")
+        if r and ref64:
+            ratios[f"{prefix} / reference UKF (both vmapped), float64"] = (
+                r["tsteps_per_s"] / ref64["tsteps_per_s"]
+            )
     fpy = find("filterpy", "float64")
     fast64 = find("fast", "float64")
     if fpy and fast64:
         ratios["fast kernel float64 / filterpy"] = fast64["tsteps_per_s"] / fpy["tsteps_per_s"]
+    one64 = find("montecarlo.run, 1 ", "float64")
+    if fpy and one64 and not fast64:
+        ratios["montecarlo.run 1 device float64 / filterpy"] = (
+            one64["tsteps_per_s"] / fpy["tsteps_per_s"]
+        )
     sims = [r for r in rows if r.get("kind", "").startswith("simulation")]
     if len(sims) >= 2:
         ratios["simulation: batch_sim (engine) / vmap(simulate)"] = (

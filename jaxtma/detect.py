@@ -52,7 +52,7 @@ from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from jaxtma._checks import Option, Options, check_int
 
@@ -197,7 +197,8 @@ def chi2_quantile(probability: float, dof: int) -> float:
     if not 0.0 < float(probability) < 1.0:
         raise ValueError(f"probability = {probability!r} is out of range: allowed (0, 1)")
     dof = check_int("dof", dof, 1)
-    return float(chi2.ppf(float(probability), dof))
+    # scipy.stats.chi2.ppf's own formula (bit for bit); scipy.stats takes 0.8 s to import.
+    return float(2.0 * gammaincinv(dof / 2.0, float(probability)))
 
 
 def detector_dof(detector: str) -> int:

@@ -1,21 +1,19 @@
 """Matplotlib figures (the paper's Figures 5-12 and their Monte Carlo counterparts).
 
 Figures take plain numpy arrays (degrees and metres, as shown to a person) and return the
-``Figure``; :func:`save` writes a PNG. The Agg backend is selected so that figures render on a
-machine without a display.
+``Figure``; :func:`save` writes a PNG. Each figure is a ``matplotlib.figure.Figure`` on its own
+Agg canvas, never pyplot's: figures render on a machine without a display, on any thread, and
+the caller's pyplot backend is left alone.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 
-import matplotlib
-
-if os.environ.get("MPLBACKEND") is None:
-    matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 __all__ = [
     "paths_figure",
@@ -47,9 +45,10 @@ def paths_figure(true_target, estimated_target, observer, title, onset_index=Non
     true_target, estimated_target, observer = (
         np.asarray(a, dtype=np.float64) for a in (true_target, estimated_target, observer)
     )
-    fig, (ax, ax_z) = plt.subplots(
-        1, 2, figsize=(11.0, 5.0), gridspec_kw={"width_ratios": [1.25, 1]}
-    )
+    # A Figure of its own, not pyplot's: `jaxtma paper` draws figures on a worker thread.
+    fig = Figure(figsize=(11.0, 5.0))
+    FigureCanvasAgg(fig)
+    ax, ax_z = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.25, 1]})
     samples = np.arange(1, true_target.shape[0] + 1)
     for a, xs in ((ax, None), (ax_z, samples)):
 
@@ -82,7 +81,7 @@ def paths_figure(true_target, estimated_target, observer, title, onset_index=Non
     ax_z.set_title("depth", fontsize=9)
     ax_z.legend(loc="best", fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
+    _fix_layout(fig)
     return fig
 
 
@@ -116,7 +115,9 @@ def error_figure(
         runs: number of Monte Carlo runs, for the legend.
     """
     samples = np.arange(1, single.shape[0] + 1)
-    fig, ax = plt.subplots(figsize=(7.2, 4.2))
+    fig = Figure(figsize=(7.2, 4.2))  # not pyplot's, as paths_figure
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     floor = bound * 1e-3
     ax.fill_between(
         samples,
@@ -149,14 +150,17 @@ def error_figure(
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.25)
     ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
+    _fix_layout(fig)
     return fig
 
 
-def _figure(rows, width=8.0, height=2.8):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+def _fix_layout(fig):
+    """``tight_layout`` once, then no layout engine: ``savefig`` would draw twice for it."""
+    fig.tight_layout()
+    fig.set_layout_engine("none")
 
+
+def _figure(rows, width=8.0, height=2.8):
     fig = Figure(figsize=(width, height * rows), layout="constrained")
     FigureCanvasAgg(fig)
     return fig, [fig.add_subplot(rows, 1, i + 1) for i in range(rows)]
@@ -368,7 +372,7 @@ def save(fig, path):
     """Write ``fig`` to ``path`` as PNG (atomically) and close it.
 
     Args:
-        fig: a pyplot ``Figure``.
+        fig: a ``Figure`` (of these functions, or of pyplot).
         path: the PNG file to write.
 
     Returns:
@@ -377,7 +381,11 @@ def save(fig, path):
     try:
         _write(fig, path, 110, "png")
     finally:
-        plt.close(fig)
+        # These functions' figures are pyplot's only if a caller made them so; pyplot's
+        # registry then holds them until closed.
+        pyplot = sys.modules.get("matplotlib.pyplot")
+        if pyplot is not None:
+            pyplot.close(fig)
     return path
 
 
@@ -498,9 +506,6 @@ def track_figure(
     Raises:
         ValueError: a malformed track or truth, or a track with no estimate at all.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     from jaxtma.io import tracks
 
     tr = _as_track(track)

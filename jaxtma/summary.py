@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from jaxtma import metrics
 from jaxtma import scenario as scenario_lib
@@ -71,7 +71,9 @@ NEES_START = 10
 #: Probability of the chi-square(6) point above which a sample's NEES is an outlier.
 NEES_OUTLIER_PROBABILITY = 0.995
 #: The outlier threshold, chi-square(6) at :data:`NEES_OUTLIER_PROBABILITY` (18.548).
-NEES_OUTLIER = float(chi2.ppf(NEES_OUTLIER_PROBABILITY, 6))
+# scipy.stats.chi2.ppf(q, k) is 2 * gammaincinv(k / 2, q), bit for bit; scipy.stats alone takes
+# 0.8 s to import, a tenth of a cached ``jaxtma paper``.
+NEES_OUTLIER = float(2.0 * gammaincinv(3.0, NEES_OUTLIER_PROBABILITY))
 
 
 class TrajectorySummary(NamedTuple):

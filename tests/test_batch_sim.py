@@ -50,7 +50,7 @@ _SLOW = pytest.mark.slow
     "name, dtype",
     [
         ("paper", jnp.float64),
-        ("broad", jnp.float32),
+        pytest.param("broad", jnp.float32, marks=_SLOW),
         ("two_leg", jnp.float64),
         ("zigzag", jnp.float32),
         pytest.param("zigzag", jnp.float64, marks=_SLOW),
@@ -132,7 +132,8 @@ def test_threefry_matches_the_published_test_vector():
 
 @pytest.mark.parametrize("dtype", [jnp.float64, pytest.param(jnp.float32, marks=pytest.mark.slow)])
 def test_prefix_sum_bitwise_equal_to_cumsum(dtype):
-    for n in (1, 2, 15, 16, 17, 31, 32, 33, 255, 256, 257, 599, 4097):
+    # Both sides of each power of two the scan's blocks split at, and a run length.
+    for n in (1, 15, 16, 17, 255, 257, 599, 4097):
         x = jax.random.normal(jax.random.PRNGKey(n), (n, 3, 5), dtype)
         x = x * 10.0 ** jax.random.uniform(jax.random.PRNGKey(-n), (n, 3, 5), dtype, -3, 3)
         ref = jax.jit(lambda v: jnp.cumsum(v, axis=0))(x)

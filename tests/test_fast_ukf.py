@@ -125,6 +125,7 @@ def test_atan2_accuracy_and_quadrants():
     assert np.all(np.isfinite(jax.grad(lambda v: fast.atan2(v[0], v[1]))(jnp.zeros(2))))
 
 
+@pytest.mark.slow  # ~25 s: the default run stays under 10 minutes on 2 cores
 def test_summaries_match_reference_soft_gate():
     keys, scen = _batch(4)
     params = make_params()
@@ -223,6 +224,7 @@ def test_histories_with_missing_samples_and_uneven_dt():
         close(getattr(info_f, name), getattr(info_r, name), name)
 
 
+@pytest.mark.slow  # ~25 s: the default run stays under 10 minutes on 2 cores
 def test_joseph_repairs_match_reference():
     # A strongly negative beta (central covariance weight) makes the standard update lose
     # positive definiteness at some steps: the Joseph branch runs (and its operands, passed
@@ -272,6 +274,7 @@ def _soft_loss(run, keys, scen, config):
     return loss
 
 
+@pytest.mark.slow  # ~30 s; tuning differentiates the reference: default run under 10 min
 def test_gradients_match_reference():
     keys, scen = _batch(1, seed=4)
     config = FilterConfig(gate="soft")
@@ -344,6 +347,7 @@ _fast_short = jax.jit(lambda k, s, p: UKF().summaries(k, s, p, _T_SHORT))
 _ref_short = jax.jit(lambda k, s, p: Vmapped(UKF()).summaries(k, s, p, _T_SHORT))
 
 
+@pytest.mark.slow  # ~25 s: the default run stays under 10 minutes on 2 cores
 def test_nonfinite_estimates_are_censored_online():
     # Estimates forced NaN (a NaN process noise, bypassing validation): every run must be
     # censored, in the online kernel as in the reference (issue 10, item 1).

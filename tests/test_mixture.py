@@ -73,6 +73,7 @@ def test_validate_names_the_field():
             mix.validate()
 
 
+@pytest.mark.slow  # ~18 s (the CLI mixture test stays): the default run under 10 min
 def test_montecarlo_runs_a_mixture():
     from jaxtma import montecarlo
     from jaxtma.filters import UKF

@@ -250,6 +250,7 @@ def test_fixed_block_shape_any_number_of_blocks_bitwise_and_no_retrace(base):
     assert mc.trace_count() == traces  # one compiled function served every block
 
 
+@pytest.mark.slow  # ~20 s: the default run stays under 10 minutes on 2 cores
 def test_automatic_block_is_another_shape_with_the_same_bits(base):
     # block_size=None: one block of all N = 10 (another compiled shape, no padding). The
     # batch-last kernel is elementwise across the block, so every bit is the same.
@@ -316,6 +317,7 @@ class _Lying(NamedTuple):
         return FAMILY(key)._replace(sigma_accel=jnp.asarray(0.1, jnp.float64))
 
 
+@pytest.mark.slow  # ~25 s (its own compilation): the default run stays under 10 min
 def test_random_acceleration_promise_is_checked():
     assert not families.random_acceleration(FAMILY)
     assert families.random_acceleration(_Lying()) is False
@@ -440,7 +442,7 @@ def test_run_validates_before_tracing():
     [
         pytest.param(jnp.float64, 20_000, marks=pytest.mark.slow),
         pytest.param(jnp.float32, 10_000, marks=pytest.mark.slow),
-        (jnp.float32, 1_000),
+        pytest.param(jnp.float32, 1_000, marks=pytest.mark.slow),  # ~30 s: default under 10 min
     ],
 )
 def test_broad_family_no_nonfinite(dtype, n):

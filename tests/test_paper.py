@@ -26,10 +26,11 @@ def test_sample_percentile_is_integral_where_possible_and_null_when_censored():
 
 
 def test_reproduce_scenario_shapes_and_single_run_consistency():
-    result = paper.reproduce_scenario(2, UKF(), make_params(), seed=3, runs=6, num_samples=330)
-    chex.assert_shape(result.mc_sample, (6, 4))
-    chex.assert_shape(result.mc_error_percentiles, (3, 330, 3))
-    chex.assert_shape(result.single_errors, (330, 3))
+    # The pinned check's shapes (12 runs of 600 samples): one compiled block serves the file.
+    result = paper.reproduce_scenario(2, UKF(), make_params(), seed=3, runs=12, num_samples=600)
+    chex.assert_shape(result.mc_sample, (12, 4))
+    chex.assert_shape(result.mc_error_percentiles, (3, 600, 3))
+    chex.assert_shape(result.single_errors, (600, 3))
     assert result.maneuvering and result.onset == 300
     # Percentile bands are ordered (from sample 2: no estimate, no error at sample 1).
     p5, p50, p95 = result.mc_error_percentiles[:, 1:]
@@ -43,13 +44,13 @@ def test_reproduce_scenario_shapes_and_single_run_consistency():
 
 
 def test_table_row_json_shape():
-    result = paper.reproduce_scenario(1, UKF(), make_params(), seed=0, runs=4, num_samples=330)
+    result = paper.reproduce_scenario(1, UKF(), make_params(), seed=5, runs=12, num_samples=600)
     row = paper.table_row(result)
     assert row["id"] == 1 and row["maneuvering"] is False
     assert row["paper"] == {"course": 28, "speed": 25, "elevation": 3, "total": 28}
     for key in ("median", "p10", "p90", "fraction_converged"):
         assert set(row["monte_carlo"][key]) == {"course", "speed", "elevation", "total"}
-    assert row["monte_carlo"]["runs"] == 4
+    assert row["monte_carlo"]["runs"] == 12
     json.dumps(row)  # plain JSON types only
 
 
@@ -67,7 +68,10 @@ def test_paper_float32_smoke():
 @pytest.mark.parametrize("sid", [1, 2])
 def test_default_filter_converges_near_paper(sid):
     """Small Monte Carlo: medians in the documented neighbourhood of the paper's tables."""
-    result = paper.reproduce_scenario(sid, UKF(), make_params(), seed=11, runs=48, num_samples=600)
+    # Blocks of 12: the pinned check's compiled shape.
+    result = paper.reproduce_scenario(
+        sid, UKF(), make_params(), seed=11, runs=48, num_samples=600, block_size=12
+    )
     median = paper.sample_percentile(result.mc_sample[:, 3], result.mc_converged[:, 3], 50)
     if sid == 1:
         assert 28 * 0.6 <= median <= 28 * 1.4
@@ -146,7 +150,7 @@ def test_paper_reproduction_is_pinned_under_isa_caps(isa):
 def test_error_percentiles_and_single_errors_exclude_sample_1():
     # No estimate exists at sample 1: it must not appear in the figures' median and band
     # (issue 10, item 13); the convergence table does not change.
-    result = paper.reproduce_scenario(1, UKF(), make_params(), seed=0, runs=4, num_samples=330)
+    result = paper.reproduce_scenario(1, UKF(), make_params(), seed=0, runs=12, num_samples=600)
     assert np.all(np.isnan(result.mc_error_percentiles[:, 0])) and np.all(
         np.isnan(result.single_errors[0])
     )

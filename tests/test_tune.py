@@ -65,15 +65,24 @@ def test_parametrisation_round_trip_and_bounds():
 
 
 def test_gradients_match_central_differences_float64():
+    # Forward mode, what the tuner uses; reverse mode is checked in the slow run (below).
     names = ("fudge", "threshold")
     loss, theta, args = _loss(names)
     f = jax.jit(loss)
     v_fwd, g_fwd = jax.jit(tune.value_and_grad(loss, "forward"))(theta, *args)
-    v_rev, g_rev = jax.jit(tune.value_and_grad(loss, "reverse"))(theta, *args)
     fd = _central_differences(loss, theta, args)
     assert np.all(np.abs(fd) > 1e-3), fd  # the check is not vacuous
     np.testing.assert_allclose(float(v_fwd), float(f(theta, *args)), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(g_fwd), fd, rtol=1e-3)
+
+
+@pytest.mark.slow  # reverse mode's compilation, ~30 s: the default run stays under 10 min
+def test_reverse_mode_gradients_match_forward_mode_and_central_differences():
+    names = ("fudge", "threshold")
+    loss, theta, args = _loss(names)
+    v_fwd, g_fwd = jax.jit(tune.value_and_grad(loss, "forward"))(theta, *args)
+    v_rev, g_rev = jax.jit(tune.value_and_grad(loss, "reverse"))(theta, *args)
+    fd = _central_differences(loss, theta, args)
     np.testing.assert_allclose(np.asarray(g_rev), fd, rtol=1e-3)
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-8)
     assert float(v_rev) == pytest.approx(float(v_fwd), rel=1e-12)

@@ -12,6 +12,7 @@ import json
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -236,25 +237,30 @@ def main(args) -> int:
         file=sys.stderr,
     )
     bars = _Progress()
-    with progress.Heartbeat("jaxtma paper"):
-        results = paper.reproduce(
-            filt,
-            params,
-            seed=args.seed,
-            runs=args.runs,
-            num_samples=args.samples,
-            dtype=dtype,
-            progress=bars,
-        )
-    bars.close()
-    records = [paper.table_row(r) for r in results]
-    for record in records:
-        print()
-        print(format_table(record))
-    written = []
+    # Figures are drawn on one worker thread as each scenario finishes: scenario 1's overlap
+    # scenario 2's Monte Carlo, whose compiled calls release the GIL.
+    drawing = []
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        with progress.Heartbeat("jaxtma paper"):
+            results = paper.reproduce(
+                filt,
+                params,
+                seed=args.seed,
+                runs=args.runs,
+                num_samples=args.samples,
+                dtype=dtype,
+                progress=bars,
+                on_result=None
+                if args.no_figures
+                else lambda r: drawing.append(pool.submit(_figures, r, args.out, args.runs)),
+            )
+        bars.close()
+        records = [paper.table_row(r) for r in results]
+        for record in records:
+            print()
+            print(format_table(record))
+        written = [path for future in drawing for path in future.result()]
     if not args.no_figures:
-        for r in results:
-            written += _figures(r, args.out, args.runs)
         print(f"\nfigures: {len(written)} PNG files in {args.out}/")
     if args.json_path:
         config_record = {

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -152,9 +152,7 @@ def _fast_shard(filter, keys, scen, params, num_samples):
     return res, metrics.errors(truth.state, est.x), info.initialised
 
 
-_FAST_BLOCKS: dict = {}
-
-
+@lru_cache(maxsize=32)  # bounded, as montecarlo's compiled blocks
 def _fast_block(filter, num_samples: int, devices: tuple):
     """``fn(keys, scen, params)``: :func:`_fast_shard` with ``keys`` sharded over ``devices``.
 
@@ -166,23 +164,18 @@ def _fast_block(filter, num_samples: int, devices: tuple):
     Returns:
         The jitted function and the batch :class:`NamedSharding` of its keys.
     """
-    cache_key = (filter, num_samples, tuple(d.id for d in devices))
-    if cache_key not in _FAST_BLOCKS:
-        mesh = Mesh(np.asarray(devices), ("batch",))
-        batch, replicated = PartitionSpec("batch"), PartitionSpec()
-        fn = jax.jit(
-            jax.shard_map(
-                partial(_fast_shard, filter, num_samples=num_samples),
-                mesh=mesh,
-                in_specs=(batch, replicated, replicated),
-                out_specs=batch,
-                check_vma=False,
-            )
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    batch, replicated = PartitionSpec("batch"), PartitionSpec()
+    fn = jax.jit(
+        jax.shard_map(
+            partial(_fast_shard, filter, num_samples=num_samples),
+            mesh=mesh,
+            in_specs=(batch, replicated, replicated),
+            out_specs=batch,
+            check_vma=False,
         )
-        if len(_FAST_BLOCKS) > 32:  # as montecarlo's compiled blocks: bounded
-            _FAST_BLOCKS.clear()
-        _FAST_BLOCKS[cache_key] = (fn, NamedSharding(mesh, batch))
-    return _FAST_BLOCKS[cache_key]
+    )
+    return fn, NamedSharding(mesh, batch)
 
 
 def _uses_fast_kernel(filter, dtype) -> bool:
@@ -351,6 +344,7 @@ def reproduce(
     num_samples=600,
     dtype=jnp.float64,
     progress=None,
+    on_result=None,
 ):
     """Both scenarios; returns a list of :class:`ScenarioResult`.
 
@@ -362,6 +356,8 @@ def reproduce(
         num_samples: ``T``.
         dtype: the float dtype of the run.
         progress: optional callback ``(scenario, done, total)``.
+        on_result: optional callback ``(result)``, called with each scenario's result as soon
+            as it is ready (``jaxtma paper`` draws scenario 1's figures while scenario 2 runs).
 
     Returns:
         ``[result of scenario 1, result of scenario 2]``.
@@ -381,4 +377,6 @@ def reproduce(
                 progress=cb,
             )
         )
+        if on_result is not None:
+            on_result(results[-1])
     return results

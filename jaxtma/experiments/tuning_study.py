@@ -211,12 +211,12 @@ def _gate_grid(make_filter, key, family, *, num_runs, num_samples, fudges, margi
     table, best = [], None
     grid = {"fudge": list(fudges), "sigma_w": list(sigma_ws)}
     filters = [make_filter(int(m)) for m in margins]
+    banks = [params_lib.make_bank(f, grid) for f in filters]
     montecarlo.compile_ahead(
-        [((key, family, f, params_lib.make_bank(f, grid), num_samples, num_runs), {})
-         for f in filters]
+        [((key, family, f, bank, num_samples, num_runs), {})
+         for f, bank in zip(filters, banks, strict=True)]
     )  # fmt: skip
-    for m, filt in zip(margins, filters, strict=True):
-        bank = params_lib.make_bank(filt, grid)
+    for m, filt, bank in zip(margins, filters, banks, strict=True):
         res = montecarlo.run(key, family, filt, bank, num_samples, num_runs, progress=progress)
         for f in range(params_lib.bank_size(bank)):
             mean = stats.member_metrics(res, f).delays.mean

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING
 import jax
 import jax.numpy as jnp
 
-from jaxtma import detect, models
+from jaxtma import models
 from jaxtma import scenario as scenario_lib
 from jaxtma.filters import scaffold, ukf
 from jaxtma.filters.base import Estimates, StepInfo, value_semantics
@@ -132,10 +132,8 @@ class KnownTurnUKF(scaffold.DetectorFilter):
             (``truth_margin`` samples after the turn), column 1
             :func:`jaxtma.scenario.turn_rates` (rad/s).
         """
-        if self.gate_source == "truth":
-            onset, end = scenario_lib.maneuver_window(scen)
-            gates = detect.clairvoyant_gates(onset, end, num_samples, self.truth_margin, dtype)
-        else:
+        gates = super().truth_inputs(scen, num_samples, dtype)
+        if gates is None:
             gates = jnp.zeros((num_samples,), dtype)
         omega = scenario_lib.turn_rates(scen, num_samples).astype(dtype)
         return jnp.stack([gates, omega], axis=-1)
