@@ -25,8 +25,9 @@ Measures, in one run on this machine:
   ``XLA_FLAGS=--xla_force_host_platform_device_count=2``), float64 and float32, with the
   automatic block (its padding fraction printed), against the baseline above; on 2 devices
   beside the filter alone on precomputed measurements (the engine rows);
-* ``--quick`` (N = 1000, one repeat, at most 3 minutes on 2 cores) leaves out the 1-device
-  kernel alone, the float32 reference and the soft gate's kernel count;
+* ``--quick`` (N = 1000, one repeat, about 3 minutes on 2 cores) leaves out the 1-device
+  kernel alone, the 1-device float32 engine, the float32 reference (the float64 one at
+  N = 400) and the soft gate's kernel count;
 * ``--million``: 1,000,000 x 600 in float64 through ``montecarlo.run``, wall time, peak memory,
   non-finite count.
 * the command line as a user runs it (:func:`bench_cli_cache`; not in ``--quick`` unless
@@ -987,12 +988,14 @@ def main(argv=None):
                 rows.extend(bench_simulation(n_main, jnp.float64, repeats))
             if "shard" not in skip:
                 log("montecarlo.run, 1 and 2 devices")
-                rows.extend(bench_shard(n_main, args.block, dtypes))
+                # --quick: float64 only on 1 device (the engine rows have both dtypes).
+                rows.extend(bench_shard(n_main, args.block, dtypes[:1] if quick else dtypes))
             if "engine" not in skip:
                 log(f"engine vs filter alone, 2 devices, N={n_main}")
                 rows.extend(bench_engine_vs_filter(n_main, args.block, dtypes, repeats))
             if "reference" not in skip:
-                n = args.baseline_n or n_main
+                # --quick: 400 trajectories (its rate per trajectory-step is that of 1000).
+                n = args.baseline_n or (min(400, n_main) if quick else n_main)
                 for dtype in (jnp.float64,) if quick else (jnp.float64, jnp.float32):
                     log(f"reference {np.dtype(dtype).name} N={n}")
                     rows.append(bench_reference(n, dtype, max(1, repeats - 1), config))
