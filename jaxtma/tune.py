@@ -1111,7 +1111,21 @@ def search(
     t0 = time.perf_counter()
     gkey = jax.random.fold_in(key, GLOBAL_SALT)
 
+    def global_points(s_i, filt):
+        axes = search_axes(filt, ranges=ranges)
+        pts = sobol_points(axes, points, seed + s_i)
+        members = [{a.key: float(v) for a, v in zip(axes, row, strict=True)} for row in pts]
+        return axes, pts, members, P.make_bank(filt, members)
+
     def global_reference():
+        # Every program of the stage compiles at once, one per core (XLA compiles each on one
+        # core); done in the stage's first unit, so that a resumed study compiles nothing.
+        montecarlo.compile_ahead(
+            [((gkey, family, reference[0].with_gate("hard"), reference[1], num_samples,
+               global_runs), {"block_size": min(global_runs, selection_runs)})]
+            + [((gkey, family, filt.with_gate("hard"), global_points(s_i, filt)[3],
+                 num_samples, global_runs), {}) for s_i, filt in enumerate(structures)]
+        )  # fmt: skip
         ref_run = montecarlo.run(gkey, family, reference[0].with_gate("hard"), reference[1],
                                  num_samples, global_runs,
                                  block_size=min(global_runs, selection_runs),
@@ -1121,10 +1135,7 @@ def search(
     ref_global = unit("global-reference", global_reference)
 
     def global_bank(s_i, filt):
-        axes = search_axes(filt, ranges=ranges)
-        pts = sobol_points(axes, points, seed + s_i)
-        members = [{a.key: float(v) for a, v in zip(axes, row, strict=True)} for row in pts]
-        bank = P.make_bank(filt, members)
+        axes, pts, members, bank = global_points(s_i, filt)
         res = montecarlo.run(gkey, family, filt.with_gate("hard"), bank, num_samples,
                              global_runs, progress=progress)  # fmt: skip
         mets = stats.bank_metrics(res)
@@ -1168,17 +1179,24 @@ def search(
     block = min(global_runs, selection_runs)  # the reference's global compilation serves
 
     def selection():
+        groups: dict = {}
+        for i, (filt, _, _) in enumerate(finalists):
+            groups.setdefault(filt, []).append(i)
+        banks = {filt: P.stack([finalists[i][1] for i in idx]) for filt, idx in groups.items()}
+        montecarlo.compile_ahead(
+            [((skey, family, reference[0].with_gate("hard"), reference[1], num_samples,
+               selection_runs), {"block_size": block})]
+            + [((skey, family, filt.with_gate("hard"), bank, num_samples, selection_runs),
+                {"block_size": block}) for filt, bank in banks.items()]
+        )  # fmt: skip
         ref_sel = stats.member_metrics(
             montecarlo.run(skey, family, reference[0].with_gate("hard"), reference[1],
                            num_samples, selection_runs, block_size=block, progress=False), 0,
         )  # fmt: skip
-        groups: dict = {}
-        for i, (filt, _, _) in enumerate(finalists):
-            groups.setdefault(filt, []).append(i)
         metrics: dict = {}
         spent = 0.0
         for filt, idx in groups.items():
-            bank = P.stack([finalists[i][1] for i in idx])
+            bank = banks[filt]
             res = montecarlo.run(skey, family, filt.with_gate("hard"), bank, num_samples,
                                  selection_runs, block_size=block, progress=progress)  # fmt: skip
             spent += float(len(idx) * selection_runs * num_samples)
