@@ -256,6 +256,9 @@ class Field(NamedTuple):
             transform of tuning), else ``"linear"``.
         search: default search range in user units (the full useful range, for tuning).
         help: one line for ``--help`` and the README.
+        process_noise: the field is a process-noise standard deviation (``Q`` scales with its
+            square): the tuner's selection tries each finalist with these scaled up
+            (:func:`jaxtma.tune.inflate_process_noise`).
     """
 
     name: str
@@ -270,6 +273,7 @@ class Field(NamedTuple):
     scale: str = "linear"
     search: tuple[float, float] | None = None
     help: str = ""
+    process_noise: bool = False
 
     def allowed(self) -> str:
         """The allowed range as text, e.g. ``[1, 1e+06]`` or ``(0, 1000] m/s^2``."""
@@ -385,7 +389,8 @@ UKF_SCHEMA = Schema(
               search=(5.0, 500.0), help="threshold c on the window statistic "
               "(default: chi-square 99 % quantile of the detector)"),
         Field("sigma_w", "sigma_w", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
-              scale="log", search=(0.005, 0.2), help="white-acceleration std of Q"),
+              scale="log", search=(0.005, 0.2), help="white-acceleration std of Q",
+              process_noise=True),
         Field("gate_temperature", "gate_temperature", 1.0, 0.0, 1e6, low_open=True,
               scale="log", help="soft-gate temperature tau (statistic units)"),
         *_unscented_fields(),
@@ -438,10 +443,11 @@ IMM_SCHEMA = Schema(
     IMMParams,
     (
         Field("sigma_w", "sigma_w", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
-              scale="log", search=(0.005, 0.2), help="white-acceleration std, quiet model"),
+              scale="log", search=(0.005, 0.2), help="white-acceleration std, quiet model",
+              process_noise=True),
         Field("sigma_w_high", "sigma_w_high", DEFAULT_SIGMA_W * math.sqrt(10.0), 0.0, 1e3,
               "m/s^2", low_open=True, scale="log", search=(0.05, 20.0),
-              help="white-acceleration std, high-noise model"),
+              help="white-acceleration std, high-noise model", process_noise=True),
         Field("rate_up", "rate_up", _DEFAULT_UP, 0.0, 100.0, "1/s", low_open=True,
               scale="log", search=(1e-7, 0.1), help="switching rate quiet -> high"),
         Field("rate_down", "rate_down", _DEFAULT_DOWN, 0.0, 100.0, "1/s", low_open=True,
@@ -465,7 +471,8 @@ def _omega_fields() -> tuple[Field, ...]:
 
 def _sigma_omega_field(key: str, default: float, help: str) -> Field:
     return Field("sigma_omega", key, default, 0.0, 180.0, "deg/s^2", low_open=True,
-                 degrees=True, scale="log", search=(0.001, 3.0), help=help)  # fmt: skip
+                 degrees=True, scale="log", search=(0.001, 3.0), help=help,
+                 process_noise=True)  # fmt: skip
 
 
 #: Schema of :class:`CTParams`: the UKF's fields, in order, then the turn rate's.
@@ -489,14 +496,17 @@ MIXED_IMM_SCHEMA = Schema(
     MixedIMMParams,
     (
         Field("sigma_w", "sigma_w", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
-              scale="log", search=(0.005, 0.2), help="white-acceleration std, quiet CV model"),
+              scale="log", search=(0.005, 0.2), help="white-acceleration std, quiet CV model",
+              process_noise=True),
         Field("sigma_w_ct", "sigma_w_ct", DEFAULT_SIGMA_W, 0.0, 1e3, "m/s^2", low_open=True,
-              scale="log", search=(0.005, 2.0), help="white-acceleration std, CT model"),
+              scale="log", search=(0.005, 2.0), help="white-acceleration std, CT model",
+              process_noise=True),
         _sigma_omega_field("sigma_omega_ct_deg_s2", 0.3,
                            "white turn-acceleration std of omega, CT model"),
         Field("sigma_w_high", "sigma_w_high", DEFAULT_SIGMA_W * math.sqrt(10.0), 0.0, 1e3,
               "m/s^2", low_open=True, scale="log", search=(0.05, 20.0),
-              help="white-acceleration std, high-noise CV model (modes = 3)"),
+              help="white-acceleration std, high-noise CV model (modes = 3)",
+              process_noise=True),
         _rate_field("rate_cv_ct", _DEFAULT_UP, (1e-7, 0.1), "CV -> CT"),
         _rate_field("rate_ct_cv", _DEFAULT_DOWN, (1e-3, 1.0), "CT -> CV"),
         _rate_field("rate_cv_high", 0.01, (1e-7, 0.1), "CV -> high (modes = 3)"),

@@ -28,6 +28,21 @@ __all__ = [
 ]
 
 
+def _agg_figure(figsize, **kwargs) -> Figure:
+    """A figure on an Agg canvas of its own.
+
+    Not pyplot's: no global state and no backend switch, so figures can be drawn on a worker
+    thread (``jaxtma paper`` does) and the caller's backend is left alone.
+
+    Args:
+        figsize: ``(width, height)`` in inches.
+        **kwargs: passed to :class:`matplotlib.figure.Figure` (e.g. ``layout``).
+    """
+    fig = Figure(figsize=figsize, **kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
 def paths_figure(true_target, estimated_target, observer, title, onset_index=None):
     """Plan view (east, north) and depth against sample of the target paths and the observer.
 
@@ -45,9 +60,7 @@ def paths_figure(true_target, estimated_target, observer, title, onset_index=Non
     true_target, estimated_target, observer = (
         np.asarray(a, dtype=np.float64) for a in (true_target, estimated_target, observer)
     )
-    # A Figure of its own, not pyplot's: `jaxtma paper` draws figures on a worker thread.
-    fig = Figure(figsize=(11.0, 5.0))
-    FigureCanvasAgg(fig)
+    fig = _agg_figure((11.0, 5.0))
     ax, ax_z = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.25, 1]})
     samples = np.arange(1, true_target.shape[0] + 1)
     for a, xs in ((ax, None), (ax_z, samples)):
@@ -115,8 +128,7 @@ def error_figure(
         runs: number of Monte Carlo runs, for the legend.
     """
     samples = np.arange(1, single.shape[0] + 1)
-    fig = Figure(figsize=(7.2, 4.2))  # not pyplot's, as paths_figure
-    FigureCanvasAgg(fig)
+    fig = _agg_figure((7.2, 4.2))
     ax = fig.subplots()
     floor = bound * 1e-3
     ax.fill_between(
@@ -161,8 +173,7 @@ def _fix_layout(fig):
 
 
 def _figure(rows, width=8.0, height=2.8):
-    fig = Figure(figsize=(width, height * rows), layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = _agg_figure((width, height * rows), layout="constrained")
     return fig, [fig.add_subplot(rows, 1, i + 1) for i in range(rows)]
 
 
@@ -525,8 +536,7 @@ def track_figure(
     if truth is not None:
         true_state, have = _truth_on_track(time, truth)
 
-    fig = Figure(figsize=(11.0, 13.0 if truth is not None else 11.0), layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = _agg_figure((11.0, 13.0 if truth is not None else 11.0), layout="constrained")
     rows = 5
     gs = fig.add_gridspec(rows, 2, height_ratios=[1.5, 1, 1, 1, 1])
     ax_plan, ax_depth = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[0, 1])

@@ -100,6 +100,8 @@ __all__ = [
     "parse_budget",
     "objective",
     "constrained_figures",
+    "DEFAULT_INFLATIONS",
+    "inflate_process_noise",
     "Candidate",
     "SearchResult",
     "search",
@@ -595,10 +597,24 @@ def multistart(
     start_scale, start_tau = settings.anneal_from or (final_scale, final_tau)
     avg = max(1, steps // 4) if average_last is None else max(1, int(average_last))
 
+    from concurrent.futures import ThreadPoolExecutor
+
     from tqdm import tqdm
 
     results = []
     measured_cost = grad_cost
+    pool, warm = None, None
+    if measured_cost is None:
+        # The forward loss, timed below for the gradient's cost, compiles on another core while
+        # the first step compiles: a cold refinement waits for one compilation, not two. Its
+        # value is not used; later calls find it compiled.
+        b0 = base_cast(starts[0], dtype)
+        theta0 = to_unconstrained(filter.schema, b0, names).astype(dtype)
+        keys0 = montecarlo.trajectory_keys(key, 0, runs)
+        temps0 = violation_temperatures(start_scale, dtype)
+        args0 = (theta0, b0, keys0, temps0, jnp.asarray(start_tau, dtype))
+        pool = ThreadPoolExecutor(max_workers=1)
+        warm = pool.submit(lambda: jax.block_until_ready(loss_jit(*args0)))
     with tqdm(total=steps * len(starts), desc=f"tune {filter.kind}", disable=not progress) as bar:
         for base in starts:
             base = base_cast(base, dtype)
@@ -619,6 +635,8 @@ def multistart(
                 step_times.append(time.perf_counter() - ts)
                 if measured_cost is None and forward_s is None and i == min(1, steps - 1):
                     # Cost of one gradient in forward passes, on this machine, after compiling.
+                    if warm is not None:
+                        warm.result()
                     jax.block_until_ready(loss_jit(theta, base, keys, temps, tau))
                     tf = time.perf_counter()
                     jax.block_until_ready(loss_jit(theta, base, keys, temps, tau))
@@ -664,6 +682,8 @@ def multistart(
                     seconds=seconds,
                 )
             )
+    if pool is not None:
+        pool.shutdown(wait=True)
     return results
 
 
@@ -782,14 +802,14 @@ class Constraints(NamedTuple):
             this times the reference's.
         nees_outlier_ratio: the pooled NEES outlier fraction may be at most this times the
             reference's (1.0: no worse than the defaults'); ``None``: off.
-        nees_outlier_floor: a pooled outlier fraction at or below this always respects the
-            outlier constraint. The default is the nominal tail, ``1 -``
-            :data:`jaxtma.summary.NEES_OUTLIER_PROBABILITY` (0.5 %): the fraction a perfectly
-            consistent filter shows. Without it, where the reference itself sits at or below
-            the nominal rate (straight-heavy families, where the defaults are slightly
-            conservative), the constraint demands more than consistency and excludes
-            settings by sampling noise: on a few hundred selection runs, 0.49 % against
-            0.42 % is not a difference a user could see. ``None`` or 0: no floor.
+        nees_outlier_floor: ``None`` (default) or a fraction: a pooled outlier fraction at or
+            below it always respects the outlier constraint (e.g. 0.005, the nominal tail
+            ``1 -`` :data:`jaxtma.summary.NEES_OUTLIER_PROBABILITY` of a consistent filter).
+            Off by default since 0.4.2: on `zigzag` (the defaults consistent, at 0.42-0.50 %)
+            the 0.005 floor admitted a winner whose excess was real, +0.042 ± 0.013
+            percentage points on 2000 fresh runs, not sampling noise. :func:`search` instead
+            tries every finalist with its process noise scaled up (``inflations``), so a
+            setting that the constraint excludes by a hair has a consistent neighbour.
         nees_peak_ratio: the 99th percentile over manoeuvring runs of the post-onset NEES peak
             (``nees_peak_p99``) may be at most this times the reference's; ``None`` (default):
             off.
@@ -804,7 +824,7 @@ class Constraints(NamedTuple):
     nees_outlier_ratio: float | None = 1.0
     nees_peak_ratio: float | None = None
     penalty: float = 1000.0
-    nees_outlier_floor: float | None = 0.005  # 1 - NEES_OUTLIER_PROBABILITY, as a clean float
+    nees_outlier_floor: float | None = None
 
     def validate(self) -> Constraints:
         """Check the fields (``ValueError`` naming the field and the allowed range)."""
@@ -956,13 +976,50 @@ def parse_budget(text) -> tuple[str, float]:
     return "minutes", value * _TIME_UNITS[unit]
 
 
+#: Process-noise multipliers the selection tries on every finalist besides the finalist itself
+#: (:func:`inflate_process_noise`; ``Q`` scales with their squares).
+DEFAULT_INFLATIONS = (1.25, 1.5, 2.0, 2.5, 3.0)
+
+
+def inflate_process_noise(filter, params, factor: float):
+    """``params`` with every process-noise standard deviation multiplied by ``factor``.
+
+    Scaling ``Q`` up (by ``factor**2``) is the textbook remedy for an overconfident filter
+    (Bar-Shalom, Li & Kirubarajan, ch. 5.4): it trades a little convergence speed for a NEES
+    nearer its chi-square band. The fields are those marked ``process_noise`` in the filter's
+    schema (:class:`jaxtma.params.Field`: ``sigma_w``, the IMM's high-noise ``sigma_w_high``,
+    the turn models' ``sigma_omega``...); each is capped at its allowed maximum. Nothing else
+    changes, bit for bit.
+
+    Args:
+        filter: the filter value (its ``schema``).
+        params: its params container (scalar or ``(F,)`` leaves).
+        factor: the multiplier, positive.
+
+    Returns:
+        The params container with the process-noise leaves scaled.
+
+    Raises:
+        ValueError: if ``factor`` is not positive and finite.
+    """
+    if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
+        raise ValueError(f"factor = {factor!r} is out of range: allowed (0, inf)")
+    changes = {}
+    for f in filter.schema.fields:
+        if f.process_noise:
+            leaf = jnp.asarray(getattr(params, f.name))
+            changes[f.name] = jnp.minimum(leaf * factor, f.to_internal(f.high)).astype(leaf.dtype)
+    return params._replace(**changes)
+
+
 class Candidate(NamedTuple):
     """A setting found by :func:`search`, with its selection-set metrics.
 
     Attributes:
         filter: the filter value (static structure).
         params: its parameters.
-        stage: ``"global"`` or ``"refined"``.
+        stage: ``"global"`` or ``"refined"``, followed by ``" x1.5"`` (etc.) for a variant
+            whose process noise the selection scaled (:func:`inflate_process_noise`).
         selection: :class:`jaxtma.stats.MemberMetrics` on the selection set.
         objective: :func:`objective` on the selection set.
     """
@@ -1029,6 +1086,7 @@ def search(
     progress: bool = True,
     on_stage=None,
     records=None,
+    inflations=DEFAULT_INFLATIONS,
 ) -> SearchResult:
     """Find the best settings of several filter structures.
 
@@ -1042,8 +1100,12 @@ def search(
     2. **Local stage.** The ``top`` best cells of each structure start a multi-start
        gradient refinement (:func:`multistart`: optax, forward mode, the relaxed loss) of the
        same parameters, differentiating ``filter.differentiable``.
-    3. **Selection.** Every global starting cell and every refined point, with the reference,
-       is run on ``selection_runs`` other trajectories; the lowest penalised mean delay wins.
+    3. **Selection.** Every global starting cell and every refined point, each also with its
+       process noise scaled by every factor of ``inflations`` (:func:`inflate_process_noise`),
+       with the reference, is run on ``selection_runs`` other trajectories; the lowest
+       penalised mean delay wins. The scaled variants give a setting that misses the
+       consistency constraint by a little a consistent neighbour; they cost a little delay,
+       so they win only where the setting itself is excluded (or loses on the selection runs).
        Nothing here sees a held-out evaluation set: report the winner on one
        (:func:`jaxtma.experiments.tuning_study.evaluate`).
 
@@ -1077,6 +1139,8 @@ def search(
             (``"global-<i>"``, and the reference's ``"global-reference"``), each structure's
             refinement (``"refine-<i>"``) and the selection (``"selection"``) is one such
             unit; their keys are fixed salts of ``key``, so a skipped unit changes nothing else.
+        inflations: process-noise multipliers tried on every finalist in the selection
+            (:data:`DEFAULT_INFLATIONS`; ``()``: only the finalists themselves).
 
     Returns:
         :class:`SearchResult`. ``grid_equivalent``: a plain grid over the same ranges that
@@ -1100,6 +1164,10 @@ def search(
         points = max(8, int(0.6 * budget / (len(structures) * global_runs * num_samples)))
     check_int("points", points, 2)
     check_int("top", top, 1)
+    inflations = tuple(inflations)
+    for factor in inflations:
+        if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
+            raise ValueError(f"inflations: {factor!r} is out of range: allowed (0, inf)")
     t_all = time.perf_counter()
     cost = {"global": 0.0, "refine": 0.0, "selection": 0.0}
     seconds = {}
@@ -1117,13 +1185,16 @@ def search(
         members = [{a.key: float(v) for a, v in zip(axes, row, strict=True)} for row in pts]
         return axes, pts, members, P.make_bank(filt, members)
 
+    # Built once: the stage's compile-ahead and each structure's unit read the same banks.
+    designs = [global_points(s_i, filt) for s_i, filt in enumerate(structures)]
+
     def global_reference():
         # Every program of the stage compiles at once, one per core (XLA compiles each on one
         # core); done in the stage's first unit, so that a resumed study compiles nothing.
         montecarlo.compile_ahead(
             [((gkey, family, reference[0].with_gate("hard"), reference[1], num_samples,
                global_runs), {"block_size": min(global_runs, selection_runs)})]
-            + [((gkey, family, filt.with_gate("hard"), global_points(s_i, filt)[3],
+            + [((gkey, family, filt.with_gate("hard"), designs[s_i][3],
                  num_samples, global_runs), {}) for s_i, filt in enumerate(structures)]
         )  # fmt: skip
         ref_run = montecarlo.run(gkey, family, reference[0].with_gate("hard"), reference[1],
@@ -1135,7 +1206,7 @@ def search(
     ref_global = unit("global-reference", global_reference)
 
     def global_bank(s_i, filt):
-        axes, pts, members, bank = global_points(s_i, filt)
+        axes, pts, members, bank = designs[s_i]
         res = montecarlo.run(gkey, family, filt.with_gate("hard"), bank, num_samples,
                              global_runs, progress=progress)  # fmt: skip
         mets = stats.bank_metrics(res)
@@ -1171,6 +1242,11 @@ def search(
         finalists += [(filt, p, "global") for p in starts]
         finalists += [(filt, r.params, "refined") for r in results]
     seconds["refine"] = time.perf_counter() - t0
+    finalists += [
+        (filt, inflate_process_noise(filt, p, m), f"{stage} x{m:g}")
+        for filt, p, stage in list(finalists)
+        for m in inflations
+    ]
 
     # ---- selection on other runs
     stage("selection")

@@ -283,25 +283,47 @@ def test_nees_outlier_constraint_excludes_a_violating_setting():
 
 
 def test_nees_outlier_floor_passes_a_consistent_setting():
-    # The reference below the nominal 0.5 % tail: a setting at 0.49 % is consistent and passes
-    # (the default floor), one at 0.6 % is over both the floor and the reference and fails.
-    assert tune.Constraints().nees_outlier_floor == pytest.approx(
-        1 - summary.NEES_OUTLIER_PROBABILITY, rel=1e-12
-    )
+    # The reference below the nominal 0.5 % tail: with a floor at the nominal tail, a setting at
+    # 0.49 % passes and one at 0.6 % (over both the floor and the reference) fails.
+    assert tune.Constraints().nees_outlier_floor is None  # off by default since 0.4.2
     ref = _metrics(40.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.0042)
-    c = tune.Constraints()
+    c = tune.Constraints(nees_outlier_floor=1 - summary.NEES_OUTLIER_PROBABILITY)
     consistent = _metrics(30.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.0049)
     over = _metrics(30.0, 28.0, 0.005)._replace(nees_outlier_fraction=0.006)
     assert tune.objective(consistent, ref, c) == 30.0
     assert tune.objective(over, ref, c) == pytest.approx(30.0 + 1000.0 * (1.0 + 0.006 / 0.0042 - 1))
-    # Without the floor the consistent setting is a (small) violation, as before.
-    no_floor = c._replace(nees_outlier_floor=None)
-    assert tune.objective(consistent, ref, no_floor) == pytest.approx(
+    # Without the floor (the default) the same setting is a (small) violation.
+    assert tune.objective(consistent, ref, tune.Constraints()) == pytest.approx(
         30.0 + 1000.0 * (1.0 + 0.0049 / 0.0042 - 1)
     )
     # The floor never loosens a reference above it: 4 % against 4.2 % is judged by the ratio.
     high = ref._replace(nees_outlier_fraction=0.04)
     assert tune.objective(over._replace(nees_outlier_fraction=0.042), high, c) > 1000.0
+
+
+def test_inflate_process_noise_scales_only_the_process_noise():
+    # Every process-noise std times the factor (capped at its allowed maximum), every other
+    # leaf bit for bit; scalar and bank leaves alike, dtype kept.
+    from jaxtma.filters import MixedIMM
+
+    for filt in (UKF(), IMM(), MixedIMM(modes=3)):
+        p = filt.make_params(dtype=jnp.float32)
+        out = tune.inflate_process_noise(filt, p, 2.0)
+        marked = {f.name for f in filt.schema.fields if f.process_noise}
+        assert "sigma_w" in marked
+        for f in filt.schema.fields:
+            a, b = getattr(p, f.name), getattr(out, f.name)
+            assert b.dtype == a.dtype
+            if f.name in marked:
+                np.testing.assert_allclose(b, 2.0 * np.asarray(a), rtol=1e-7)
+            else:
+                assert np.array_equal(a, b), f.name
+    bank = UKF().make_params(sigma_w=900.0)
+    assert float(tune.inflate_process_noise(UKF(), bank, 3.0).sigma_w) == 1e3  # the cap
+    imm = set(f.key for f in IMM_SCHEMA.fields if f.process_noise)
+    assert imm == {"sigma_w", "sigma_w_high"}
+    with pytest.raises(ValueError, match="factor"):
+        tune.inflate_process_noise(UKF(), bank, 0.0)
 
 
 @pytest.mark.slow  # over 30 s on 2 cores: the default run stays under 10 min
@@ -323,7 +345,18 @@ def test_search_end_to_end_tiny():
         refine_runs=2, selection_runs=4, progress=False,
     )  # fmt: skip
     assert len(res.landscape) == 2 and res.landscape[0]["points"].shape == (6, 3)
-    assert len(res.candidates) == 4  # a global start and its refinement, per structure
+    # A global start and its refinement per structure, each also with its process noise
+    # scaled by every factor of DEFAULT_INFLATIONS.
+    assert len(res.candidates) == 4 * (1 + len(tune.DEFAULT_INFLATIONS))
+    stages = sorted(c.stage for c in res.candidates if c.filter == UKF(min_on=2))
+    assert stages == sorted(
+        [s + x for s in ("global", "refined") for x in ("", *(f" x{m:g}" for m in
+                                                           tune.DEFAULT_INFLATIONS))]
+    )  # fmt: skip
+    refined = {c.stage: c.params for c in res.candidates if c.filter == IMM()}
+    np.testing.assert_allclose(refined["refined x2"].sigma_w_high,
+                               2.0 * refined["refined"].sigma_w_high, rtol=1e-12)  # fmt: skip
+    np.testing.assert_array_equal(refined["refined x2"].rate_up, refined["refined"].rate_up)
     objs = [c.objective for c in res.candidates]
     assert objs == sorted(objs) and res.best is res.candidates[0]
     assert res.cost["global"] == 2 * 6 * 4 * T and res.cost["refine"] > 0

@@ -101,10 +101,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--nees-outlier-floor",
-        default="0.005",
+        default="off",
         metavar="FRACTION|off",
         help="an outlier fraction at or below FRACTION always passes --nees-outlier-ratio "
-        "(default 0.005, what a consistent filter shows; allowed [0, 1)); 'off'",
+        "(e.g. 0.005, what a consistent filter shows; allowed [0, 1)); default off",
     )
     parser.add_argument("--params-out", default="tuned.json", help="the winner (params JSON)")
     parser.add_argument(
@@ -300,6 +300,7 @@ def _main(args) -> int:
         f"{100 * constraints.false_alarm_rate:g} %,\n  straight p90 <= "
         f"{constraints.straight_p90_ratio:g} x, NEES outlier fraction "
         + (f"<= {outlier_ratio:g} x" if outlier_ratio else "off")
+        + (f" (floor {outlier_floor:g})" if outlier_ratio and outlier_floor else "")
         + ", NEES peak p99 "
         + (f"<= {peak_ratio:g} x" if peak_ratio else "off")
     )
@@ -312,6 +313,9 @@ def _main(args) -> int:
         f"\nwinner: row '{winner_label}', filter {best_filter.kind} "
         f"{dict(getattr(best_filter, 'filter', best_filter)._asdict())}"
     )
+    stage, _, factor = study.searches[winner_label].best.stage.partition(" x")
+    print(f"  found by the {stage} stage" + (
+        f", its process noise scaled by {factor} in the selection" if factor else ""))  # fmt: skip
     for key, value in user.items():
         mark = "tuned" if key in {best_filter.schema.field(n).key for n in tuned} else ""
         print(f"  {key:<26} {value:.6g}  {mark}".rstrip())

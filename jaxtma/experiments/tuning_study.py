@@ -594,6 +594,7 @@ def study_plan(kinds, size: dict, num_samples: int, profile: str = "quick",
         generalise: families the winner is evaluated on afterwards.
     """
     T = float(num_samples)
+    variants = 1 + len(tune.DEFAULT_INFLATIONS)  # each finalist and its inflated variants
     out = []
     for kind in kinds:
         n, w = len(structures(kind, profile)), KIND_COST[kind]
@@ -603,8 +604,8 @@ def study_plan(kinds, size: dict, num_samples: int, profile: str = "quick",
             Stage(f"refine {kind}",
                   n * size["top"] * size["steps"] * size["refine_runs"] * T * GRAD_COST * w,
                   3 * n),
-            Stage(f"selection {kind}", (2 * n * size["top"] * w + 1) * size["selection_runs"] * T,
-                  n + 1),
+            Stage(f"selection {kind}", (2 * n * size["top"] * w * variants + 1)
+                  * size["selection_runs"] * T, n + 1),
         ]  # fmt: skip
     out.append(Stage("clairvoyant bound", len(size["margins"]) * 25 * size["bound_runs"] * T,
                      len(size["margins"])))  # fmt: skip
