@@ -603,7 +603,7 @@ def multistart(
 
     results = []
     measured_cost = grad_cost
-    pool, warm = None, None
+    warm = None
     if measured_cost is None:
         # The forward loss, timed below for the gradient's cost, compiles on another core while
         # the first step compiles: a cold refinement waits for one compilation, not two. Its
@@ -615,6 +615,7 @@ def multistart(
         args0 = (theta0, b0, keys0, temps0, jnp.asarray(start_tau, dtype))
         pool = ThreadPoolExecutor(max_workers=1)
         warm = pool.submit(lambda: jax.block_until_ready(loss_jit(*args0)))
+        pool.shutdown(wait=False)  # the thread ends with its one task, whatever happens here
     with tqdm(total=steps * len(starts), desc=f"tune {filter.kind}", disable=not progress) as bar:
         for base in starts:
             base = base_cast(base, dtype)
@@ -682,8 +683,6 @@ def multistart(
                     seconds=seconds,
                 )
             )
-    if pool is not None:
-        pool.shutdown(wait=True)
     return results
 
 
@@ -981,6 +980,11 @@ def parse_budget(text) -> tuple[str, float]:
 DEFAULT_INFLATIONS = (1.25, 1.5, 2.0, 2.5, 3.0)
 
 
+def _check_factor(factor, name: str) -> None:
+    if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
+        raise ValueError(f"{name} = {factor!r} is out of range: allowed (0, inf)")
+
+
 def inflate_process_noise(filter, params, factor: float):
     """``params`` with every process-noise standard deviation multiplied by ``factor``.
 
@@ -1002,8 +1006,7 @@ def inflate_process_noise(filter, params, factor: float):
     Raises:
         ValueError: if ``factor`` is not positive and finite.
     """
-    if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
-        raise ValueError(f"factor = {factor!r} is out of range: allowed (0, inf)")
+    _check_factor(factor, "factor")
     changes = {}
     for f in filter.schema.fields:
         if f.process_noise:
@@ -1165,9 +1168,8 @@ def search(
     check_int("points", points, 2)
     check_int("top", top, 1)
     inflations = tuple(inflations)
-    for factor in inflations:
-        if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
-            raise ValueError(f"inflations: {factor!r} is out of range: allowed (0, inf)")
+    for factor in inflations:  # before any stage runs, not at the selection
+        _check_factor(factor, "inflations: factor")
     t_all = time.perf_counter()
     cost = {"global": 0.0, "refine": 0.0, "selection": 0.0}
     seconds = {}
