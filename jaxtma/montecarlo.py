@@ -721,9 +721,14 @@ def compile_ahead(calls, max_workers: int | None = None) -> float:
         for a, kw in jobs:
             precompile(*a, **kw)
     else:
-        with ThreadPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+        pool = ThreadPoolExecutor(max_workers=min(workers, len(jobs)))
+        try:
             for f in [pool.submit(precompile, *a, **kw) for a, kw in jobs]:
                 f.result()
+        finally:
+            # On an error or a stop (Ctrl-C) the compiles not yet started are dropped: only
+            # those running (one per core; XLA cannot be interrupted) delay the exit.
+            pool.shutdown(wait=False, cancel_futures=True)
     return time.perf_counter() - t0
 
 

@@ -1021,10 +1021,11 @@ class Candidate(NamedTuple):
     Attributes:
         filter: the filter value (static structure).
         params: its parameters.
-        stage: ``"global"`` or ``"refined"``, followed by ``" x1.5"`` (etc.) for a variant
-            whose process noise the selection scaled (:func:`inflate_process_noise`).
+        stage: ``"global"`` (a global design's cell) or ``"refined"`` (a gradient refinement).
         selection: :class:`jaxtma.stats.MemberMetrics` on the selection set.
         objective: :func:`objective` on the selection set.
+        inflation: the factor the selection scaled the stage's setting's process noise by
+            (:func:`inflate_process_noise`; 1: the setting as the stage found it).
     """
 
     filter: Any
@@ -1032,6 +1033,7 @@ class Candidate(NamedTuple):
     stage: str
     selection: stats.MemberMetrics
     objective: float
+    inflation: float = 1.0
 
 
 class SearchResult(NamedTuple):
@@ -1241,12 +1243,12 @@ def search(
         ))  # fmt: skip
         refinements += results
         cost["refine"] += sum(r.trajectory_steps for r in results)
-        finalists += [(filt, p, "global") for p in starts]
-        finalists += [(filt, r.params, "refined") for r in results]
+        finalists += [(filt, p, "global", 1.0) for p in starts]
+        finalists += [(filt, r.params, "refined", 1.0) for r in results]
     seconds["refine"] = time.perf_counter() - t0
     finalists += [
-        (filt, inflate_process_noise(filt, p, m), f"{stage} x{m:g}")
-        for filt, p, stage in list(finalists)
+        (filt, inflate_process_noise(filt, p, m), stage, float(m))
+        for filt, p, stage, _ in list(finalists)
         for m in inflations
     ]
 
@@ -1258,7 +1260,7 @@ def search(
 
     def selection():
         groups: dict = {}
-        for i, (filt, _, _) in enumerate(finalists):
+        for i, (filt, *_) in enumerate(finalists):
             groups.setdefault(filt, []).append(i)
         banks = {filt: P.stack([finalists[i][1] for i in idx]) for filt, idx in groups.items()}
         montecarlo.compile_ahead(
@@ -1286,8 +1288,10 @@ def search(
     cost["selection"] += spent
     candidates = sorted(
         (
-            Candidate(filt, p, stage, metrics[i], objective(metrics[i], ref_sel, constraints))
-            for i, (filt, p, stage) in enumerate(finalists)
+            Candidate(
+                filt, p, stage, metrics[i], objective(metrics[i], ref_sel, constraints), factor
+            )
+            for i, (filt, p, stage, factor) in enumerate(finalists)
         ),
         key=lambda c: c.objective,
     )

@@ -73,6 +73,8 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
 
     user = to_user(filt.schema, params)
     winner = stdout[stdout.index("winner:") :]
+    assert winner.startswith("winner: row 'imm', filter imm, found by the ")
+    assert winner.splitlines()[1].startswith("  structure ")
     assert f"  {'sigma_w_high':<26} {user['sigma_w_high']:.6g}  tuned" in winner.splitlines()
     assert f"  preset      {preset}" in lines and f"  winner      {out}" in lines
     f2, _ = io.load_params(preset)

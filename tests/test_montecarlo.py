@@ -677,3 +677,26 @@ def test_compile_ahead_fills_the_cache_that_run_reads():
     assert res.summary.convergence_sample.shape[:2] == (3, 7)
     with pytest.raises(ValueError, match="num_runs"):
         mc.precompile(key, FAMILY, FILTER, bank, T, 0)
+
+
+def test_compile_ahead_drops_the_compiles_not_started_when_one_fails(monkeypatch):
+    import threading
+    import time
+
+    started, lock = [], threading.Lock()
+
+    def fake_precompile(index):
+        with lock:
+            started.append(index)
+        if index == 0:
+            raise RuntimeError("compile failed")
+        time.sleep(0.5)
+        return 0.0
+
+    monkeypatch.setattr(mc, "precompile", fake_precompile)
+    with pytest.raises(RuntimeError, match="compile failed"):
+        mc.compile_ahead([((i,), {}) for i in range(6)], max_workers=2)
+    time.sleep(0.6)  # long enough for a compile left queued to have started
+    # Job 0's worker takes one more job before the failure reaches the caller; the rest are
+    # cancelled (a stop by Ctrl-C waits for the compiles running, not for the whole queue).
+    assert len(started) <= 3, started

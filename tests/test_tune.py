@@ -348,15 +348,14 @@ def test_search_end_to_end_tiny():
     # A global start and its refinement per structure, each also with its process noise
     # scaled by every factor of DEFAULT_INFLATIONS.
     assert len(res.candidates) == 4 * (1 + len(tune.DEFAULT_INFLATIONS))
-    stages = sorted(c.stage for c in res.candidates if c.filter == UKF(min_on=2))
-    assert stages == sorted(
-        [s + x for s in ("global", "refined") for x in ("", *(f" x{m:g}" for m in
-                                                           tune.DEFAULT_INFLATIONS))]
-    )  # fmt: skip
-    refined = {c.stage: c.params for c in res.candidates if c.filter == IMM()}
-    np.testing.assert_allclose(refined["refined x2"].sigma_w_high,
-                               2.0 * refined["refined"].sigma_w_high, rtol=1e-12)  # fmt: skip
-    np.testing.assert_array_equal(refined["refined x2"].rate_up, refined["refined"].rate_up)
+    stages = sorted((c.stage, c.inflation) for c in res.candidates if c.filter == UKF(min_on=2))
+    assert stages == sorted((s, m) for s in ("global", "refined")
+                            for m in (1.0, *tune.DEFAULT_INFLATIONS))  # fmt: skip
+    refined = {c.inflation: c.params for c in res.candidates
+               if c.filter == IMM() and c.stage == "refined"}  # fmt: skip
+    np.testing.assert_allclose(refined[2.0].sigma_w_high, 2.0 * refined[1.0].sigma_w_high,
+                               rtol=1e-12)  # fmt: skip
+    np.testing.assert_array_equal(refined[2.0].rate_up, refined[1.0].rate_up)
     objs = [c.objective for c in res.candidates]
     assert objs == sorted(objs) and res.best is res.candidates[0]
     assert res.cost["global"] == 2 * 6 * 4 * T and res.cost["refine"] > 0

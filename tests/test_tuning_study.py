@@ -1,6 +1,8 @@
 """Tests of jaxtma.experiments.tuning_study: structures, held-out evaluation, the clairvoyant
 bound, paired comparisons and ``jaxtma tune`` end to end (small sizes)."""
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -84,6 +86,14 @@ def test_evaluation_clairvoyant_and_gap_closed():
     assert tuning_study.gap_closed(ev2, "clairvoyant", min_gap=1.0) is None
     table = tuning_study.format_table(ev2)
     assert "default" in table and "imm" in table and "gap" in table
+    # A standard error of 100 % and more keeps the columns aligned (shorter numbers).
+    wild = copy.deepcopy(ev2)
+    delays = [5.0, 2000.0] * 4
+    wild["imm"]["delays"] = delays
+    wild["imm"]["all"].update(mean=float(np.mean(delays)), mean_se=float(np.std(delays)))
+    assert tuning_study.compare(wild, "imm", "default")["relative_se"] > 1.0
+    rows = tuning_study.format_table(wild).split("\n\n")[0].splitlines()
+    assert len({len(row) for row in rows}) == 1, rows
 
 
 def test_budget_sizes_the_stages_to_the_budget():
@@ -137,6 +147,13 @@ def test_duplicate_labels_and_table_width():
                 "ukf window": (ukf, ukf.make_params(fudge=5.0)), "preset": (ukf, p),
                 "other": (UKF(min_on=2), p)}  # fmt: skip
     assert tuning_study.duplicate_labels(labelled) == {"ukf window": "ukf", "preset": "default"}
+    # The legend names the 'ukf window' row where there is one, and fits 100 columns.
+    one = {"all": {"n": 4}}
+    legend = tuning_study.legend_lines({"default": one, "ukf window": one}, {"x": "default"}, True)
+    assert any("'ukf window': the best UKF with the paper's window" in ln for ln in legend)
+    assert max(map(len, legend)) <= 100 and "  row 'default' is also 'x'" in " ".join(legend)
+    plain = tuning_study.legend_lines({"default": one}, {}, False)
+    assert not any("ukf window" in ln for ln in plain) and not any("gap" in ln for ln in plain)
 
 
 # Checkpoints (issue 18): the study's units kept, a resumed study equal to an uninterrupted one.

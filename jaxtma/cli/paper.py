@@ -119,12 +119,12 @@ def format_table(record) -> str:
             f"{_fmt(mc['median'][key]):>10} {_fmt(mc['p10'][key]):>7} {_fmt(mc['p90'][key]):>7} "
             f"{mc['fraction_converged'][key]:>10.3f}"
         )
-    lines.append(
-        f"({mc['runs']} Monte Carlo runs; n/c = not converged by the last sample; "
-        f"gate on {100 * mc['gate_fraction']:.2f} % of samples; "
+    lines += [
+        f"({mc['runs']} Monte Carlo runs; n/c = not converged by the last sample;",
+        f" gate on {100 * mc['gate_fraction']:.2f} % of samples; "
         f"{mc['covariance_repairs']} covariance repairs; "
-        f"{mc['nonfinite_values']} non-finite values)"
-    )
+        f"{mc['nonfinite_values']} non-finite values)",
+    ]
     return "\n".join(lines)
 
 

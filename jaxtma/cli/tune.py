@@ -46,6 +46,7 @@ import json
 import math
 import os
 import sys
+import textwrap
 
 from jaxtma.cli import header, options
 from jaxtma.cli.families import add_family_argument, family_from_args
@@ -309,13 +310,15 @@ def _main(args) -> int:
     summary = dict(study.report["evaluation"]["preset"])
     user = params_lib.to_user(best_filter.schema, best_params)
     tuned = set(best_filter.search_names)
+    best = study.searches[winner_label].best
+    scaled = f", its process noise scaled by {best.inflation:g} in the selection"
     print(
-        f"\nwinner: row '{winner_label}', filter {best_filter.kind} "
-        f"{dict(getattr(best_filter, 'filter', best_filter)._asdict())}"
+        f"\nwinner: row '{winner_label}', filter {best_filter.kind}, found by the {best.stage} "
+        f"stage{scaled if best.inflation != 1 else ''}"
     )
-    stage, _, factor = study.searches[winner_label].best.stage.partition(" x")
-    print(f"  found by the {stage} stage" + (
-        f", its process noise scaled by {factor} in the selection" if factor else ""))  # fmt: skip
+    config = getattr(best_filter, "filter", best_filter)._asdict()
+    print(textwrap.fill(" ".join(f"{k}={v}" for k, v in config.items()), width=100,
+                        initial_indent="  structure ", subsequent_indent=" " * 12))  # fmt: skip
     for key, value in user.items():
         mark = "tuned" if key in {best_filter.schema.field(n).key for n in tuned} else ""
         print(f"  {key:<26} {value:.6g}  {mark}".rstrip())

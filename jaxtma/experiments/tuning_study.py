@@ -411,6 +411,11 @@ def _pct(v, width, prec=1):
     return f"{100 * v:{width}.{prec}f}" if v is not None else "-".rjust(width)
 
 
+def _fit(text: str, short: str, width: int = 12) -> str:
+    """``text``, or ``short`` when ``text`` is wider than its column (a large standard error)."""
+    return text if len(text) <= width else short
+
+
 def format_table(
     evaluation: dict,
     compute: dict | None = None,
@@ -447,12 +452,13 @@ def format_table(
         dd = r["detection_delay_median"]
         c = compare(evaluation, label, default) if label != default else None
         rel = (
-            f"{100 * c['relative']:+5.1f}±{100 * c['relative_se']:4.1f}%"
+            _fit(f"{100 * c['relative']:+5.1f}±{100 * c['relative_se']:4.1f}%",
+                 f"{100 * c['relative']:+.0f}±{100 * c['relative_se']:.0f}%")
             if c and c["relative"] is not None and c["relative_se"] is not None
             else "-".rjust(12)
-        )
+        )  # fmt: skip
         mean = (
-            f"{a['mean']:6.1f} ±{a['mean_se']:4.1f}"
+            _fit(f"{a['mean']:6.1f} ±{a['mean_se']:4.1f}", f"{a['mean']:.0f} ±{a['mean_se']:.0f}")
             if a.get("mean_se") is not None
             else _opt(a.get("mean"), 12, 1)
         )
@@ -497,6 +503,10 @@ def legend_lines(evaluation: dict, aliases: dict, has_bound: bool) -> list[str]:
     out = [
         f"Legend (held-out runs: {n}; delays in samples after k0, the manoeuvre onset or 3):",
         "  setting     the row (tuned rows: the search's winner of that filter kind)",
+    ]
+    if "ukf window" in evaluation:
+        out.append("              'ukf window': the best UKF with the paper's window statistic")
+    out += [
         "  filter      filter kind: ukf, ekf, imm, ct_ukf, mixed_imm; the turn bound's is ukf+turn",
         "  mean delay  mean total-convergence delay ± its standard error (censored runs count",
         "              at their bound: a lower bound)",
@@ -1063,6 +1073,7 @@ def search_study(
             kind: {
                 "best": {"filter": r.best.filter.kind,
                          "config": dict(r.best.filter._asdict()),
+                         "stage": r.best.stage, "inflation": r.best.inflation,
                          "params": params_lib.to_user(r.best.filter.schema, r.best.params),
                          "selection": tune.constrained_figures(r.best.selection),
                          "objective": r.best.objective},
@@ -1072,7 +1083,7 @@ def search_study(
                 "seconds": r.seconds,
                 "candidates": [
                     {"config": dict(c.filter._asdict()), "stage": c.stage,
-                     "objective": c.objective,
+                     "inflation": c.inflation, "objective": c.objective,
                      "selection": tune.constrained_figures(c.selection)}
                     for c in r.candidates
                 ],
