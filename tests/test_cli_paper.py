@@ -34,7 +34,8 @@ def test_paper_command_writes_table_figures_and_json(tmp_path, capsys):
     captured = capsys.readouterr()
     printed = captured.out
     assert "Table 3" in printed and "Table 5" in printed and "MC median" in printed
-    assert max(map(len, printed.splitlines())) <= 100, max(printed.splitlines(), key=len)
+    tables = printed[: printed.index("figures:")].splitlines()  # the paths after are the user's
+    assert max(map(len, tables)) <= 100, max(tables, key=len)
     # The header (stderr, so that the tables stay as they were) says what ran.
     assert "jaxtma paper 0." in captured.err and "filter UKF(" in captured.err
     assert "settings defaults" in captured.err and "dtype float64" in captured.err
