@@ -403,3 +403,41 @@ def test_start_directly_below_or_above_matches_reference_and_is_finite():
         a, b = np.asarray(a), np.asarray(b)
         np.testing.assert_allclose(a[:, :4], b[:, :4], rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+def test_carry_tie_is_an_exact_zero_with_the_params_tangent():
+    # The initial carry is tied to the params so that jvp/vmap of the scan settle on their
+    # first pass (fast_ukf docstring); the tie must not move a value, even for inf/NaN params.
+    params = make_params(dtype=jnp.float64)._replace(
+        threshold=jnp.float64(np.inf), fudge=jnp.float64(np.nan)
+    )
+    carry = (jnp.array([1.5, 0.0, -2.0]), jnp.array([3, 4], jnp.int32), jnp.float32(7.25))
+    tied = fast._tied_to(params, carry)
+    for a, b in zip(tied, carry, strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The floating leaves carry the params' tangent: jvp gives them a (zero) tangent rather
+    # than none, and their value under a tangent of ones is still exactly 0.
+    ones = jax.tree_util.tree_map(jnp.ones_like, params)
+    _, tangent = jax.jvp(lambda p: fast._tied_to(p, carry), (params,), (ones,))
+    np.testing.assert_array_equal(np.asarray(tangent[0]), np.zeros(3))
+    assert tangent[1].dtype == jax.dtypes.float0  # integer leaves: untouched
+    closed = jax.make_jaxpr(lambda p, t: jax.jvp(lambda q: fast._tied_to(q, carry), (p,), (t,)))(
+        params, ones
+    )
+    jaxpr = closed.jaxpr
+    tangent_inputs = set(jaxpr.invars[len(jaxpr.invars) // 2 :])
+    producers = {v: e for e in jaxpr.eqns for v in e.outvars}
+
+    def depends_on_tangents(var) -> bool:
+        if var in tangent_inputs:
+            return True
+        eqn = producers.get(var)
+        return eqn is not None and any(
+            depends_on_tangents(v) for v in eqn.invars if not hasattr(v, "val")
+        )
+
+    # Outputs: 3 primals, then 3 tangents. The floating leaves' tangents are computed from the
+    # params' tangents (what makes the scan's fixed point immediate), not a constant zero.
+    assert depends_on_tangents(jaxpr.outvars[3])
+    assert depends_on_tangents(jaxpr.outvars[5])

@@ -68,6 +68,14 @@ Choices:
   per quantity and sample. The total's survival is the product of the three.
 * Hard convergence online: the last violating counted sample per quantity and the total.
 * The step is wrapped in ``jax.checkpoint`` so reverse mode stores only the scan carry.
+* The initial carry's floating leaves are tied to ``params`` by an exact zero
+  (:func:`_tied_to`). ``jax.jvp`` and ``jax.vmap`` of a ``lax.scan`` iterate to a fixed point
+  over which carries have tangents or batch axes, re-processing the whole step each time; an
+  initial carry with no tangent takes one pass per link of the dependency chain from the
+  params to the last carry. Tied, both transformations settle on their first pass: tracing
+  ``vmap`` of ``jvp`` (tuning's forward-mode gradient) fell from 7.0 s to 2.6 s and the
+  compiled program is unchanged in cost (issue 17; ``bench_mc.py``'s gradient rows). The
+  primal values are unchanged, bit for bit: each leaf gains ``+0.0``, and none is ``-0.0``.
 * Everything is differentiable in ``params`` (forward and reverse mode) with the soft or
   straight-through gate; unused branches run on finite placeholders as in the reference, and
   the purely boolean checks run on ``stop_gradient`` inputs.
@@ -601,6 +609,22 @@ def _cast_params(params: FilterParams, dtype) -> FilterParams:
     return jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), params)
 
 
+def _tied_to(params, carry):
+    """``carry`` with ``+0.0`` from every leaf of ``params`` added to its floating leaves.
+
+    The zero is exact whatever the params hold (``inf`` included: a ``select``, not
+    ``0 * p``), but its tangent and batch axis are those of the params, so that the scan's
+    ``jvp`` and ``vmap`` find every carry's tangent on their first pass (module docstring).
+    """
+    leaves = jax.tree_util.tree_leaves(params)
+    zero = sum(jnp.sum(jnp.where(True, 0.0, p)) for p in leaves)
+
+    def tie(c):
+        return c + zero.astype(c.dtype) if jnp.issubdtype(c.dtype, jnp.floating) else c
+
+    return jax.tree_util.tree_map(tie, carry)
+
+
 def _unpack(packed, n: int, axis: int):
     """Stack packed symmetric entries into a full ``n x n`` matrix on axes ``axis, axis+1``."""
     rows = [jnp.stack([packed[_k(i, j)] for j in range(n)], axis=axis) for i in range(n)]
@@ -646,7 +670,7 @@ def filter_batch(
         flags = jnp.stack([out.fused, out.initialised, out.repaired])
         return state, (floats, flags)
 
-    _, (floats, flags) = jax.lax.scan(body, _initial_state(B, dtype, config), xs)
+    _, (floats, flags) = jax.lax.scan(body, _tied_to(params, _initial_state(B, dtype, config)), xs)
     rows = [floats[:, q] for q in range(floats.shape[1])]
     out = _StepOut(
         x=tuple(rows[0:6]),
@@ -855,7 +879,7 @@ def run_summaries(
         nees_outliers=izero,
         nees_peak=zero,
     )
-    carry0 = (_initial_state(B, dtype, config), acc0)
+    carry0 = _tied_to(params, (_initial_state(B, dtype, config), acc0))
     (state, acc), _ = jax.lax.scan(jax.checkpoint(body, prevent_cse=False), carry0, xs)
 
     last = jnp.stack(acc.last_violation, axis=-1)

@@ -220,11 +220,13 @@ class UKF(scaffold.DetectorFilter):
     def differentiable(self):
         """``Vmapped(self)``: tuning differentiates the readable reference.
 
-        The batch-last kernel's forward-mode gradients are equal (tested) and 2.6x faster per
-        trajectory-step at N = 1000, but compile in 24-28 s against 11 s, and at the
-        refinement's batch sizes (16-32 trajectories) the compile dominates: ``jaxtma tune
-        --study quick --filter ukf`` took 86 s to refine on the kernel against 31 s on the
-        reference (same run conditions).
+        The batch-last kernel's forward-mode gradients are equal (tested), and at the
+        refinement's size (32 trajectories, 3 tangents, float64) a step costs 136 ms against the
+        reference's 353 ms. But they take 13.5 s to trace and compile against 6.4 s (0.4.5,
+        with the carry tie of :mod:`jaxtma.filters.fast_ukf`; 17.8 s before), so cold the
+        kernel pays off only past about 33 steps, and a refinement takes 10 (quick) or 20
+        (full). Earlier measurement, before the tie: ``jaxtma tune --study quick --filter ukf``
+        took 86 s to refine on the kernel against 31 s on the reference.
         """
         return drivers.Vmapped(self)
 
