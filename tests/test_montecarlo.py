@@ -649,8 +649,9 @@ def test_bank_of_the_wrong_type_names_the_argument():
         mc.run(key, FAMILY, IMM(), make_bank(FILTER), num_samples=T, num_runs=2)
 
 
-def test_host_linalg_probe_finds_lapack_in_the_vmapped_filters_only():
+def test_host_linalg_probe_finds_lapack_in_the_vmapped_filters_only(monkeypatch):
     from jaxtma import params as params_lib
+    from jaxtma.filters import CTUKF, EKF, MixedIMM
 
     fam = families.Paper(0.5, 40, jnp.float64)
     devices = jax.local_devices()[:1]
@@ -663,6 +664,14 @@ def test_host_linalg_probe_finds_lapack_in_the_vmapped_filters_only():
 
     assert probe(IMM()) is True  # Cholesky through LAPACK
     assert probe(UKF()) is False  # the batch-last kernel: elementwise algebra only
+    # Each shipped class declares what its program does: with the declaration set aside, the
+    # lowering gives the same answer (the CLI sizes its pool on the declaration alone).
+    for cls in (UKF, EKF, IMM, CTUKF, MixedIMM):
+        declared = cls.host_linalg
+        monkeypatch.setattr(cls, "host_linalg", True)
+        mc._LINALG.clear()
+        assert probe(cls()) is declared, cls.__name__
+        monkeypatch.undo()
 
 
 _POOLED_SCRIPT = textwrap.dedent(

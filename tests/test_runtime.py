@@ -180,6 +180,30 @@ def test_cli_asks_for_the_pool_only_where_lapack_filters_run(tmp_path):
     assert not options.runs_linalg(ns("mc", filter="ukf", preset="nope", params=None))
     assert not options.runs_linalg(ns("mc", filter="ukf", preset=None, params=str(tmp_path)))
     assert not options.runs_linalg(ns("track", filter="imm"))  # one trajectory at a time
+    assert options.runs_linalg(ns("tune", filter="all"))
+    assert options.runs_linalg(ns("tune", filter="ekf"))
+    # A filter class declares it (Driven.host_linalg); a registered kind is asked too.
+    toy = tmp_path / "toy.json"
+    toy.write_text('{"filter": "toy_linalg", "params": {}}')
+    assert not options.runs_linalg(ns("mc", filter=None, preset=None, params=str(toy)))
+
+    from jaxtma.filters import UKF, register
+    from jaxtma.filters.ukf import UKF as _UKF
+
+    class ToyLinalg(_UKF):
+        __slots__ = ()
+        kind = "toy_linalg"
+        host_linalg = True
+
+    assert UKF.host_linalg is False
+    register(ToyLinalg)
+    try:
+        assert options.runs_linalg(ns("mc", filter=None, preset=None, params=str(toy)))
+        assert options.runs_linalg(ns("tune", filter="toy_linalg"))
+    finally:
+        from jaxtma.filters import FILTER_CLASSES
+
+        FILTER_CLASSES.remove(ToyLinalg)
 
 
 # ----- the CLI's compilation cache folder (issue 17, item 3) -----

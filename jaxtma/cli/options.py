@@ -14,7 +14,6 @@ Precedence: the filter's defaults, then ``--params FILE`` or ``--preset NAME``, 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -125,10 +124,34 @@ def add_filter_arguments(parser: argparse.ArgumentParser, *, flags: bool = True)
         )
 
 
-def _read_settings_file(path: str) -> dict:
+def settings_source(args) -> tuple[dict, str]:
+    """The settings the options name, unvalidated, and how messages name their source.
+
+    ``--params FILE`` (its JSON), ``--preset NAME`` (the shipped file), else ``{"filter":
+    --filter or "ukf"}`` with no source. Reads JSON only, so it may run before JAX starts
+    (:func:`runs_linalg`).
+
+    Args:
+        args: the parsed options (``params``, ``preset``, ``filter``; any may be absent).
+
+    Returns:
+        ``(data, source)``.
+
+    Raises:
+        ValueError: for both ``--params`` and ``--preset``, an unknown preset, or a file that is
+            missing, a folder or not a JSON object.
+        OSError: for an unreadable file.
+    """
     from jaxtma import io
 
-    return io.load_settings(path, flag="--params")
+    params, preset = getattr(args, "params", None), getattr(args, "preset", None)
+    if params is not None and preset is not None:
+        raise ValueError("--params and --preset are exclusive: give one")
+    if params is not None:
+        return io.load_settings(params, flag="--params"), params
+    if preset is not None:
+        return io.read_preset(preset, label="--preset"), f"preset {preset}"
+    return {"filter": getattr(args, "filter", None) or "ukf"}, ""
 
 
 def filter_from_args(args, dtype):
@@ -149,15 +172,7 @@ def filter_from_args(args, dtype):
     """
     from jaxtma import io
 
-    if args.params is not None and args.preset is not None:
-        raise ValueError("--params and --preset are exclusive: give one")
-    source = ""
-    if args.params is not None:
-        data, source = _read_settings_file(args.params), args.params
-    elif args.preset is not None:
-        data, source = io.read_preset(args.preset, label="--preset"), f"preset {args.preset}"
-    else:
-        data = {"filter": args.filter or "ukf"}
+    data, source = settings_source(args)
     kind = io.filter_kind(data, source)
     if args.filter is not None and kind != args.filter:
         raise ValueError(
@@ -419,45 +434,41 @@ def add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-#: The filter kinds whose batched path is the vmapped reference, with LAPACK kernels (the UKF
-#: runs its batch-last kernel, which has none).
-LINALG_KINDS = ("ekf", "imm", "ct_ukf", "mixed_imm")
-
-
 def runs_linalg(args) -> bool:
     """Whether a command will run filters whose batched path calls LAPACK kernels.
 
     Those run on every host device only with a larger XLA:CPU thread pool, which slows the
     UKF's batch-last kernel (:func:`jaxtma.runtime.use_all_cores`), so the CLI sizes the pool
-    for these commands only: ``tune`` searching a kind other than the UKF, ``compare`` (its
-    EKF, IMM and turn-model rows), and ``mc``/``paper`` whose filter (``--filter``, or the one
-    a ``--params`` file or ``--preset`` names) is one of :data:`LINALG_KINDS` or that run
-    ``--reference``. Read before JAX starts, from the arguments alone; an unreadable file
-    counts as the UKF (the command reports it).
+    for these commands only: ``tune`` searching several kinds or one whose class declares
+    ``host_linalg`` (:class:`jaxtma.filters.base.Driven`), ``compare`` (its EKF, IMM and turn
+    rows), and ``mc``/``paper`` whose filter (the one :func:`settings_source` names) declares
+    it or that run ``--reference``. Read before JAX starts, from the arguments and JSON
+    alone; settings that cannot be read count as the UKF (the command reports them).
 
     Args:
         args: the parsed options of the command.
     """
+    from jaxtma import io
+
     command = getattr(args, "command", None)
     if command == "compare":
         return True
     if command == "tune":
-        return getattr(args, "filter", "auto") != "ukf"
-    if command not in ("mc", "paper"):
+        kind = getattr(args, "filter", "auto")
+        if kind in ("auto", "all"):
+            return True
+    elif command in ("mc", "paper"):
+        if getattr(args, "reference", False):
+            return True
+        try:
+            data, source = settings_source(args)
+            kind = io.filter_kind(data, source)
+        except (OSError, ValueError):
+            return False
+    else:
         return False
-    if getattr(args, "reference", False):
-        return True
-    kind = getattr(args, "filter", None)
-    try:
-        if getattr(args, "preset", None):
-            from jaxtma.io import settings
-
-            kind = settings.read_preset(args.preset).get("filter", kind)
-        elif getattr(args, "params", None):
-            kind = json.loads(Path(args.params).read_text(encoding="utf-8")).get("filter", kind)
-    except (OSError, ValueError, AttributeError, TypeError):
-        return False
-    return kind in LINALG_KINDS
+    cls = io.filter_classes().get(kind)
+    return cls is not None and bool(cls.host_linalg)
 
 
 def setup_runtime(args, stream=None) -> str | None:

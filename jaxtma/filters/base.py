@@ -18,7 +18,9 @@ of array leaves (:mod:`jaxtma.params`). The contract comes in two parts:
   ``truth_margin`` (``"truth"``: the driver builds the clairvoyant ``gates`` from the
   scenario), ``with_gate`` (the relaxed filter of tuning), ``differentiable`` (the filter value
   tuning differentiates in its place), ``tuned_names`` / ``search_names`` (the keys tuning
-  tunes by default), and the batched ``summaries`` / ``histories``.
+  tunes by default), the batched ``summaries`` / ``histories``, and ``host_linalg`` (whether
+  those call LAPACK kernels on the CPU, which decides the CLI's thread pool,
+  :func:`jaxtma.runtime.use_all_cores`).
 
 :class:`jaxtma.filters.drivers.ReferenceFilter` gives every :class:`Driven` member a default
 from the :class:`Filter` part (batches by ``vmap`` of ``run``), so a new filter writes its
@@ -143,6 +145,10 @@ class Driven(Filter, Protocol):
     truth_margin: int
     tuned_names: tuple[str, ...]
     search_names: tuple[str, ...]
+    #: Whether the batched methods call LAPACK kernels on the CPU (the ``vmap``-ed reference
+    #: does: Cholesky, triangular solves). The CLI gives XLA:CPU's pool the threads that
+    #: running them on several host devices needs (:func:`jaxtma.cli.options.runs_linalg`).
+    host_linalg: bool
 
     def validate(self) -> Any:
         """Check every static field against ``config_options``.

@@ -285,6 +285,9 @@ class ReferenceFilter:
     gate_source: str = "detector"
     truth_margin: int = 0
     tuned_names: tuple[str, ...] = ()
+    # vmap of run: its Cholesky factors and triangular solves are LAPACK calls on the CPU. A
+    # filter whose batched methods are a kernel without them (the UKF's) sets False.
+    host_linalg: bool = True
 
     def validate(self):
         """Check every static field (``config_options``); returns ``self``."""
@@ -424,6 +427,9 @@ class Vmapped(_VmappedFields):
         if name.startswith("__"):
             raise AttributeError(name)
         return getattr(self.filter, name)
+
+    #: The batched methods are the ``vmap``-ed reference, whatever the wrapped filter's are.
+    host_linalg = True
 
     def validate(self):
         """Validate the wrapped filter; returns ``self``."""

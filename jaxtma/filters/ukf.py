@@ -215,6 +215,9 @@ class UKF(scaffold.DetectorFilter):
     __slots__ = ()
     kind = "ukf"
     update = staticmethod(update)
+    #: The batched methods are the batch-last kernel (:mod:`jaxtma.filters.fast_ukf`), whose
+    #: linear algebra is written out elementwise: no LAPACK call.
+    host_linalg = False
 
     @property
     def differentiable(self):
