@@ -56,7 +56,7 @@ from jaxtma.scenario import (
 from jaxtma.stats import censored_percentile, summarise_bank
 from jaxtma.summary import TrajectorySummary, summarise
 
-__version__ = "0.4.4"
+__version__ = "0.4.5"
 
 __all__ = [
     "BOUNDS",
