@@ -14,12 +14,13 @@ study's bounds are:
   detection made perfect.
 * ``inflation, told onset + end``: the UKF with Q x f over the true manoeuvre plus m samples:
   the clairvoyant inflation bound's schedule (``tuning_study.clairvoyant_bound``).
-* ``inflation, told the onset``: the same from the true onset, but ending a samples after the
-  IMM's own detection (its first gate after the onset): the end not known.
+* ``inflation, told the onset``: the previous row's f and sigma_w from the true onset, but
+  ending a samples after the IMM's own detection (its first gate after the onset; the best a
+  of 0, 3, 6): the end not known.
 * ``CT-UKF, told onset + end``: a CT-UKF started at the true onset from the IMM's estimate, the
   turn rate 0 with a std of 3 deg/s, reset to 0 (std 1e-6 rad/s) m samples after the true end.
 
-Run: ``python benchmarks/turn_gap.py [--runs 1000]`` (about 2 minutes on 2 cores). It uses the
+Run: ``python benchmarks/turn_gap.py [--runs 1000]`` (about 90 s on 2 cores). It uses the
 filters' private step functions to restart them mid-run; nothing in the library depends on it.
 """
 

@@ -329,15 +329,14 @@ def _calls_host_linalg(family, filt, bank, num_samples, temperatures, horizon, d
     pool 2 threads per device beyond the cores; where the pool is too small
     (:func:`jaxtma.runtime.linalg_safe_devices`), such programs run on one device, where the
     kernels still use the pool's threads across the batch. The UKF's batch-last kernel has no
-    such call and keeps every device. A filter that declares none (``host_linalg = False``,
-    :class:`jaxtma.filters.base.Driven`) is taken at its word; for the others the program's
-    lowering on one device answers (``custom_call`` targets), cached per program. Only CPU
-    devices of this process are concerned (a multi-process mesh keeps its devices).
+    such call and keeps every device. Answered from the whole program's lowering on one
+    device (``custom_call`` targets), cached per program, not from the filter's declared
+    ``host_linalg``: the family and the summaries are in the program too (a Python family may
+    draw with a Cholesky). Only CPU devices of this process are concerned (a multi-process
+    mesh keeps its devices).
     """
-    if (
-        not getattr(filt, "host_linalg", True)
-        or devices[0].platform != "cpu"
-        or any(getattr(d, "process_index", 0) != jax.process_index() for d in devices)
+    if devices[0].platform != "cpu" or any(
+        getattr(d, "process_index", 0) != jax.process_index() for d in devices
     ):
         return False
     key = (family, filt, type(bank).__name__, params_lib.bank_size(bank), num_samples,

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import montecarlo, scenario, summary
+from jaxtma import families, montecarlo, scenario, summary
 from jaxtma.detect import FilterConfig
 from jaxtma.filters import UKF, Vmapped, ukf
 from jaxtma.filters import fast_ukf as fast
@@ -441,3 +441,37 @@ def test_carry_tie_is_an_exact_zero_with_the_params_tangent():
     # params' tangents (what makes the scan's fixed point immediate), not a constant zero.
     assert depends_on_tangents(jaxpr.outvars[3])
     assert depends_on_tangents(jaxpr.outvars[5])
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_carry_tie_changes_no_value_nor_gradient(monkeypatch, dtype):
+    # The kernel with and without the tie: summaries, histories and the loss bit for bit; the
+    # forward-mode gradient (what the tie is for) to rounding, as its tangent program is laid
+    # out differently (it differed in the last bit here, in both dtypes).
+    T, n = 40, 4
+    family = families.mixed(0.5, T, dtype)
+    keys = montecarlo.trajectory_keys(jax.random.PRNGKey(3), 0, n)
+    scen = jax.vmap(family)(montecarlo.scenario_keys(keys))
+    _, meas = jax.vmap(lambda k, s: scenario.simulate(k, s, T))(keys, scen)
+    filt = UKF(gate="soft")
+    base = make_params(dtype=dtype)
+
+    def outputs():
+        def loss(sigma_w):
+            s = fast.run_summaries(keys, scen, base._replace(sigma_w=sigma_w), filt, T)
+            return jnp.mean(s.soft_convergence[:, 3])
+
+        summaries = fast.run_summaries(keys, scen, base, filt, T)
+        est, _ = fast.filter_batch(base, meas, filt)
+        value, tangent = jax.jvp(loss, (base.sigma_w,), (jnp.ones((), dtype),))
+        return jax.tree_util.tree_leaves((summaries, est, value)), tangent
+
+    tied, tied_tangent = outputs()
+    monkeypatch.setattr(fast, "_tied_to", lambda params, carry: carry)
+    untied, untied_tangent = outputs()
+    assert len(tied) == len(untied)
+    for a, b in zip(tied, untied, strict=True):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    tol = 1e-12 if dtype == jnp.float64 else 1e-5
+    chex.assert_trees_all_close(tied_tangent, untied_tangent, rtol=tol, atol=0.0)
+    assert np.isfinite(np.asarray(tied_tangent)) and np.asarray(tied_tangent) != 0.0

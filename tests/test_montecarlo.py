@@ -649,9 +649,9 @@ def test_bank_of_the_wrong_type_names_the_argument():
         mc.run(key, FAMILY, IMM(), make_bank(FILTER), num_samples=T, num_runs=2)
 
 
-def test_host_linalg_probe_finds_lapack_in_the_vmapped_filters_only(monkeypatch):
+def test_host_linalg_probe_finds_lapack_in_the_vmapped_filters_only():
     from jaxtma import params as params_lib
-    from jaxtma.filters import CTUKF, EKF, MixedIMM
+    from jaxtma.filters import CTUKF, EKF, MixedIMM, Vmapped
 
     fam = families.Paper(0.5, 40, jnp.float64)
     devices = jax.local_devices()[:1]
@@ -664,14 +664,10 @@ def test_host_linalg_probe_finds_lapack_in_the_vmapped_filters_only(monkeypatch)
 
     assert probe(IMM()) is True  # Cholesky through LAPACK
     assert probe(UKF()) is False  # the batch-last kernel: elementwise algebra only
-    # Each shipped class declares what its program does: with the declaration set aside, the
-    # lowering gives the same answer (the CLI sizes its pool on the declaration alone).
-    for cls in (UKF, EKF, IMM, CTUKF, MixedIMM):
-        declared = cls.host_linalg
-        monkeypatch.setattr(cls, "host_linalg", True)
-        mc._LINALG.clear()
-        assert probe(cls()) is declared, cls.__name__
-        monkeypatch.undo()
+    # Each shipped filter declares what its program does (the CLI sizes its pool on the
+    # declaration alone, before JAX starts): the lowering gives the same answer.
+    for filt in (UKF(), EKF(), IMM(), CTUKF(), MixedIMM(), Vmapped(UKF())):
+        assert probe(filt) is filt.host_linalg, filt
 
 
 _POOLED_SCRIPT = textwrap.dedent(

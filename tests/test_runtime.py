@@ -187,23 +187,28 @@ def test_cli_asks_for_the_pool_only_where_lapack_filters_run(tmp_path):
     toy.write_text('{"filter": "toy_linalg", "params": {}}')
     assert not options.runs_linalg(ns("mc", filter=None, preset=None, params=str(toy)))
 
-    from jaxtma.filters import UKF, register
-    from jaxtma.filters.ukf import UKF as _UKF
+    from jaxtma.filters import FILTER_CLASSES, UKF, register
 
-    class ToyLinalg(_UKF):
+    class ToyLinalg(UKF):
         __slots__ = ()
         kind = "toy_linalg"
         host_linalg = True
 
+    class Undeclared:  # a Driven written without ReferenceFilter: no host_linalg at all
+        kind = "toy_undeclared"
+        schema = UKF.schema
+        config_options = UKF.config_options
+
     assert UKF.host_linalg is False
     register(ToyLinalg)
+    register(Undeclared)
     try:
         assert options.runs_linalg(ns("mc", filter=None, preset=None, params=str(toy)))
         assert options.runs_linalg(ns("tune", filter="toy_linalg"))
+        assert options.runs_linalg(ns("tune", filter="toy_undeclared"))  # the safe answer
     finally:
-        from jaxtma.filters import FILTER_CLASSES
-
         FILTER_CLASSES.remove(ToyLinalg)
+        FILTER_CLASSES.remove(Undeclared)
 
 
 # ----- the CLI's compilation cache folder (issue 17, item 3) -----

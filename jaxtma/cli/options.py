@@ -26,6 +26,7 @@ __all__ = [
     "add_dtype_argument",
     "dtype_from_args",
     "select_dtype",
+    "settings_source",
     "filter_from_args",
     "EXIT_BAD_INPUT",
     "ensure_output_folder",
@@ -37,6 +38,7 @@ __all__ = [
     "check_output_file",
     "add_runtime_arguments",
     "devices_value",
+    "runs_linalg",
     "setup_runtime",
 ]
 
@@ -468,7 +470,9 @@ def runs_linalg(args) -> bool:
     else:
         return False
     cls = io.filter_classes().get(kind)
-    return cls is not None and bool(cls.host_linalg)
+    # A registered class written without ReferenceFilter may lack the declaration: the larger
+    # pool is the safe answer (it only slows the UKF's kernel).
+    return cls is not None and bool(getattr(cls, "host_linalg", True))
 
 
 def setup_runtime(args, stream=None) -> str | None:

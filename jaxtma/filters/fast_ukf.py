@@ -74,8 +74,12 @@ Choices:
   initial carry with no tangent takes one pass per link of the dependency chain from the
   params to the last carry. Tied, both transformations settle on their first pass: tracing
   ``vmap`` of ``jvp`` (tuning's forward-mode gradient) fell from 7.0 s to 2.6 s and the
-  compiled program is unchanged in cost (issue 17; ``bench_mc.py``'s gradient rows). The
-  primal values are unchanged, bit for bit: each leaf gains ``+0.0``, and none is ``-0.0``.
+  compiled program runs at the same speed (issue 17; ``bench_mc.py``'s gradient rows). The
+  values are unchanged, bit for bit (tested): each floating leaf gains ``+0.0``, and none
+  is ``-0.0``. The gradients agree to rounding (the last bit, in a test): the tangent
+  program carries zeros it did not before, and XLA lays it out differently. Only a batch or
+  tangent that comes from the params settles at once; one that comes from the inputs (a
+  ``vmap`` over measurements) iterates as before.
 * Everything is differentiable in ``params`` (forward and reverse mode) with the soft or
   straight-through gate; unused branches run on finite placeholders as in the reference, and
   the purely boolean checks run on ``stop_gradient`` inputs.
@@ -615,9 +619,20 @@ def _tied_to(params, carry):
     The zero is exact whatever the params hold (``inf`` included: a ``select``, not
     ``0 * p``), but its tangent and batch axis are those of the params, so that the scan's
     ``jvp`` and ``vmap`` find every carry's tangent on their first pass (module docstring).
+    Values change only in the sign of a zero (``-0.0 + 0.0 = +0.0``; no initial carry holds
+    ``-0.0``).
+
+    Args:
+        params: the params container (scalar or ``(B,)`` leaves, any floating dtype).
+        carry: a pytree of arrays (the scan's initial carry); integer and boolean leaves are
+            returned as they are.
+
+    Returns:
+        ``carry`` with the same shapes and dtypes.
     """
-    leaves = jax.tree_util.tree_leaves(params)
-    zero = sum(jnp.sum(jnp.where(True, 0.0, p)) for p in leaves)
+    zero = jnp.zeros(())
+    for p in jax.tree_util.tree_leaves(params):
+        zero = zero + jnp.sum(jnp.where(True, 0.0, p))
 
     def tie(c):
         return c + zero.astype(c.dtype) if jnp.issubdtype(c.dtype, jnp.floating) else c

@@ -227,9 +227,12 @@ class UKF(scaffold.DetectorFilter):
         refinement's size (32 trajectories, 3 tangents, float64) a step costs 136 ms against the
         reference's 353 ms. But they take 13.5 s to trace and compile against 6.4 s (0.4.5,
         with the carry tie of :mod:`jaxtma.filters.fast_ukf`; 17.8 s before), so cold the
-        kernel pays off only past about 33 steps, and a refinement takes 10 (quick) or 20
-        (full). Earlier measurement, before the tie: ``jaxtma tune --study quick --filter ukf``
-        took 86 s to refine on the kernel against 31 s on the reference.
+        kernel pays off only past about 33 steps per compile. A quick study's refinement
+        takes 10 (the kernel would lose: 14.9 s against 9.9 s by these figures); a full
+        study's compiles once for 2 starts of 20 steps (18.9 s against 20.5 s: even, within
+        this machine's noise), so the simpler, cheaper-to-compile reference stays. Earlier
+        measurement, before the tie: ``jaxtma tune --study quick --filter ukf`` took 86 s to
+        refine on the kernel against 31 s on the reference.
         """
         return drivers.Vmapped(self)
 
