@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtma import families, montecarlo, scenario, summary
+from jaxtma import montecarlo, scenario, summary
 from jaxtma.detect import FilterConfig
 from jaxtma.filters import UKF, Vmapped, ukf
 from jaxtma.filters import fast_ukf as fast
@@ -448,11 +448,8 @@ def test_carry_tie_changes_no_value_nor_gradient(monkeypatch, dtype):
     # The kernel with and without the tie: summaries, histories and the loss bit for bit; the
     # forward-mode gradient (what the tie is for) to rounding, as its tangent program is laid
     # out differently (it differed in the last bit here, in both dtypes).
-    T, n = 40, 4
-    family = families.mixed(0.5, T, dtype)
-    keys = montecarlo.trajectory_keys(jax.random.PRNGKey(3), 0, n)
-    scen = jax.vmap(family)(montecarlo.scenario_keys(keys))
-    _, meas = jax.vmap(lambda k, s: scenario.simulate(k, s, T))(keys, scen)
+    keys, scen = _batch(1, dtype, seed=3)
+    _, meas = jax.vmap(scenario.simulate, in_axes=(0, 0, None))(keys, scen, T)
     filt = UKF(gate="soft")
     base = make_params(dtype=dtype)
 
